@@ -1,0 +1,44 @@
+"""`uam`: the project's one command line."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from collections.abc import Sequence
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from companion import __version__, bench
+    from companion.paper import command as paper
+
+    parser = argparse.ArgumentParser(
+        prog="uam",
+        description="Flight software for an unmanned aerial manipulator that forms and holds a contact force.",
+    )
+    parser.add_argument("--version", action="version", version=f"uam {__version__}")
+    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    p = sub.add_parser(
+        "paper",
+        help="reproduce the paper's simulation study, both controllers side by side",
+        description=paper.DESCRIPTION,
+    )
+    paper.add_arguments(p)
+    p.set_defaults(func=paper.main)
+    b = sub.add_parser("bench", help="benchmarks that print figures", description=bench.DESCRIPTION)
+    bench.add_arguments(b)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(
+        level=logging.DEBUG if args.verbose else logging.INFO, format="%(levelname)s %(name)s: %(message)s"
+    )
+    return int(args.func(args))
+
+
+if __name__ == "__main__":
+    sys.exit(main())
