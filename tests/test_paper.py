@@ -58,6 +58,12 @@ def test_physical_scenario_formulas(paper_json):
         assert phys["physical"][m]["hold_force_mean_n"] == pytest.approx(10.0, abs=0.1)
         # SPEC section 3: the paper's Eq. 6 on a real 30 deg slope forms about 5 N
         assert phys["paper"][m]["hold_force_mean_n"] == pytest.approx(5.05, abs=0.1)
+        assert phys["physical"][m]["diverged"] is None
+        # contact may break briefly early in the ramp (x is open loop in the paper's split); it must
+        # be reported, and the hold must have it back
+        assert phys["physical"][m]["contact_lost_total_s"] < 0.5
+        assert phys["physical"][m]["hold"]["force_error_max_n"] < 0.5
+        assert "contact_lost_s" in phys["physical-disturbed"][m]
 
 
 def test_identical_disturbances_for_both_controllers_and_deterministic_runs():
@@ -123,3 +129,22 @@ def test_help_texts():
     for cmd in (["--help"], ["paper", "--help"], ["bench", "--help"], ["bench", "control", "--help"]):
         out = subprocess.run([sys.executable, "-m", "companion.cli", *cmd], capture_output=True, text=True)
         assert out.returncode == 0 and "usage: uam" in out.stdout
+
+
+def test_progress_bar_draws_only_on_a_terminal():
+    import io
+
+    from companion.progress import ProgressBar
+
+    class Tty(io.StringIO):
+        def isatty(self):
+            return True
+
+    tty, pipe = Tty(), io.StringIO()
+    for stream in (tty, pipe):
+        bar = ProgressBar("job", stream=stream, delay_s=0.0)
+        bar.update(0.5)
+        bar.update(1.0)
+        bar.close()
+    assert "100.0%" in tty.getvalue() and "job [" in tty.getvalue()
+    assert pipe.getvalue() == ""

@@ -153,6 +153,8 @@ def _physical_summary(m: dict[str, Any]) -> dict[str, Any]:
         "ramp": m["ramp"],
         "hold": m["hold"],
         "diverged": m["diverged"],
+        "contact_lost_s": m["contact_lost_s"],
+        "contact_lost_total_s": m["contact_lost_total_s"],
         "completed_s": m["completed_s"],
         "x_error_max_m": m["errors"]["x_error_max_m"],
     }
@@ -187,6 +189,20 @@ def _sweep(by_key: dict[str, Any]) -> dict[str, Any]:
                 largest = dt
         out["controllers"][m] = rows
         out["largest_bounded_period_s"][m] = largest
+    # each of the paper's claims, judged at every period where both controllers stayed bounded
+    holds_at: dict[str, list[float]] = {}
+    judged_at: list[float] = []
+    for dt in SWEEP_PERIODS_S:
+        r, p = (by_key[f"sweep-{dt:g}/{m}"].metrics for m in CONTROLLER_METHODS)
+        if r["diverged"] is not None or p["diverged"] is not None:
+            continue
+        judged_at.append(dt)
+        for c in claims(r, p, torque_ratios(r, p)):
+            holds_at.setdefault(c["claim"], [])
+            if c["holds"]:
+                holds_at[c["claim"]].append(dt)
+    out["claims_judged_at_periods_s"] = judged_at
+    out["claim_holds_at_periods_s"] = holds_at
     return out
 
 
@@ -247,12 +263,22 @@ def findings(report: dict[str, Any]) -> list[str]:
                 f"Against a target that pushes back (no disturbance), the {formula} planner formula reaches "
                 f"{_g(f_r)} N (RBFNN) / {_g(f_p)} N (NGFTSMC) in the hold, for 10 N asked."
             )
+            for name, m in (("RBFNN", "rbfnn"), ("NGFTSMC", "ngftsmc")):
+                d = phys[formula][m]
+                if d["contact_lost_s"] is not None:
+                    out.append(
+                        f"  ({formula} formula, {name}: contact lost at t={d['contact_lost_s']:.3f} s for "
+                        f"{d['contact_lost_total_s']:.3f} s in all while the ramp asked for force: x is open loop "
+                        "in the paper's split, and the arm base moves with pitch (d sin theta) while only the "
+                        "contact and the thrust's x part move the vehicle.)"
+                    )
         dist = phys["physical-disturbed"]
         for name, m in (("RBFNN", "rbfnn"), ("NGFTSMC", "ngftsmc")):
             d = dist[m]
-            if d["diverged"]:
+            if d["contact_lost_s"] is not None:
                 out.append(
-                    f"With the paper's disturbance and a real target, {name} lost the target: {d['diverged']}. "
+                    f"With the paper's disturbance and a real target, {name} lost contact at "
+                    f"t={d['contact_lost_s']:.3f} s (run stopped: {d['diverged'] or 'no'}). "
                     "In the paper's split the pitch is fixed by the planner and u_x is never applied, so nothing "
                     "holds the vehicle against a push away from the surface (mean 15 m/s^2 along -x)."
                 )
@@ -263,16 +289,10 @@ def findings(report: dict[str, Any]) -> list[str]:
             f"Largest loop period with z, pitch and yaw bounded: RBFNN {_g(lb['rbfnn'])} s, "
             f"NGFTSMC {_g(lb['ngftsmc'])} s."
         )
-        better = []
-        for rr, pp in zip(sweep["controllers"]["rbfnn"], sweep["controllers"]["ngftsmc"], strict=True):
-            a, b = rr["ramp"]["force_error_max_n"], pp["ramp"]["force_error_max_n"]
-            if rr["bounded"] and pp["bounded"] and a is not None and b is not None and a < b:
-                better.append(rr["dt_s"])
-        out.append(
-            "Loop periods where the RBFNN's ramp force error is below the plain NGFTSMC's: "
-            + (", ".join(f"{d:g} s" for d in better) if better else "none")
-            + "."
-        )
+        judged = ", ".join(f"{d:g}" for d in sweep["claims_judged_at_periods_s"]) or "none"
+        for claim, periods in sweep["claim_holds_at_periods_s"].items():
+            where = ", ".join(f"{d:g} s" for d in periods) if periods else "at no period"
+            out.append(f"Across loop periods (both bounded at {judged} s), '{claim}' holds {where}.")
     return out
 
 
@@ -388,7 +408,14 @@ def format_text(report: dict[str, Any]) -> str:
         for key, label in labels.items():
             for m in CONTROLLER_METHODS:
                 d = phys[key][m]
-                outcome = d["diverged"] or "held"
+                lost = d["contact_lost_s"]
+                outcome = (
+                    f"contact lost at {lost:.3f} s ({d['contact_lost_total_s']:.3f} s in all)"
+                    if lost is not None
+                    else "contact kept"
+                )
+                if d["diverged"]:
+                    outcome += f", stopped: {d['diverged']}"
                 lines.append(
                     f"{label:<28}{m:<10}{_g(d['hold_force_mean_n']):>14}"
                     f"{_g(d['hold']['force_error_max_n']):>14}{_g(d['ramp']['force_error_max_n']):>14}  {outcome}"

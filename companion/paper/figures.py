@@ -46,14 +46,26 @@ def write_figures(runs: Mapping[str, RunResult], out_dir: Path, title: str) -> l
     out_dir.mkdir(parents=True, exist_ok=True)
     paths = []
     for stem, fig_name, col, ref_col, ylabel, scale in FIGURES:
-        fig, ax = plt.subplots(figsize=(7.0, 3.6), dpi=110)
+        with_error = col == "force_n"  # the force errors are far below the plot's resolution
+        if with_error:
+            fig, (ax, ax_err) = plt.subplots(2, 1, figsize=(7.0, 5.4), dpi=110, sharex=True)
+        else:
+            fig, ax = plt.subplots(figsize=(7.0, 3.6), dpi=110)
         for i, (key, res) in enumerate(runs.items()):
             s = res.series
             label = key.split("/")[-1].upper()
             ax.plot(s["t_s"], s[col] * scale, lw=1.0, color=f"C{i}", label=label)
             if ref_col is not None and i == 0:
                 ax.plot(s["t_s"], s[ref_col] * scale, "k--", lw=0.9, label="reference")
-        ax.set_xlabel("time (s)")
+            if with_error:
+                ax_err.plot(s["t_s"], s["force_n"] - s["force_d_n"], lw=0.8, color=f"C{i}", label=label)
+        if with_error:
+            ax_err.set_xlabel("time (s)")
+            ax_err.set_ylabel("force error (N)")
+            ax_err.grid(True, alpha=0.3)
+            ax_err.legend(fontsize=8)
+        if not with_error:
+            ax.set_xlabel("time (s)")
         ax.set_ylabel(ylabel)
         ax.set_title(f"{fig_name}: {ylabel.split(' (')[0]} — {title}", fontsize=9)
         ax.grid(True, alpha=0.3)

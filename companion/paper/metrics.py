@@ -43,6 +43,26 @@ def z_reach_time_s(run: RunResult, tolerance_m: float = Z_REACH_TOLERANCE_M) -> 
     return float(s["t_s"][last + 1])
 
 
+def contact_lost_s(run: RunResult, min_force_n: float = 0.5) -> float | None:
+    """First time the true contact force is zero while the planner asks for at least `min_force_n`;
+    None if contact was kept (or the target gives no reaction, where there is no contact to lose)."""
+    if not run.scenario.has_reaction:
+        return None
+    s = run.series
+    lost = (s["force_d_n"] >= min_force_n) & (s["force_n"] <= 0.0)
+    idx = np.nonzero(lost)[0]
+    return float(s["t_s"][idx[0]]) if idx.size else None
+
+
+def contact_lost_total_s(run: RunResult, min_force_n: float = 0.5) -> float:
+    """Total time without contact while the planner asks for at least `min_force_n`."""
+    if not run.scenario.has_reaction or run.series["t_s"].size < 2:
+        return 0.0
+    s = run.series
+    lost = (s["force_d_n"] >= min_force_n) & (s["force_n"] <= 0.0)
+    return float(np.count_nonzero(lost) * (s["t_s"][1] - s["t_s"][0]))
+
+
 def run_metrics(run: RunResult) -> dict[str, Any]:
     s = run.series
     t = s["t_s"]
@@ -73,6 +93,8 @@ def run_metrics(run: RunResult) -> dict[str, Any]:
     }
     return {
         "diverged": run.diverged,
+        "contact_lost_s": contact_lost_s(run),
+        "contact_lost_total_s": contact_lost_total_s(run),
         "completed_s": float(t[-1]) if t.size else 0.0,
         "ramp": _phase_force(run, "ramp"),
         "hold": _phase_force(run, "hold"),
