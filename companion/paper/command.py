@@ -191,6 +191,7 @@ def _sweep(by_key: dict[str, Any]) -> dict[str, Any]:
         out["largest_bounded_period_s"][m] = largest
     # each of the paper's claims, judged at every period where both controllers stayed bounded
     holds_at: dict[str, list[float]] = {}
+    undecided_at: dict[str, list[float]] = {}
     judged_at: list[float] = []
     for dt in SWEEP_PERIODS_S:
         r, p = (by_key[f"sweep-{dt:g}/{m}"].metrics for m in CONTROLLER_METHODS)
@@ -199,10 +200,14 @@ def _sweep(by_key: dict[str, Any]) -> dict[str, Any]:
         judged_at.append(dt)
         for c in claims(r, p, torque_ratios(r, p)):
             holds_at.setdefault(c["claim"], [])
+            undecided_at.setdefault(c["claim"], [])
             if c["holds"]:
                 holds_at[c["claim"]].append(dt)
+            elif c["holds"] is None:
+                undecided_at[c["claim"]].append(dt)
     out["claims_judged_at_periods_s"] = judged_at
     out["claim_holds_at_periods_s"] = holds_at
+    out["claim_undecided_at_periods_s"] = undecided_at
     return out
 
 
@@ -267,10 +272,10 @@ def findings(report: dict[str, Any]) -> list[str]:
                 d = phys[formula][m]
                 if d["contact_lost_s"] is not None:
                     out.append(
-                        f"  ({formula} formula, {name}: contact lost at t={d['contact_lost_s']:.3f} s for "
-                        f"{d['contact_lost_total_s']:.3f} s in all while the ramp asked for force: x is open loop "
-                        "in the paper's split, and the arm base moves with pitch (d sin theta) while only the "
-                        "contact and the thrust's x part move the vehicle.)"
+                        f"With the {formula} formula and no disturbance, {name} lost contact at "
+                        f"t={d['contact_lost_s']:.3f} s, {d['contact_lost_total_s']:.3f} s in all while the ramp "
+                        "asked for force: x is open loop in the paper's split, the arm base moves with pitch "
+                        "(d sin theta), and only the contact and the thrust's x part move the vehicle."
                     )
         dist = phys["physical-disturbed"]
         for name, m in (("RBFNN", "rbfnn"), ("NGFTSMC", "ngftsmc")):
@@ -290,9 +295,12 @@ def findings(report: dict[str, Any]) -> list[str]:
             f"NGFTSMC {_g(lb['ngftsmc'])} s."
         )
         judged = ", ".join(f"{d:g}" for d in sweep["claims_judged_at_periods_s"]) or "none"
+        out.append(f"Claims judged across the loop periods where both controllers stayed bounded ({judged} s):")
         for claim, periods in sweep["claim_holds_at_periods_s"].items():
-            where = ", ".join(f"{d:g} s" for d in periods) if periods else "at no period"
-            out.append(f"Across loop periods (both bounded at {judged} s), '{claim}' holds {where}.")
+            undecided = sweep["claim_undecided_at_periods_s"][claim]
+            where = "at " + ", ".join(f"{d:g} s" for d in periods) if periods else "at no period"
+            extra = f" (could not be judged at {', '.join(f'{d:g} s' for d in undecided)})" if undecided else ""
+            out.append(f"'{claim}' holds {where}{extra}.")
     return out
 
 
@@ -442,7 +450,7 @@ def format_text(report: dict[str, Any]) -> str:
                     _g(row["hold"]["force_error_max_n"]),
                     _g(row["torque"]["u3"]["mean_abs"]),
                 ]
-            lines.append(f"{dt:<9g}" + "".join(f"{c:>16}" for c in cells))
+            lines.append(f"{dt:<9g}" + "".join(f"{c:>12}" for c in cells))
     lines.append("")
     lines.append("findings:")
     lines.extend(f"  - {f}" for f in report["findings"])

@@ -132,8 +132,11 @@ def claims(rbf: dict[str, Any], plain: dict[str, Any], ratios: dict[str, float |
     def lt(a: float | None, b: float | None) -> bool | None:
         return None if a is None or b is None else a < b
 
-    mean_ratio = [r for r in ratios.values() if r is not None]
-    avg_ratio = sum(mean_ratio) / len(mean_ratio) if mean_ratio else None
+    per_axis = [ratios[f"{k}_mean_abs_rbfnn_over_ngftsmc"] for k in ("u2", "u3", "u4")]
+    torque_holds = None if any(r is None for r in per_axis) else all(r < 0.5 for r in per_axis)  # type: ignore[operator]
+    zr, zp = rbf["z_reach_time_s"], plain["z_reach_time_s"]
+    # both 0: z never left its band, so there is no reach time to compare
+    z_holds = None if (zr == 0.0 and zp == 0.0) else lt(zr, zp)
     return [
         {
             "claim": "ramp force error: RBFNN smaller than NGFTSMC",
@@ -144,16 +147,14 @@ def claims(rbf: dict[str, Any], plain: dict[str, Any], ratios: dict[str, float |
         {
             "claim": "z reaches its reference sooner with RBFNN",
             "paper": "0.03 s vs 0.04 s",
-            "ours": [rbf["z_reach_time_s"], plain["z_reach_time_s"]],
-            "holds": lt(rbf["z_reach_time_s"], plain["z_reach_time_s"])
-            if rbf["z_reach_time_s"] != plain["z_reach_time_s"]
-            else False,
+            "ours": [zr, zp],
+            "holds": z_holds,
         },
         {
-            "claim": "torque output u2-u4 about 1/6 of NGFTSMC's",
+            "claim": "torque output u2-u4 about 1/6 of NGFTSMC's (judged: each mean ratio below 0.5)",
             "paper": "ratio ~0.17",
-            "ours": avg_ratio,
-            "holds": None if avg_ratio is None else avg_ratio < 0.5,
+            "ours": per_axis,
+            "holds": torque_holds,
         },
         {
             "claim": "roll smoother with the network",
