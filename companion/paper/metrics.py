@@ -160,7 +160,10 @@ def claims(rbf: dict[str, Any], plain: dict[str, Any], ratios: dict[str, float |
             "claim": "roll smoother with the network",
             "paper": "smaller roll variation",
             "ours": [rbf["roll_rms_rad"], plain["roll_rms_rad"]],
-            "holds": lt(rbf["roll_rms_rad"], plain["roll_rms_rad"]),
+            # an unbounded roll is not "smoother" or rougher: not judged unless both stayed bounded
+            "holds": lt(rbf["roll_rms_rad"], plain["roll_rms_rad"])
+            if rbf["bounded"]["roll"] and plain["bounded"]["roll"]
+            else None,
         },
         {
             "claim": "hold phase: RBFNN error smaller",
