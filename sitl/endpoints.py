@@ -1,0 +1,217 @@
+"""MAVLink endpoints of the SITL: UDP (listen or connect), TCP server, serial device.
+
+Framing, CRC and signing are pymavlink's (`mavutil` connections); this module only opens them from
+pymavlink's connection-string syntax, keeps per-link counters, drains them without blocking and
+sends messages from a chosen component id.
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+import hashlib
+import logging
+import os
+import select
+from pathlib import Path
+from typing import Any
+
+log = logging.getLogger(__name__)
+
+KINDS = ("udpin", "udpout", "tcpin", "serial")
+
+# Messages that command the vehicle: with --require-signing these must carry a valid signature.
+COMMAND_MESSAGES = frozenset(
+    {
+        "COMMAND_LONG",
+        "COMMAND_INT",
+        "SET_ATTITUDE_TARGET",
+        "SET_POSITION_TARGET_LOCAL_NED",
+        "SET_POSITION_TARGET_GLOBAL_INT",
+        "SET_MODE",
+        "PARAM_SET",
+        "MANUAL_CONTROL",
+        "RC_CHANNELS_OVERRIDE",
+        "MISSION_ITEM_INT",
+        "SET_HOME_POSITION",
+    }
+)
+
+
+def mavlink2() -> Any:
+    """Select MAVLink 2 with the ardupilotmega dialect (which includes common) and return mavutil."""
+    os.environ["MAVLINK20"] = "1"
+    from pymavlink import mavutil
+
+    mavutil.set_dialect("ardupilotmega")
+    return mavutil
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class EndpointSpec:
+    kind: str
+    address: str  # host:port or device path
+    baud: int = 0
+
+    @property
+    def connection_string(self) -> str:
+        if self.kind == "serial":
+            return self.address
+        return f"{self.kind}:{self.address}"
+
+    def __str__(self) -> str:
+        return f"{self.address},{self.baud}" if self.kind == "serial" else self.connection_string
+
+
+def parse_endpoint(text: str) -> EndpointSpec:
+    """`udpin:HOST:PORT`, `udpout:HOST:PORT`, `tcpin:HOST:PORT` or `DEVICE,BAUD` (pymavlink syntax)."""
+    for kind in ("udpin", "udpout", "tcpin"):
+        if text.startswith(kind + ":"):
+            rest = text[len(kind) + 1 :]
+            host, sep, port = rest.rpartition(":")
+            if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
+                raise ValueError(f"endpoint {text!r}: expected {kind}:HOST:PORT with a port in 1..65535")
+            return EndpointSpec(kind, rest)
+    if "," in text:
+        device, _, baud = text.rpartition(",")
+        if not device.startswith("/") or not baud.isdigit() or int(baud) <= 0:
+            raise ValueError(
+                f"endpoint {text!r}: expected DEVICE,BAUD with an absolute device path, e.g. /dev/ttyAMA0,921600"
+            )
+        return EndpointSpec("serial", device, int(baud))
+    raise ValueError(
+        f"endpoint {text!r} not understood; use udpin:HOST:PORT, udpout:HOST:PORT, tcpin:HOST:PORT or DEVICE,BAUD"
+    )
+
+
+def load_signing_key(path: Path) -> bytes:
+    """A key file holds 32 raw bytes, or 64 hex digits, or a passphrase (hashed with SHA-256, as MAVProxy's
+    `signing setup` does)."""
+    try:
+        raw = path.read_bytes()
+    except OSError as exc:
+        raise ValueError(f"signing key file {path}: {exc.strerror}") from None
+    if len(raw) == 32:
+        return raw
+    text = raw.decode("utf-8", errors="replace").strip()
+    if len(text) == 64:
+        try:
+            return bytes.fromhex(text)
+        except ValueError:
+            pass
+    if not text:
+        raise ValueError(f"signing key file {path} is empty")
+    return hashlib.sha256(text.encode("utf-8")).digest()
+
+
+@dataclasses.dataclass(slots=True)
+class LinkStats:
+    rx_messages: int = 0
+    tx_messages: int = 0
+    rx_bad: int = 0
+    rejected_signing: int = 0
+    bad_reasons: collections.Counter = dataclasses.field(default_factory=collections.Counter)
+
+
+class Endpoint:
+    """One pymavlink connection serving one link (a telemetry port of the emulated flight controller)."""
+
+    def __init__(
+        self,
+        spec: EndpointSpec,
+        link: int,
+        system_id: int,
+        signing_key: bytes | None = None,
+        require_signing: bool = False,
+    ) -> None:
+        mavutil = mavlink2()
+        self.spec, self.link = spec, link
+        self.stats = LinkStats()
+        kwargs: dict[str, Any] = {"source_system": system_id, "source_component": 1, "autoreconnect": True}
+        if spec.kind == "serial":
+            kwargs["baud"] = spec.baud
+        try:
+            self.conn = mavutil.mavlink_connection(spec.connection_string, **kwargs)
+        except Exception as exc:  # pymavlink raises plain exceptions for bad addresses/devices
+            raise OSError(f"cannot open endpoint {spec}: {exc}") from exc
+        self.conn.mav.robust_parsing = True
+        if signing_key is not None:
+            self.conn.setup_signing(
+                signing_key,
+                sign_outgoing=True,
+                allow_unsigned_callback=self._allow_unsigned if require_signing else (lambda _mav, _id: True),
+                link_id=link,
+            )
+
+    def _allow_unsigned(self, mav: Any, msg_id: int) -> bool:
+        name = mav_name(msg_id)
+        if name in COMMAND_MESSAGES:
+            self.stats.rejected_signing += 1
+            return False
+        return True
+
+    def fileno(self) -> int:
+        return int(self.conn.fd)
+
+    def poll(self, max_messages: int) -> list[Any]:
+        """Drain what has arrived without blocking (at most `max_messages`, so a flood cannot stall
+        the physics). Bad frames are counted, not returned."""
+        out: list[Any] = []
+        conn = self.conn
+        for _ in range(max_messages * 4):
+            if len(out) >= max_messages:
+                break
+            try:
+                msg = conn.recv_msg()
+            except Exception as exc:  # a broken device or socket: count it, keep serving the other links
+                self.stats.rx_bad += 1
+                self.stats.bad_reasons[f"receive error: {exc}"] += 1
+                break
+            if msg is None:
+                if not self._readable():
+                    break
+                continue
+            mtype = msg.get_type()
+            if mtype == "BAD_DATA":
+                self.stats.rx_bad += 1
+                self.stats.bad_reasons[str(getattr(msg, "reason", "bad data"))] += 1
+                continue
+            if mtype.startswith("UNKNOWN"):
+                self.stats.rx_bad += 1
+                self.stats.bad_reasons["unknown message id"] += 1
+                continue
+            self.stats.rx_messages += 1
+            out.append(msg)
+        return out
+
+    def _readable(self) -> bool:
+        try:
+            r, _, _ = select.select([self.conn.fd], [], [], 0)
+        except (OSError, ValueError):
+            return False
+        return bool(r)
+
+    def send(self, msg: Any, component: int) -> None:
+        mav = self.conn.mav
+        mav.srcComponent = component
+        try:
+            mav.send(msg)
+        except OSError as exc:
+            log.debug("link %d (%s): send failed: %s", self.link, self.spec, exc)
+            return
+        finally:
+            mav.srcComponent = 1
+        self.stats.tx_messages += 1
+
+    def close(self) -> None:
+        try:
+            self.conn.close()
+        except OSError:
+            pass
+
+
+def mav_name(msg_id: int) -> str:
+    from pymavlink.dialects.v20 import ardupilotmega as dialect
+
+    cls = dialect.mavlink_map.get(msg_id)
+    return cls.msgname if cls is not None else f"UNKNOWN_{msg_id}"

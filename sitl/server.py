@@ -1,0 +1,250 @@
+"""The SITL's event loop: physics steps, flight-controller emulation ticks, MAVLink endpoints, clock.
+
+Time is simulation time everywhere (message time fields, timeouts). It advances in one of two ways:
+- paced: simulation time runs at `speedup` times wall time (1 = real time);
+- lockstep: one control period of simulation time per SET_ATTITUDE_TARGET accepted, so a client that
+  answers every telemetry sample with one setpoint gets identical results run after run; if no setpoint
+  arrives for `lockstep_guard_s` of wall time the clock advances one period anyway (no deadlock while a
+  client starts, stalls or dies).
+
+Garbage bytes, truncated frames, bad CRCs, unknown or unsigned messages are counted per link and logged
+in a summary; they never stop the physics. Each poll reads a bounded number of messages per link, so a
+flood cannot stall the simulation either.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+import select
+import signal
+import time
+from collections.abc import Sequence
+from typing import Any, Protocol
+
+from sitl.endpoints import Endpoint, EndpointSpec, LinkStats
+
+log = logging.getLogger(__name__)
+
+MAX_MESSAGES_PER_POLL = 200
+STATS_LOG_PERIOD_S = 5.0
+
+
+class WorldLike(Protocol):
+    physics_step_s: float
+
+    def step(self, motor_pwm_us: Sequence[float], servo_angle_cmd_rad: float) -> None: ...
+    def state(self) -> Any: ...
+    def attitude_sample(self) -> Any: ...
+    def position_sample(self) -> Any: ...
+    def load_cell_sample(self) -> Any: ...
+
+
+class FlavourLike(Protocol):
+    system_id: int
+
+    def add_link(self, link: int) -> None: ...
+    def handle_message(self, now_s: float, msg: Any, link: int) -> list[Any]: ...
+    def tick(self, now_s: float, world: Any, attitude: Any, position: Any, load_cell: Any) -> Any: ...
+    def setpoint_received(self) -> bool: ...
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class ClockConfig:
+    lockstep: bool = False
+    speedup: float = 1.0
+    control_period_s: float = 0.01  # lockstep: simulation time per accepted setpoint
+    lockstep_guard_s: float = 0.2  # lockstep: wall time without a setpoint before time moves anyway
+    duration_s: float | None = None  # simulation time to run, None = until stopped
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.speedup) and 0.01 <= self.speedup <= 1000.0):
+            raise ValueError(f"speedup = {self.speedup!r}; allowed: [0.01, 1000]")
+        if not (math.isfinite(self.control_period_s) and 1e-3 <= self.control_period_s <= 0.1):
+            raise ValueError(f"control_period_s = {self.control_period_s!r}; allowed: [0.001, 0.1] s")
+        if not (math.isfinite(self.lockstep_guard_s) and 0.001 <= self.lockstep_guard_s <= 10.0):
+            raise ValueError(f"lockstep_guard_s = {self.lockstep_guard_s!r}; allowed: [0.001, 10] s")
+        if self.duration_s is not None and not (math.isfinite(self.duration_s) and self.duration_s > 0.0):
+            raise ValueError(f"duration_s = {self.duration_s!r}; allowed: > 0 s")
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class RunSummary:
+    sim_time_s: float
+    wall_time_s: float
+    physics_steps: int
+    links: dict[str, LinkStats]
+    crashed: bool
+    crash_reason: str | None
+
+    @property
+    def real_time_factor(self) -> float:
+        return self.sim_time_s / self.wall_time_s if self.wall_time_s > 0.0 else math.inf
+
+
+class SitlServer:
+    """Runs one World and one flight-controller flavour behind a set of MAVLink endpoints."""
+
+    def __init__(
+        self,
+        world: WorldLike,
+        flavour: FlavourLike,
+        endpoints: Sequence[EndpointSpec],
+        clock: ClockConfig,
+        signing_key: bytes | None = None,
+        require_signing: bool = False,
+    ) -> None:
+        if require_signing and signing_key is None:
+            raise ValueError("require_signing needs a signing key")
+        if not endpoints:
+            raise ValueError("at least one MAVLink endpoint is needed")
+        self.world, self.flavour, self.clock = world, flavour, clock
+        self.sim_time_s = 0.0
+        self.physics_steps = 0
+        self._stop = False
+        self._links: list[Endpoint] = []
+        try:
+            for i, spec in enumerate(endpoints):
+                self._links.append(Endpoint(spec, i, flavour.system_id, signing_key, require_signing))
+        except OSError:
+            self.close()
+            raise
+        for ep in self._links:
+            flavour.add_link(ep.link)
+        self._next_stats_log = STATS_LOG_PERIOD_S
+        self._logged_bad = [0] * len(self._links)
+        self._last = None  # last TickOutput
+
+    # -- lifecycle -------------------------------------------------------------------------------
+    def __enter__(self) -> SitlServer:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        for ep in self._links:
+            ep.close()
+        self._links = []
+
+    def request_stop(self, *_args: object) -> None:
+        self._stop = True
+
+    def install_signal_handlers(self) -> None:
+        signal.signal(signal.SIGINT, self.request_stop)
+        signal.signal(signal.SIGTERM, self.request_stop)
+
+    # -- one physics step ------------------------------------------------------------------------
+    def step(self) -> None:
+        """Tick the flight controller, send what it emitted, advance the physics one step."""
+        world = self.world
+        now = self.sim_time_s
+        out = self.flavour.tick(
+            now, world.state(), world.attitude_sample(), world.position_sample(), world.load_cell_sample()
+        )
+        self._send(out.outgoing)
+        world.step(out.motor_pwm_us, out.servo_angle_cmd_rad)
+        self.physics_steps += 1
+        self.sim_time_s = self.physics_steps * world.physics_step_s
+        self._last = out
+
+    def advance(self, duration_s: float) -> None:
+        n = max(1, round(duration_s / self.world.physics_step_s))
+        for _ in range(n):
+            self.step()
+
+    # -- messages --------------------------------------------------------------------------------
+    def _send(self, outgoing: Sequence[Any]) -> None:
+        for o in outgoing:
+            for ep in self._links:
+                if o.link is None or o.link == ep.link:
+                    ep.send(o.msg, o.component)
+
+    def poll(self, timeout_s: float) -> int:
+        """Wait up to `timeout_s` for input, then handle what arrived on every link. Returns the count."""
+        fds = []
+        for ep in self._links:
+            try:
+                fds.append(ep.fileno())
+            except (OSError, TypeError, ValueError):
+                continue
+        if timeout_s > 0.0 and fds:
+            try:
+                select.select(fds, [], [], timeout_s)
+            except (OSError, ValueError):
+                time.sleep(timeout_s)
+        elif timeout_s > 0.0:
+            time.sleep(timeout_s)
+        handled = 0
+        sysid = self.flavour.system_id
+        for ep in self._links:
+            for msg in ep.poll(MAX_MESSAGES_PER_POLL):
+                if msg.get_srcSystem() == sysid:
+                    continue  # our own traffic echoed back (e.g. a routing loop)
+                target = getattr(msg, "target_system", 0)
+                if target not in (0, sysid):
+                    continue
+                replies = self.flavour.handle_message(self.sim_time_s, msg, ep.link)
+                self._send(replies)
+                handled += 1
+        self._log_stats()
+        return handled
+
+    def _log_stats(self) -> None:
+        if self.sim_time_s < self._next_stats_log:
+            return
+        self._next_stats_log = self.sim_time_s + STATS_LOG_PERIOD_S
+        for i, ep in enumerate(self._links):
+            st = ep.stats
+            if st.rx_bad + st.rejected_signing > self._logged_bad[i]:
+                self._logged_bad[i] = st.rx_bad + st.rejected_signing
+                reasons = ", ".join(f"{k}: {v}" for k, v in st.bad_reasons.most_common(4))
+                log.warning(
+                    "link %d (%s): dropped %d bad frames (%s), rejected %d unsigned commands so far",
+                    ep.link,
+                    ep.spec,
+                    st.rx_bad,
+                    reasons or "-",
+                    st.rejected_signing,
+                )
+
+    # -- the loop --------------------------------------------------------------------------------
+    def run(self) -> RunSummary:
+        """Run until the duration is reached, a stop is requested, or the vehicle crashed and the
+        duration is over."""
+        wall0 = time.monotonic()
+        clock = self.clock
+        end = clock.duration_s
+        step_s = self.world.physics_step_s
+        guard_deadline = wall0 + clock.lockstep_guard_s
+        while not self._stop and (end is None or self.sim_time_s < end - 1e-12):
+            if clock.lockstep:
+                wall = time.monotonic()
+                self.poll(max(0.0, min(0.005, guard_deadline - wall)))
+                if self.flavour.setpoint_received() or time.monotonic() >= guard_deadline:
+                    self.advance(clock.control_period_s)
+                    guard_deadline = time.monotonic() + clock.lockstep_guard_s
+            else:
+                target = (time.monotonic() - wall0) * clock.speedup
+                behind = target - self.sim_time_s
+                if behind >= step_s:
+                    # catch up in slices so input is still read often
+                    for _ in range(min(int(behind / step_s), 20)):
+                        self.step()
+                    self.poll(0.0)
+                else:
+                    self.poll(min(0.002, (step_s - behind) / clock.speedup))
+        state = self.world.state()
+        return RunSummary(
+            self.sim_time_s,
+            time.monotonic() - wall0,
+            self.physics_steps,
+            {str(ep.spec): ep.stats for ep in self._links},
+            bool(getattr(state, "crashed", False)),
+            getattr(state, "crash_reason", None),
+        )
+
+    @property
+    def links(self) -> list[Endpoint]:
+        return list(self._links)
