@@ -1,0 +1,1 @@
+"""Flight-controller emulation: attitude controllers, mixer, climb-rate loop and the autopilot flavours."""

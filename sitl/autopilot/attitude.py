@@ -1,0 +1,679 @@
+"""Attitude controllers of the emulated flight controller: ArduPilot's cascade and the paper's NGFTSMC.
+
+Both take an `AttitudeDemand` (SET_ATTITUDE_TARGET: quaternion body FRD -> NED, optional feed-forward
+body rates, normalized thrust) and an `AttitudeSample`, and return normalized `AxisDemands` for the
+mixer. Throttle passes through unchanged (GUIDED_NOGPS with GUID_OPTIONS bit 3: thrust, no angle boost).
+
+ArduPilot's path (AC_AttitudeControl::input_quaternion -> attitude_controller_run_quat ->
+AC_AttitudeControl_Multi::rate_controller_run), as reproduced here:
+1. Input shaping: the attitude target moves towards the demand with, per body axis,
+   rate = accel-limited sqrt_controller(error, 1 / ATC_INPUT_TC, ATC_ACCEL_x_MAX) + feed-forward rate,
+   the rate itself slewed by ATC_ACCEL_x_MAX, then the target quaternion is integrated.
+2. Angle P: the target-vs-body error is split into a thrust-vector tilt and a heading part
+   (thrust_heading_rotation_angles), rate target = sqrt_controller(error, ATC_ANG_x_P, accel / 2),
+   limited by ATC_RATE_x_MAX, plus the target's rates rotated into the body frame.
+3. Rate PID (AC_PID::update_all): FLTT on the target, FLTE on the error, FLTD on the error's
+   derivative, integrator clamped to IMAX and frozen in the direction of a motor limit.
+
+NaN policy (the same for both controllers): a non-finite value in the attitude sample makes
+`update` return zero roll/pitch/yaw demands with the demanded throttle (ArduPilot's AC_PID returns 0
+for a non-finite input), leaves every integrator, filter and the shaped target untouched, and counts
+it in `rejected_samples` (`last_sample_rejected` is True). A non-finite or non-unit demand, or a bad
+`dt_s`, is the caller's error and raises ValueError.
+
+Signs (FRD): positive roll = right side down, positive pitch = nose up, positive yaw = nose right; a
+positive axis demand produces a positive torque about that axis (see `sitl.autopilot.mixer`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+from companion.control.model import RbfParams, SlidingModeGains
+from companion.control.params import param, validate
+from companion.control.sliding_mode import SlidingModeChannel
+from sitl.autopilot.types import AttitudeDemand, AxisDemands, MixerOutput
+from sitl.physics.types import AttitudeSample, Quat, Vec3
+
+DT_MIN_S = 1e-4
+DT_MAX_S = 0.05  # a longer gap is clamped: the integrators and the shaper must not jump
+UNIT_QUAT_TOLERANCE = 1e-3  # |q| may differ from 1 by this much (then it is normalised)
+THRUST_ERROR_ANGLE_RAD = math.radians(30.0)  # AC_ATTITUDE_THRUST_ERROR_ANGLE
+ACCEL_RP_CONTROLLER_MIN_RAD_S2 = math.radians(40.0)  # AC_ATTITUDE_ACCEL_RP_CONTROLLER_MIN_RADSS
+ACCEL_RP_CONTROLLER_MAX_RAD_S2 = math.radians(720.0)
+ACCEL_Y_CONTROLLER_MIN_RAD_S2 = math.radians(10.0)
+ACCEL_Y_CONTROLLER_MAX_RAD_S2 = math.radians(120.0)
+_ZERO3: Vec3 = (0.0, 0.0, 0.0)
+
+
+# --- quaternion helpers (w, x, y, z); q maps body vectors into the world frame -----------------------
+
+
+def quat_mul(a: Quat, b: Quat) -> Quat:
+    aw, ax, ay, az = a
+    bw, bx, by, bz = b
+    return (
+        aw * bw - ax * bx - ay * by - az * bz,
+        aw * bx + ax * bw + ay * bz - az * by,
+        aw * by - ax * bz + ay * bw + az * bx,
+        aw * bz + ax * by - ay * bx + az * bw,
+    )
+
+
+def quat_conj(q: Quat) -> Quat:
+    return (q[0], -q[1], -q[2], -q[3])
+
+
+def quat_rotate(q: Quat, v: Vec3) -> Vec3:
+    """q v q* : a vector of q's body frame expressed in its parent frame."""
+    w, x, y, z = q
+    vx, vy, vz = v
+    # t = 2 (q_vec x v); v' = v + w t + q_vec x t
+    tx = 2.0 * (y * vz - z * vy)
+    ty = 2.0 * (z * vx - x * vz)
+    tz = 2.0 * (x * vy - y * vx)
+    return (
+        vx + w * tx + (y * tz - z * ty),
+        vy + w * ty + (z * tx - x * tz),
+        vz + w * tz + (x * ty - y * tx),
+    )
+
+
+def quat_normalize(q: Quat) -> Quat:
+    n = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+    return (q[0] / n, q[1] / n, q[2] / n, q[3] / n)
+
+
+def quat_from_rotation_vector(v: Vec3) -> Quat:
+    angle = math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
+    if angle < 1e-12:
+        return (1.0, 0.5 * v[0], 0.5 * v[1], 0.5 * v[2])
+    s = math.sin(0.5 * angle) / angle
+    return (math.cos(0.5 * angle), v[0] * s, v[1] * s, v[2] * s)
+
+
+def quat_to_rotation_vector(q: Quat) -> Vec3:
+    """Axis * angle of the shortest rotation (angle in [0, pi])."""
+    w, x, y, z = q
+    if w < 0.0:
+        w, x, y, z = -w, -x, -y, -z
+    sin_half = math.sqrt(x * x + y * y + z * z)
+    if sin_half < 1e-12:
+        return (2.0 * x, 2.0 * y, 2.0 * z)
+    k = 2.0 * math.atan2(sin_half, w) / sin_half
+    return (x * k, y * k, z * k)
+
+
+def yaw_of(q: Quat) -> float:
+    """ZYX yaw of a body FRD -> NED quaternion, rad, positive clockwise seen from above."""
+    w, x, y, z = q
+    return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+
+
+def thrust_heading_rotation_angles(target: Quat, body: Quat) -> tuple[Vec3, float]:
+    """ArduPilot's attitude error: rotation (body frame, rad) taking the body to the target.
+
+    x, y tilt the thrust vector onto the target's; z is the heading rotation left after that.
+    Returns (error, thrust_error_angle_rad).
+    """
+    up: Vec3 = (0.0, 0.0, -1.0)
+    t_vec = quat_rotate(target, up)
+    b_vec = quat_rotate(body, up)
+    cross = (
+        b_vec[1] * t_vec[2] - b_vec[2] * t_vec[1],
+        b_vec[2] * t_vec[0] - b_vec[0] * t_vec[2],
+        b_vec[0] * t_vec[1] - b_vec[1] * t_vec[0],
+    )
+    dot = b_vec[0] * t_vec[0] + b_vec[1] * t_vec[1] + b_vec[2] * t_vec[2]
+    thrust_error = math.acos(max(-1.0, min(1.0, dot)))
+    length = math.sqrt(cross[0] ** 2 + cross[1] ** 2 + cross[2] ** 2)
+    if length < 1e-12 or thrust_error == 0.0:
+        axis = up
+    else:
+        axis = (cross[0] / length, cross[1] / length, cross[2] / length)
+    axis_b = quat_rotate(quat_conj(body), axis)
+    correction = quat_from_rotation_vector(
+        (axis_b[0] * thrust_error, axis_b[1] * thrust_error, axis_b[2] * thrust_error)
+    )
+    rot = quat_to_rotation_vector(correction)
+    heading = quat_mul(quat_mul(quat_conj(correction), quat_conj(body)), target)
+    return (rot[0], rot[1], quat_to_rotation_vector(heading)[2]), thrust_error
+
+
+def sqrt_controller(error: float, p: float, second_ord_lim: float, dt_s: float) -> float:
+    """ArduPilot's sqrt_controller: linear near zero, sqrt (constant deceleration) far away."""
+    if second_ord_lim <= 0.0:
+        rate = error * p
+    elif p == 0.0:
+        rate = math.copysign(math.sqrt(2.0 * second_ord_lim * abs(error)), error)
+    else:
+        linear_dist = second_ord_lim / (p * p)
+        if error > linear_dist:
+            rate = math.sqrt(2.0 * second_ord_lim * (error - linear_dist / 2.0))
+        elif error < -linear_dist:
+            rate = -math.sqrt(2.0 * second_ord_lim * (-error - linear_dist / 2.0))
+        else:
+            rate = error * p
+    # Do not overshoot the error in one step.
+    bound = abs(error) / dt_s
+    return max(-bound, min(bound, rate))
+
+
+def input_shaping_angle(
+    error: float,
+    input_tc_s: float,
+    accel_max: float,
+    target_rate: float,
+    desired_rate: float,
+    rate_max: float,
+    dt_s: float,
+) -> float:
+    """ArduPilot's input_shaping_angle: the shaped target's new rate about one axis (rad/s)."""
+    rate = desired_rate + sqrt_controller(error, 1.0 / max(input_tc_s, 0.01), accel_max, dt_s)
+    if rate_max > 0.0:
+        rate = max(-rate_max, min(rate_max, rate))
+    if accel_max > 0.0:
+        delta = accel_max * dt_s
+        rate = max(target_rate - delta, min(target_rate + delta, rate))
+    return rate
+
+
+def _lowpass_alpha(dt_s: float, cutoff_hz: float) -> float:
+    if cutoff_hz <= 0.0:
+        return 1.0
+    rc = 1.0 / (2.0 * math.pi * cutoff_hz)
+    return dt_s / (dt_s + rc)
+
+
+def _finite(values: tuple[float, ...]) -> bool:
+    return all(math.isfinite(v) for v in values)
+
+
+def _clamp1(v: float) -> float:
+    return -1.0 if v < -1.0 else 1.0 if v > 1.0 else v
+
+
+def _check_dt(dt_s: float) -> float:
+    if not math.isfinite(dt_s) or dt_s <= 0.0:
+        raise ValueError(f"dt_s = {dt_s!r} must be a positive finite number of seconds")
+    return min(max(dt_s, DT_MIN_S), DT_MAX_S)
+
+
+def _check_demand(demand: AttitudeDemand) -> tuple[Quat, Vec3 | None]:
+    q = demand.q_wxyz
+    if not _finite(q):
+        raise ValueError(f"AttitudeDemand.q_wxyz = {q!r} is not finite")
+    norm = math.sqrt(sum(c * c for c in q))
+    if abs(norm - 1.0) > UNIT_QUAT_TOLERANCE:
+        raise ValueError(f"AttitudeDemand.q_wxyz = {q!r} has norm {norm:.6g}, not 1 (the flavour must ignore it)")
+    rates = demand.body_rates_frd_rad_s
+    if rates is not None and not _finite(rates):
+        raise ValueError(f"AttitudeDemand.body_rates_frd_rad_s = {rates!r} is not finite")
+    if not math.isfinite(demand.throttle):
+        raise ValueError(f"AttitudeDemand.throttle = {demand.throttle!r} is not finite")
+    return quat_normalize(q), rates
+
+
+def _sample_ok(sample: AttitudeSample) -> bool:
+    return _finite(sample.q_wxyz) and _finite(sample.omega_frd_rad_s) and any(c != 0.0 for c in sample.q_wxyz)
+
+
+# --- parameters --------------------------------------------------------------------------------------
+
+
+def _rate_p(default: float, axis: str) -> float:
+    return param(default, unit="1/(rad/s)", min=0.0, max=2.0, doc=f"ATC_RAT_{axis}_P: rate P gain")
+
+
+def _rate_i(default: float, axis: str) -> float:
+    return param(default, unit="1/rad", min=0.0, max=2.0, doc=f"ATC_RAT_{axis}_I: rate I gain")
+
+
+def _rate_d(default: float, axis: str) -> float:
+    return param(default, unit="s/rad", min=0.0, max=0.1, doc=f"ATC_RAT_{axis}_D: rate D gain")
+
+
+def _rate_imax(default: float, axis: str) -> float:
+    return param(default, unit="-", min=0.0, max=1.0, doc=f"ATC_RAT_{axis}_IMAX: integrator limit")
+
+
+def _filt(default: float, name: str) -> float:
+    return param(default, unit="Hz", min=0.0, max=200.0, doc=f"ATC_RAT_{name}: low-pass cutoff, 0 = off")
+
+
+def _ff(axis: str) -> float:
+    return param(0.0, unit="1/(rad/s)", min=0.0, max=0.5, doc=f"ATC_RAT_{axis}_FF: rate feed-forward gain")
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class ArduAttitudeParams:
+    """ArduPilot ATC_* parameters (field = name without ATC_, lower case), tuned for the x680 preset.
+
+    Angle loop, input shaping and acceleration limits are ArduPilot's defaults (ATC_ANG_*_P 4.5,
+    ATC_INPUT_TC 0.15 s, ATC_ACCEL_R/P_MAX 110000 cdeg/s^2, ATC_ACCEL_Y_MAX 27000): they set the
+    shaped target, which is what the reference capture's 10 deg step follows. The roll/pitch rate
+    PIDs are tuned for the x680 (about 190 rad/s^2 per unit demand, 30 ms motors, 20 Hz gyro filter):
+    P = I = 0.2, D = 0.01 (ArduPilot's defaults 0.135 / 0.135 / 0.0036 let the vehicle run ahead of
+    the shaped target, t90 0.31 s; these give t10 0.063, t50 0.145, t90 0.34 s, 0.4 % overshoot,
+    +-2 % in 0.48 s against the reference's 0.06 / 0.155 / 0.365 s, 0.3-0.5 %, 0.52 s, whose extra
+    ~20 ms is the setpoint's transport delay). Yaw P/I are raised from 0.18/0.018 to 0.5/0.05
+    because the x680's yaw authority is small (0.016 N m per N of thrust).
+    """
+
+    ang_rll_p: float = param(4.5, unit="1/s", min=0.0, max=20.0, doc="ATC_ANG_RLL_P: roll angle P")
+    ang_pit_p: float = param(4.5, unit="1/s", min=0.0, max=20.0, doc="ATC_ANG_PIT_P: pitch angle P")
+    ang_yaw_p: float = param(4.5, unit="1/s", min=0.0, max=20.0, doc="ATC_ANG_YAW_P: yaw angle P")
+    rat_rll_p: float = _rate_p(0.2, "RLL")
+    rat_rll_i: float = _rate_i(0.2, "RLL")
+    rat_rll_d: float = _rate_d(0.01, "RLL")
+    rat_rll_imax: float = _rate_imax(0.5, "RLL")
+    rat_rll_fltt: float = _filt(20.0, "RLL_FLTT")
+    rat_rll_flte: float = _filt(0.0, "RLL_FLTE")
+    rat_rll_fltd: float = _filt(20.0, "RLL_FLTD")
+    rat_rll_ff: float = _ff("RLL")
+    rat_pit_p: float = _rate_p(0.2, "PIT")
+    rat_pit_i: float = _rate_i(0.2, "PIT")
+    rat_pit_d: float = _rate_d(0.01, "PIT")
+    rat_pit_imax: float = _rate_imax(0.5, "PIT")
+    rat_pit_fltt: float = _filt(20.0, "PIT_FLTT")
+    rat_pit_flte: float = _filt(0.0, "PIT_FLTE")
+    rat_pit_fltd: float = _filt(20.0, "PIT_FLTD")
+    rat_pit_ff: float = _ff("PIT")
+    rat_yaw_p: float = _rate_p(0.5, "YAW")
+    rat_yaw_i: float = _rate_i(0.05, "YAW")
+    rat_yaw_d: float = _rate_d(0.0, "YAW")
+    rat_yaw_imax: float = _rate_imax(0.5, "YAW")
+    rat_yaw_fltt: float = _filt(20.0, "YAW_FLTT")
+    rat_yaw_flte: float = _filt(2.5, "YAW_FLTE")
+    rat_yaw_fltd: float = _filt(0.0, "YAW_FLTD")
+    rat_yaw_ff: float = _ff("YAW")
+    input_tc: float = param(0.15, unit="s", min=0.0, max=1.0, doc="ATC_INPUT_TC: input shaping time constant")
+    accel_r_max: float = param(110000.0, unit="cdeg/s^2", min=0.0, max=180000.0, doc="ATC_ACCEL_R_MAX, 0 = off")
+    accel_p_max: float = param(110000.0, unit="cdeg/s^2", min=0.0, max=180000.0, doc="ATC_ACCEL_P_MAX, 0 = off")
+    accel_y_max: float = param(27000.0, unit="cdeg/s^2", min=0.0, max=72000.0, doc="ATC_ACCEL_Y_MAX, 0 = off")
+    rate_r_max: float = param(0.0, unit="deg/s", min=0.0, max=1080.0, doc="ATC_RATE_R_MAX, 0 = no limit")
+    rate_p_max: float = param(0.0, unit="deg/s", min=0.0, max=1080.0, doc="ATC_RATE_P_MAX, 0 = no limit")
+    rate_y_max: float = param(0.0, unit="deg/s", min=0.0, max=1080.0, doc="ATC_RATE_Y_MAX, 0 = no limit")
+    rate_ff_enab: int = param(1, unit="-", min=0, max=1, doc="ATC_RATE_FF_ENAB: 1 = shape the input, 0 = step")
+    ins_gyro_filter: float = param(20.0, unit="Hz", min=0.0, max=256.0, doc="INS_GYRO_FILTER: gyro low-pass")
+
+    def __post_init__(self) -> None:
+        validate(self)
+        if self.rate_ff_enab not in (0, 1) or isinstance(self.rate_ff_enab, bool):
+            raise ValueError(f"ArduAttitudeParams.rate_ff_enab = {self.rate_ff_enab!r} must be 0 or 1")
+
+    def ardupilot_params(self) -> dict[str, float]:
+        """The same values under their ArduPilot names (INS_GYRO_FILTER keeps its own prefix)."""
+        out = {}
+        for f in dataclasses.fields(self):
+            name = f.name.upper() if f.name.startswith("ins_") else "ATC_" + f.name.upper()
+            out[name] = float(getattr(self, f.name))
+        return out
+
+    @property
+    def accel_max_rad_s2(self) -> Vec3:
+        k = math.radians(0.01)
+        return (self.accel_r_max * k, self.accel_p_max * k, self.accel_y_max * k)
+
+    @property
+    def rate_max_rad_s(self) -> Vec3:
+        return (math.radians(self.rate_r_max), math.radians(self.rate_p_max), math.radians(self.rate_y_max))
+
+
+# --- shared pieces -------------------------------------------------------------------------------------
+
+
+class InputShaper:
+    """ArduPilot's shaped attitude target (what ATTITUDE_TARGET reports), body FRD -> NED."""
+
+    __slots__ = ("_accel", "_enabled", "_rate_max", "_tc", "q_wxyz", "rates_frd_rad_s")
+
+    def __init__(self, input_tc_s: float, accel_max_rad_s2: Vec3, rate_max_rad_s: Vec3, enabled: bool) -> None:
+        self._tc = input_tc_s
+        self._accel = accel_max_rad_s2
+        self._rate_max = rate_max_rad_s
+        self._enabled = enabled
+        self.q_wxyz: Quat = (1.0, 0.0, 0.0, 0.0)
+        self.rates_frd_rad_s: Vec3 = _ZERO3  # in the target's own body frame
+
+    def reset(self, q_wxyz: Quat) -> None:
+        self.q_wxyz = quat_normalize(q_wxyz)
+        self.rates_frd_rad_s = _ZERO3
+
+    def shape(self, desired_q: Quat, desired_rates: Vec3 | None, dt_s: float) -> None:
+        """Move the target's rates towards the demand (input_quaternion); `advance` integrates them."""
+        rates_in = _ZERO3 if desired_rates is None else desired_rates
+        if not self._enabled:
+            self.q_wxyz = desired_q
+            self.rates_frd_rad_s = rates_in
+            return
+        err_q = quat_mul(quat_conj(self.q_wxyz), desired_q)
+        err = quat_to_rotation_vector(err_q)
+        rmax = self._rate_max
+        rates_in = tuple(
+            max(-m, min(m, r)) if m > 0.0 else r for r, m in zip(rates_in, rmax, strict=True)
+        )  # ang_vel_limit
+        ff = quat_rotate(err_q, rates_in)  # desired frame -> target frame
+        cur = self.rates_frd_rad_s
+        self.rates_frd_rad_s = (
+            input_shaping_angle(err[0], self._tc, self._accel[0], cur[0], ff[0], rmax[0], dt_s),
+            input_shaping_angle(err[1], self._tc, self._accel[1], cur[1], ff[1], rmax[1], dt_s),
+            input_shaping_angle(err[2], self._tc, self._accel[2], cur[2], ff[2], rmax[2], dt_s),
+        )
+
+    def advance(self, dt_s: float) -> None:
+        if not self._enabled:
+            return
+        r = self.rates_frd_rad_s
+        step = quat_from_rotation_vector((r[0] * dt_s, r[1] * dt_s, r[2] * dt_s))
+        self.q_wxyz = quat_normalize(quat_mul(self.q_wxyz, step))
+
+
+class RatePid:
+    """ArduPilot's AC_PID::update_all on one axis (output in normalized demand units)."""
+
+    __slots__ = ("_d", "_ff", "_fltd", "_flte", "_fltt", "_i", "_imax", "_p", "_reset", "derivative", "error",
+                 "integrator", "target")  # fmt: skip
+
+    def __init__(self, p: float, i: float, d: float, imax: float, fltt: float, flte: float, fltd: float, ff: float):
+        self._p, self._i, self._d, self._imax, self._ff = p, i, d, imax, ff
+        self._fltt, self._flte, self._fltd = fltt, flte, fltd
+        self.reset()
+
+    def reset(self) -> None:
+        self.target = 0.0
+        self.error = 0.0
+        self.derivative = 0.0
+        self.integrator = 0.0
+        self._reset = True
+
+    def update(self, target: float, measurement: float, dt_s: float, limit: bool) -> float:
+        if self._reset:
+            self._reset = False
+            self.target = target
+            self.error = target - measurement
+            self.derivative = 0.0
+        else:
+            last = self.error
+            self.target += _lowpass_alpha(dt_s, self._fltt) * (target - self.target)
+            self.error += _lowpass_alpha(dt_s, self._flte) * ((self.target - measurement) - self.error)
+            self.derivative += _lowpass_alpha(dt_s, self._fltd) * ((self.error - last) / dt_s - self.derivative)
+        if self._i > 0.0:
+            # Integrate unless a motor limit is hit, and then only in the direction that unwinds.
+            if not limit or (self.integrator > 0.0 > self.error) or (self.integrator < 0.0 < self.error):
+                self.integrator += self.error * self._i * dt_s
+                self.integrator = max(-self._imax, min(self._imax, self.integrator))
+        else:
+            self.integrator = 0.0
+        return self.error * self._p + self.integrator + self.derivative * self._d + self.target * self._ff
+
+
+class _Base:
+    """What both controllers share: demand checks, NaN policy, gyro filter and the shaped target."""
+
+    def __init__(self, shaper: InputShaper, gyro_filter_hz: float) -> None:
+        self._shaper = shaper
+        self._gyro_hz = gyro_filter_hz
+        self._gyro: Vec3 | None = None
+        self._initialised = False
+        self._limit_rp = False
+        self._limit_yaw = False
+        self.rejected_samples = 0
+        self.last_sample_rejected = False
+
+    @property
+    def target_q_wxyz(self) -> Quat:
+        """The shaped attitude target, body FRD -> NED (ArduPilot's ATTITUDE_TARGET.q)."""
+        return self._shaper.q_wxyz
+
+    @property
+    def target_rates_frd_rad_s(self) -> Vec3:
+        """The shaped target's body rates, rad/s (ArduPilot's ATTITUDE_TARGET body rates)."""
+        return self._shaper.rates_frd_rad_s
+
+    def note_mixer_limits(self, output: MixerOutput) -> None:
+        """Feed the mixer's limit flags back (ArduPilot freezes the rate integrators on them)."""
+        self._limit_rp = output.limit_roll_pitch
+        self._limit_yaw = output.limit_yaw
+
+    def _reset_base(self, q_wxyz: Quat) -> None:
+        q = tuple(float(c) for c in q_wxyz)
+        if len(q) != 4 or not _finite(q) or all(c == 0.0 for c in q):
+            raise ValueError(f"reset: q_wxyz = {q_wxyz!r} is not a finite non-zero quaternion")
+        self._shaper.reset((q[0], q[1], q[2], q[3]))
+        self._gyro = None
+        self._initialised = True
+        self._limit_rp = self._limit_yaw = False
+
+    def _filtered_gyro(self, omega: Vec3, dt_s: float) -> Vec3:
+        if self._gyro is None:
+            self._gyro = omega
+        else:
+            a = _lowpass_alpha(dt_s, self._gyro_hz)
+            g = self._gyro
+            self._gyro = (g[0] + a * (omega[0] - g[0]), g[1] + a * (omega[1] - g[1]), g[2] + a * (omega[2] - g[2]))
+        return self._gyro
+
+    def _prepare(self, dt_s: float, demand: AttitudeDemand, measured: AttitudeSample):
+        """Checks; returns None on a rejected sample, else (dt, body q, gyro, desired q, desired rates)."""
+        dt = _check_dt(dt_s)
+        q_des, rates = _check_demand(demand)
+        if not _sample_ok(measured):
+            self.rejected_samples += 1
+            self.last_sample_rejected = True
+            return None
+        self.last_sample_rejected = False
+        body = quat_normalize(measured.q_wxyz)
+        if not self._initialised:
+            self.reset(body)
+        return dt, body, self._filtered_gyro(measured.omega_frd_rad_s, dt), q_des, rates
+
+    def reset(self, q_wxyz: Quat) -> None:  # pragma: no cover - overridden
+        raise NotImplementedError
+
+
+class ArduAttitudeController(_Base):
+    """ArduPilot's quaternion attitude controller with shaped input and rate PIDs."""
+
+    def __init__(self, params: ArduAttitudeParams) -> None:
+        self.params = params
+        shaper = InputShaper(params.input_tc, params.accel_max_rad_s2, params.rate_max_rad_s, params.rate_ff_enab == 1)
+        super().__init__(shaper, params.ins_gyro_filter)
+        p = params
+        self._pids = (
+            RatePid(p.rat_rll_p, p.rat_rll_i, p.rat_rll_d, p.rat_rll_imax, p.rat_rll_fltt, p.rat_rll_flte,
+                    p.rat_rll_fltd, p.rat_rll_ff),
+            RatePid(p.rat_pit_p, p.rat_pit_i, p.rat_pit_d, p.rat_pit_imax, p.rat_pit_fltt, p.rat_pit_flte,
+                    p.rat_pit_fltd, p.rat_pit_ff),
+            RatePid(p.rat_yaw_p, p.rat_yaw_i, p.rat_yaw_d, p.rat_yaw_imax, p.rat_yaw_fltt, p.rat_yaw_flte,
+                    p.rat_yaw_fltd, p.rat_yaw_ff),
+        )  # fmt: skip
+        accel = p.accel_max_rad_s2
+        # Angle-loop deceleration limits as update_ang_vel_target_from_att_error (half the input's).
+        self._angle_accel = (
+            min(max(accel[0] / 2.0, ACCEL_RP_CONTROLLER_MIN_RAD_S2), ACCEL_RP_CONTROLLER_MAX_RAD_S2),
+            min(max(accel[1] / 2.0, ACCEL_RP_CONTROLLER_MIN_RAD_S2), ACCEL_RP_CONTROLLER_MAX_RAD_S2),
+            min(max(accel[2] / 2.0, ACCEL_Y_CONTROLLER_MIN_RAD_S2), ACCEL_Y_CONTROLLER_MAX_RAD_S2),
+        )
+        self._angle_p = (p.ang_rll_p, p.ang_pit_p, p.ang_yaw_p)
+        self.rate_targets_frd_rad_s: Vec3 = _ZERO3  # what the rate PIDs were asked for on the last step
+        self.attitude_error_rad: Vec3 = _ZERO3  # body-frame rotation from the body to the target
+
+    def reset(self, q_wxyz: Quat) -> None:
+        """Start from attitude q_wxyz (body FRD -> NED): target = q, rates and integrators zero."""
+        self._reset_base(q_wxyz)
+        for pid in self._pids:
+            pid.reset()
+        self.rate_targets_frd_rad_s = _ZERO3
+        self.attitude_error_rad = _ZERO3
+
+    def update(self, dt_s: float, demand: AttitudeDemand, measured: AttitudeSample) -> AxisDemands:
+        """One 400 Hz-style step: shaped target, angle P, rate PIDs -> normalized axis demands."""
+        prep = self._prepare(dt_s, demand, measured)
+        if prep is None:
+            return AxisDemands(0.0, 0.0, 0.0, demand.throttle)
+        dt, body, gyro, q_des, rates = prep
+        shaper = self._shaper
+        shaper.shape(q_des, rates, dt)
+        err, thrust_err = thrust_heading_rotation_angles(shaper.q_wxyz, body)
+        rate_max = self.params.rate_max_rad_s
+        target = [
+            sqrt_controller(err[i], self._angle_p[i], self._angle_accel[i], dt) for i in range(3)
+        ]  # update_ang_vel_target_from_att_error
+        for i in range(3):
+            if rate_max[i] > 0.0:
+                target[i] = max(-rate_max[i], min(rate_max[i], target[i]))
+        ff = quat_rotate(quat_mul(quat_conj(body), shaper.q_wxyz), shaper.rates_frd_rad_s)
+        target = [target[0] + ff[0], target[1] + ff[1], target[2] + ff[2]]
+        # Large tilt errors: hand yaw back to the gyro so the thrust vector is corrected first.
+        if thrust_err > 2.0 * THRUST_ERROR_ANGLE_RAD:
+            target[2] = gyro[2]
+        elif thrust_err > THRUST_ERROR_ANGLE_RAD:
+            k = 1.0 - (thrust_err - THRUST_ERROR_ANGLE_RAD) / THRUST_ERROR_ANGLE_RAD
+            target[2] = gyro[2] * (1.0 - k) + target[2] * k
+        shaper.advance(dt)
+        self.attitude_error_rad = err
+        self.rate_targets_frd_rad_s = (target[0], target[1], target[2])
+        roll = self._pids[0].update(target[0], gyro[0], dt, self._limit_rp)
+        pitch = self._pids[1].update(target[1], gyro[1], dt, self._limit_rp)
+        yaw = self._pids[2].update(target[2], gyro[2], dt, self._limit_yaw)
+        return AxisDemands(_clamp1(roll), _clamp1(pitch), _clamp1(yaw), demand.throttle)
+
+    @property
+    def integrators(self) -> Vec3:
+        """Rate-PID integrators (roll, pitch, yaw), normalized demand units."""
+        return (self._pids[0].integrator, self._pids[1].integrator, self._pids[2].integrator)
+
+
+# --- the paper's NGFTSMC as an attitude controller ---------------------------------------------------------
+
+
+def torque_per_unit_demand(motor_arm_m: float, motor_thrust_max_n: float, yaw_torque_per_thrust_m: float) -> Vec3:
+    """Body torque (N m) that a unit roll / pitch / yaw demand makes through `QuadXMixer` (quad X, 45 deg).
+
+    Each motor moves by +-0.5 of its maximum thrust per unit demand; roll and pitch act on the lever
+    arm * sin(45 deg), yaw on the rotor drag torque per newton of thrust.
+    """
+    for name, v in (("motor_arm_m", motor_arm_m), ("motor_thrust_max_n", motor_thrust_max_n)):
+        if not math.isfinite(v) or v <= 0.0:
+            raise ValueError(f"torque_per_unit_demand: {name} = {v!r} must be positive and finite")
+    if not math.isfinite(yaw_torque_per_thrust_m) or yaw_torque_per_thrust_m <= 0.0:
+        raise ValueError(
+            f"torque_per_unit_demand: yaw_torque_per_thrust_m = {yaw_torque_per_thrust_m!r} must be positive"
+        )
+    lever = motor_arm_m * math.sin(math.pi / 4.0)
+    per_motor = 0.5 * motor_thrust_max_n
+    return (4.0 * per_motor * lever, 4.0 * per_motor * lever, 4.0 * per_motor * yaw_torque_per_thrust_m)
+
+
+# Gains for a 400 Hz loop on the x680 (Ixx = 0.03 kg m^2, ~190 rad/s^2 per unit demand, 30 ms motors).
+# Linear part: e'' = -alpha2 (e' + alpha1 e), i.e. rate gain 30 1/s and angle gain 180 1/s^2
+# (wn 13 rad/s, damping 1.1), about ArduPilot's cascade (0.135 * 190 = 26 1/s, x 4.5); alpha2 dt = 0.075
+# keeps the discrete loop far from its limit, and the motor lag (33 rad/s) stays above the crossover.
+# The terminal terms are kept small (beta1 0.5, beta2 1) so sig(.)^0.6 near zero does not chatter.
+X680_ATTITUDE_GAINS = SlidingModeGains(alpha1=6.0, beta1=0.5, alpha2=30.0, beta2=1.0, singular_band=1e-3)
+X680_YAW_GAINS = SlidingModeGains(alpha1=3.0, beta1=0.2, alpha2=15.0, beta2=0.5, singular_band=1e-3)
+# Paper Table 2 network (5 centres, b = 10) with xi = 0.01: with b = 10 every h_j is ~1 near the
+# origin, so the network acts as an integrator u_eq' ~ -5 xi s / I_ii; Table 2's xi = 0.1 puts that
+# integral zero at ~18 rad/s on the x680 (I = 0.03), at the loop's crossover, and the step response
+# oscillates; 0.01 puts it at ~2 rad/s. Weights bounded to 1 N m (about 1/6 of the x680's roll torque
+# per unit demand) so a wrong estimate can never take the vehicle's authority.
+X680_RBF = RbfParams(learning_rate_xi=0.01, weight_bound=1.0)
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class NgftsmcAttitudeParams:
+    """The paper's attitude NGFTSMC (SPEC section 4) run as the emulated autopilot's attitude loop."""
+
+    roll_pitch: SlidingModeGains = X680_ATTITUDE_GAINS
+    yaw: SlidingModeGains = X680_YAW_GAINS
+    rbf: RbfParams = X680_RBF
+    use_rbf: bool = True  # False = model-based equivalent control (Eq. 13) with the known inertia
+    input_tc: float = param(0.15, unit="s", min=0.0, max=1.0, doc="input shaping time constant (as ATC_INPUT_TC)")
+    accel_rp_max: float = param(110000.0, unit="cdeg/s^2", min=0.0, max=180000.0, doc="shaping accel, roll/pitch")
+    accel_y_max: float = param(27000.0, unit="cdeg/s^2", min=0.0, max=72000.0, doc="shaping accel, yaw")
+    gyro_filter: float = param(20.0, unit="Hz", min=0.0, max=256.0, doc="gyro low-pass, 0 = off")
+
+    def __post_init__(self) -> None:
+        validate(self)
+        for name in ("roll_pitch", "yaw"):
+            if not isinstance(getattr(self, name), SlidingModeGains):
+                raise ValueError(f"NgftsmcAttitudeParams.{name} must be SlidingModeGains")
+        if not isinstance(self.rbf, RbfParams):
+            raise ValueError("NgftsmcAttitudeParams.rbf must be RbfParams")
+        if not isinstance(self.use_rbf, bool):
+            raise ValueError(f"NgftsmcAttitudeParams.use_rbf = {self.use_rbf!r} must be true or false")
+
+
+class NgftsmcAttitudeController(_Base):
+    """Per body axis e = -(attitude error), e' = omega - target rate; torque from SlidingModeChannel.
+
+    The demand is shaped as ArduPilot does (so a step demand gives bounded e', e''), the channel's
+    torque u (N m, G = I_ii, drift = -(omega x I omega)_i / I_ii) is divided by the vehicle's torque
+    per unit demand and clamped to -1..1.
+    """
+
+    def __init__(self, params: NgftsmcAttitudeParams, inertia_kg_m2: Vec3, torque_per_demand_n_m: Vec3) -> None:
+        for name, vec in (("inertia_kg_m2", inertia_kg_m2), ("torque_per_demand_n_m", torque_per_demand_n_m)):
+            if len(vec) != 3 or not all(math.isfinite(v) and v > 0.0 for v in vec):
+                raise ValueError(f"NgftsmcAttitudeController: {name} = {vec!r} must be three positive numbers")
+        self.params = params
+        k = math.radians(0.01)
+        accel = (params.accel_rp_max * k, params.accel_rp_max * k, params.accel_y_max * k)
+        super().__init__(InputShaper(params.input_tc, accel, _ZERO3, True), params.gyro_filter)
+        self._inertia = tuple(float(v) for v in inertia_kg_m2)
+        self._tpd = tuple(float(v) for v in torque_per_demand_n_m)
+        rbf = params.rbf if params.use_rbf else None
+        gains = (params.roll_pitch, params.roll_pitch, params.yaw)
+        self._channels = tuple(SlidingModeChannel(gains[i], rbf, -self._tpd[i], self._tpd[i]) for i in range(3))
+        self._last_target_rates: Vec3 = _ZERO3
+        self.torque_n_m: Vec3 = _ZERO3  # last commanded torque per axis
+
+    def reset(self, q_wxyz: Quat) -> None:
+        """Start from attitude q_wxyz: target = q, RBF weights zero."""
+        self._reset_base(q_wxyz)
+        for ch in self._channels:
+            if ch.rbf is not None:
+                ch.rbf.reset()
+        self._last_target_rates = _ZERO3
+        self.torque_n_m = _ZERO3
+
+    def update(self, dt_s: float, demand: AttitudeDemand, measured: AttitudeSample) -> AxisDemands:
+        prep = self._prepare(dt_s, demand, measured)
+        if prep is None:
+            return AxisDemands(0.0, 0.0, 0.0, demand.throttle)
+        dt, body, w, q_des, rates = prep
+        shaper = self._shaper
+        shaper.shape(q_des, rates, dt)
+        r_t = shaper.rates_frd_rad_s
+        last = self._last_target_rates
+        accel_t = ((r_t[0] - last[0]) / dt, (r_t[1] - last[1]) / dt, (r_t[2] - last[2]) / dt)
+        self._last_target_rates = r_t
+        err, _ = thrust_heading_rotation_angles(shaper.q_wxyz, body)
+        to_body = quat_mul(quat_conj(body), shaper.q_wxyz)
+        w_t = quat_rotate(to_body, r_t)
+        a_t = quat_rotate(to_body, accel_t)
+        ix, iy, iz = self._inertia
+        hw = (ix * w[0], iy * w[1], iz * w[2])
+        gyro_torque = (w[1] * hw[2] - w[2] * hw[1], w[2] * hw[0] - w[0] * hw[2], w[0] * hw[1] - w[1] * hw[0])
+        torque = []
+        for i in range(3):
+            out = self._channels[i].step(
+                -err[i], w[i] - w_t[i], a_t[i], -gyro_torque[i] / self._inertia[i], self._inertia[i], dt
+            )
+            torque.append(out.u)
+        shaper.advance(dt)
+        self.torque_n_m = (torque[0], torque[1], torque[2])
+        return AxisDemands(
+            _clamp1(torque[0] / self._tpd[0]),
+            _clamp1(torque[1] / self._tpd[1]),
+            _clamp1(torque[2] / self._tpd[2]),
+            demand.throttle,
+        )
+
+    @property
+    def rbf_weight_norms(self) -> Vec3:
+        """|W_hat| per axis (0 with the model-based equivalent control)."""
+        n = [ch.rbf.weight_norm() if ch.rbf is not None else 0.0 for ch in self._channels]
+        return (n[0], n[1], n[2])

@@ -1,0 +1,697 @@
+"""The flight-controller emulation's MAVLink behaviour: the shared base of the ArduPilot and PX4 flavours.
+
+Pure objects: no sockets, no clock. The server hands every received message (already filtered to this
+system) to `handle_message`, and calls `tick` once per physics step with the simulation time; both
+return `Outgoing` messages (pymavlink ardupilotmega MAVLink 2 objects, unpacked) for the server to
+send from the given component id, to one link or to all of them. Every time field carries simulation
+time since boot (`now_s`).
+
+Frames and units follow `sitl/physics/types.py`: NED world, FRD body, quaternions (w, x, y, z) body ->
+NED, SI units; MAVLink's own units (cm, cdeg, mm, mV, cA) appear only when a message is built.
+
+What the base does for both flavours: links and per-link streams (SET_MESSAGE_INTERVAL, REQUEST_MESSAGE,
+GET_MESSAGE_INTERVAL), the PARAM protocol over a `ParamTable`, TIMESYNC replies, DO_SET_SERVO and the
+arm-servo PWM -> angle map, the land detector, the battery estimate, the ground-truth / load-cell
+components (`truth.py`) and the message builders. The flavours decide modes, arming, the spool-up and
+what a setpoint means.
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+import math
+from collections.abc import Mapping
+from typing import ClassVar, Protocol
+
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+from companion.control.frames import euler_from_quat, rotation_from_quat
+from companion.control.params import param, validate
+from sitl.autopilot.climb import level_attitude_demand
+from sitl.autopilot.params import MavParamType, ParamTable, ParamValue, decode_bytewise, encode_bytewise
+from sitl.autopilot.streams import StreamScheduler
+from sitl.autopilot.truth import GroundTruthPublisher, LoadCellPublisher
+from sitl.autopilot.types import AttitudeDemand, AxisDemands, MixerOutput
+from sitl.physics.types import AttitudeSample, LoadCellSample, PositionSample, Quat, Vec3, WorldState
+
+MAVLinkMessage = mavlink.MAVLink_message
+
+EARTH_RADIUS_M = 6378137.0
+GRAVITY_M_S2 = 9.80665
+FORCE_MAGIC = 21196  # MAV_CMD_COMPONENT_ARM_DISARM param2: skip checks
+_TICK_DT_MAX_S = 0.05  # a longer gap between ticks is clamped (the loops see at most this step)
+
+# MAV_RESULT
+ACCEPTED = mavlink.MAV_RESULT_ACCEPTED  # 0
+TEMPORARILY_REJECTED = mavlink.MAV_RESULT_TEMPORARILY_REJECTED  # 1
+DENIED = mavlink.MAV_RESULT_DENIED  # 2
+UNSUPPORTED = mavlink.MAV_RESULT_UNSUPPORTED  # 3
+FAILED = mavlink.MAV_RESULT_FAILED  # 4
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class Outgoing:
+    msg: MAVLinkMessage  # a pymavlink ardupilotmega (MAVLink 2) message object, unpacked
+    component: int  # source component id (1 = autopilot; others for truth / load cell)
+    link: int | None = None  # None = every link; else only the link the request came on
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class TickOutput:
+    outgoing: list[Outgoing]
+    motor_pwm_us: tuple[float, float, float, float]
+    servo_angle_cmd_rad: float  # arm servo angle command for the physics (from the servo PWM by the map)
+    servo_pwm_us: dict[int, int]  # servo number -> PWM, as SERVO_OUTPUT_RAW reports (1-4 motors, 9 = arm)
+
+
+class AttitudeController(Protocol):
+    """What `sitl.autopilot.attitude` provides (ArduAttitudeController, NgftsmcAttitudeController)."""
+
+    def reset(self, q_wxyz: Quat) -> None: ...
+
+    def update(self, dt_s: float, demand: AttitudeDemand, measured: AttitudeSample) -> AxisDemands: ...
+
+    def note_mixer_limits(self, output: MixerOutput) -> None: ...
+
+    @property
+    def target_q_wxyz(self) -> Quat: ...
+
+    @property
+    def target_rates_frd_rad_s(self) -> Vec3: ...
+
+
+class Mixer(Protocol):
+    def mix(self, demands: AxisDemands, armed: bool, spool: float) -> MixerOutput: ...
+
+
+class ClimbController(Protocol):
+    def reset(self, integrator: float = 0.0) -> None: ...
+
+    def update(
+        self, dt_s: float, climb_rate_target_m_s: float, vel_down_m_s: float, hover_throttle: float
+    ) -> float: ...
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class ArmServoMap:
+    """The arm servo: which servo output drives it and the linear PWM -> joint angle map."""
+
+    servo: int = param(9, unit="-", min=1, max=16, doc="servo output number driving the arm joint")
+    pwm_min_us: float = param(1100.0, unit="us", min=500.0, max=2500.0, doc="PWM at one end of travel")
+    pwm_max_us: float = param(1900.0, unit="us", min=500.0, max=2500.0, doc="PWM at the other end")
+    angle_at_min_rad: float = param(0.0, unit="rad", min=-math.pi, max=math.pi, doc="joint angle at pwm_min")
+    angle_at_max_rad: float = param(math.pi / 2, unit="rad", min=-math.pi, max=math.pi, doc="joint angle at pwm_max")
+    initial_angle_rad: float = param(0.0, unit="rad", min=-math.pi, max=math.pi, doc="command before any PWM")
+
+    def __post_init__(self) -> None:
+        validate(self)
+        if isinstance(self.servo, bool) or not float(self.servo).is_integer():
+            raise ValueError(f"ArmServoMap.servo = {self.servo!r} must be an integer")
+        if self.pwm_max_us <= self.pwm_min_us:
+            raise ValueError(f"ArmServoMap.pwm_max_us = {self.pwm_max_us!r} must exceed pwm_min_us")
+
+    def angle_rad(self, pwm_us: float) -> float:
+        """Joint angle for a PWM (clamped to the travel; 0 = no pulse keeps `initial_angle_rad`)."""
+        if pwm_us <= 0.0:
+            return self.initial_angle_rad
+        pwm = min(max(pwm_us, self.pwm_min_us), self.pwm_max_us)
+        f = (pwm - self.pwm_min_us) / (self.pwm_max_us - self.pwm_min_us)
+        return self.angle_at_min_rad + f * (self.angle_at_max_rad - self.angle_at_min_rad)
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class FlavourConfig:
+    """Flight-controller emulation settings (both flavours)."""
+
+    attitude_controller: str = "ardupilot"  # "ardupilot" (cascaded P / PID) or "ngftsmc" (the paper's)
+    arm_servo: ArmServoMap = dataclasses.field(default_factory=ArmServoMap)
+    arming_settle_s: float = param(
+        15.0, unit="s", min=0.0, max=600.0, doc="arming refused before this sim time after boot (sensors settling)"
+    )
+    position_source_delay_s: float = param(
+        5.0, unit="s", min=0.0, max=600.0, doc="sim time after boot when the position source (EKF origin) is up"
+    )
+    home_lat_deg: float = param(-35.3632610, unit="deg", min=-90.0, max=90.0, doc="EKF origin latitude")
+    home_lon_deg: float = param(149.1652299, unit="deg", min=-180.0, max=180.0, doc="EKF origin longitude")
+    home_alt_m: float = param(584.09, unit="m", min=-500.0, max=9000.0, doc="EKF origin altitude AMSL")
+    unix_time_at_boot_s: float = param(
+        1.7e9, unit="s", min=0.0, max=4.0e9, doc="SYSTEM_TIME once time is known (position source up)"
+    )
+    battery_current_at_full_a: float = param(
+        76.2, unit="A", min=0.0, max=500.0, doc="battery current at all motors' full thrust (linear in thrust)"
+    )
+    ground_truth_component: int = param(25, unit="-", min=2, max=255, doc="component id of the truth rig")
+    ground_truth_rate_hz: float = param(100.0, unit="Hz", min=1.0, max=1000.0, doc="CFORCE/CPEN/CFN/CSLIP rate")
+    load_cell_component: int = param(158, unit="-", min=2, max=255, doc="component id of the load-cell board")
+    param_values: tuple[tuple[str, float], ...] = ()  # initial parameter values (name, value); a mapping is accepted
+
+    def __post_init__(self) -> None:
+        if self.attitude_controller not in ("ardupilot", "ngftsmc"):
+            raise ValueError(
+                f"FlavourConfig.attitude_controller = {self.attitude_controller!r}; allowed: 'ardupilot', 'ngftsmc'"
+            )
+        if not isinstance(self.arm_servo, ArmServoMap):
+            raise ValueError("FlavourConfig.arm_servo must be an ArmServoMap")
+        values = self.param_values
+        if isinstance(values, Mapping):
+            values = tuple(sorted(values.items()))
+        else:
+            values = tuple(tuple(pair) for pair in values)
+        for pair in values:
+            if len(pair) != 2 or not isinstance(pair[0], str):
+                raise ValueError(f"FlavourConfig.param_values: {pair!r} is not a (name, value) pair")
+        object.__setattr__(self, "param_values", values)
+        validate(self)
+        for name in ("ground_truth_component", "load_cell_component"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not float(v).is_integer() or v == 1:
+                raise ValueError(f"FlavourConfig.{name} = {v!r} must be an integer component id other than 1")
+        if self.ground_truth_component == self.load_cell_component:
+            raise ValueError("FlavourConfig: ground_truth_component and load_cell_component must differ")
+
+
+def statustext(severity: int, text: str) -> MAVLinkMessage:
+    return mavlink.MAVLink_statustext_message(severity, text.encode("ascii")[:50], 0, 0)
+
+
+def quat_norm(q: tuple[float, ...]) -> float:
+    return math.sqrt(sum(c * c for c in q))
+
+
+def ned_to_lat_lon(lat0_deg: float, lon0_deg: float, north_m: float, east_m: float) -> tuple[float, float]:
+    """Flat-earth offset from the origin (good to centimetres over a flight's few hundred metres)."""
+    lat = lat0_deg + math.degrees(north_m / EARTH_RADIUS_M)
+    lon = lon0_deg + math.degrees(east_m / (EARTH_RADIUS_M * math.cos(math.radians(lat0_deg))))
+    return lat, lon
+
+
+def earth_accel_ned(q_wxyz: Quat, specific_force_frd: Vec3) -> Vec3:
+    """Acceleration in NED from an accelerometer reading: R f + g e_down."""
+    r = rotation_from_quat(q_wxyz)
+    f = specific_force_frd
+    a = tuple(r[i][0] * f[0] + r[i][1] * f[1] + r[i][2] * f[2] for i in range(3))
+    return (a[0], a[1], a[2] + GRAVITY_M_S2)
+
+
+@dataclasses.dataclass(slots=True)
+class _Setpoint:
+    """The last accepted SET_ATTITUDE_TARGET, decoded."""
+
+    q_wxyz: Quat
+    body_rates_frd_rad_s: Vec3 | None
+    thrust: float  # raw field (0..1; ArduPilot may read it as a climb-rate demand)
+    received_s: float
+
+
+class LandDetector:
+    """Landed when the throttle is at its floor, the vehicle is not accelerating and not descending (ArduPilot's).
+
+    ArduPilot (land_detector.cpp): motor at lower limit, |earth accel| (1 Hz low-pass) <= 1 m/s^2, descent
+    rate < 1 m/s, all for LAND_DETECTOR_TRIGGER_SEC = 1 s. Takeoff: throttle above half the hover throttle
+    with the motors spooled up.
+    """
+
+    __slots__ = ("_accel_filt", "_trigger_s", "landed", "timer_s")
+
+    ACCEL_MAX_M_S2 = 1.0
+    DESCENT_MAX_M_S = 1.0
+    ACCEL_LPF_HZ = 1.0
+
+    def __init__(self, trigger_s: float) -> None:
+        self._trigger_s = trigger_s
+        self._accel_filt: Vec3 = (0.0, 0.0, 0.0)
+        self.landed = True
+        self.timer_s = 0.0
+
+    def update(
+        self,
+        dt_s: float,
+        armed: bool,
+        spooled_up: bool,
+        throttle: float,
+        throttle_floor: bool,
+        takeoff_throttle: float,
+        accel_ned: Vec3,
+        vel_down_m_s: float,
+    ) -> None:
+        a = 1.0 - math.exp(-2.0 * math.pi * self.ACCEL_LPF_HZ * dt_s) if dt_s > 0.0 else 0.0
+        self._accel_filt = tuple(f + a * (v - f) for f, v in zip(self._accel_filt, accel_ned, strict=True))
+        if not armed:
+            self.landed, self.timer_s = True, 0.0
+            return
+        if self.landed:
+            self.timer_s = 0.0
+            if spooled_up and throttle > takeoff_throttle:
+                self.landed = False
+            return
+        still = math.sqrt(sum(c * c for c in self._accel_filt)) <= self.ACCEL_MAX_M_S2
+        if throttle_floor and still and abs(vel_down_m_s) < self.DESCENT_MAX_M_S:
+            self.timer_s += dt_s
+            if self.timer_s >= self._trigger_s:
+                self.landed = True
+        else:
+            self.timer_s = 0.0
+
+
+class Flavour:
+    """Shared MAVLink behaviour. Subclasses: `ArduPilotFlavour`, `Px4Flavour`."""
+
+    system_id: int = 1
+    component_id: int = 1
+    autopilot_type: int = mavlink.MAV_AUTOPILOT_GENERIC
+    param_bytewise: bool = False  # PX4 encodes integer parameters bytewise
+    # message id -> builder name; what SET_MESSAGE_INTERVAL / REQUEST_MESSAGE accept
+    STREAMABLE: ClassVar[Mapping[int, str]] = {
+        mavlink.MAVLINK_MSG_ID_HEARTBEAT: "_msg_heartbeat",
+        mavlink.MAVLINK_MSG_ID_SYS_STATUS: "_msg_sys_status",
+        mavlink.MAVLINK_MSG_ID_SYSTEM_TIME: "_msg_system_time",
+        mavlink.MAVLINK_MSG_ID_ATTITUDE: "_msg_attitude",
+        mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: "_msg_attitude_quaternion",
+        mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED: "_msg_local_position_ned",
+        mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: "_msg_global_position_int",
+        mavlink.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW: "_msg_servo_output_raw",
+        mavlink.MAVLINK_MSG_ID_VFR_HUD: "_msg_vfr_hud",
+        mavlink.MAVLINK_MSG_ID_ATTITUDE_TARGET: "_msg_attitude_target",
+        mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: "_msg_extended_sys_state",
+        mavlink.MAVLINK_MSG_ID_HOME_POSITION: "_msg_home_position",
+        mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN: "_msg_gps_global_origin",
+        mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION: "_msg_autopilot_version",
+        mavlink.MAVLINK_MSG_ID_ALTITUDE: "_msg_altitude",
+    }
+    PARAM_SEND_PER_TICK = 1  # PARAM_REQUEST_LIST answers paced at one PARAM_VALUE per tick (1 kHz)
+
+    def __init__(
+        self,
+        config: FlavourConfig,
+        attitude: AttitudeController,
+        mixer: Mixer,
+        climb: ClimbController,
+        table: ParamTable,
+        default_intervals_us: Mapping[int, int],
+        land_trigger_s: float,
+    ) -> None:
+        self.config = config
+        self.attitude = attitude
+        self.mixer = mixer
+        self.climb = climb
+        self.params = table
+        self._streams = StreamScheduler(default_intervals_us)
+        self._links: list[int] = []
+        self._param_queues: dict[int, collections.deque[int]] = {}
+        self._now_us = 0
+        self._last_tick_s: float | None = None
+        self._setpoint_flag = False
+        self._setpoint: _Setpoint | None = None
+        self.armed = False
+        self._arm_time_s = 0.0
+        self._land = LandDetector(land_trigger_s)
+        self._motor_pwm: tuple[float, float, float, float] = (1000.0, 1000.0, 1000.0, 1000.0)
+        self._motor_fraction: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
+        self._throttle_applied = 0.0  # what ATTITUDE_TARGET.thrust reports (0 until spooled up)
+        self._mixer_output: MixerOutput | None = None
+        self._servo_pwm: dict[int, int] = {n: 0 for n in range(5, 17)}
+        self._charge_used_mah = 0.0
+        self._origin_set = False
+        self._home_ned_m: Vec3 = (0.0, 0.0, 0.0)
+        self._att: AttitudeSample = AttitudeSample(0.0, (1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+        self._pos: PositionSample = PositionSample(0.0, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+        self._truth = GroundTruthPublisher(config.ground_truth_component, config.ground_truth_rate_hz)
+        self._load_cell = LoadCellPublisher(config.load_cell_component)
+
+    # ---- public interface ----------------------------------------------------------------------------
+
+    def add_link(self, link: int) -> None:
+        """A new client endpoint exists (streams are per link)."""
+        if link not in self._links:
+            self._links.append(link)
+            self._streams.add_link(link, self._now_us)
+            self._param_queues[link] = collections.deque()
+
+    def setpoint_received(self) -> bool:
+        """True once per accepted SET_ATTITUDE_TARGET since the last call (lockstep pacing)."""
+        flag, self._setpoint_flag = self._setpoint_flag, False
+        return flag
+
+    @property
+    def land_complete(self) -> bool:
+        return self._land.landed
+
+    def handle_message(self, now_s: float, msg: MAVLinkMessage, link: int) -> list[Outgoing]:
+        """React to one message addressed to this system; returns the immediate answers."""
+        self._now_us = max(self._now_us, round(now_s * 1e6))
+        if link not in self._links:
+            self.add_link(link)
+        t = msg.get_type()
+        if t == "COMMAND_LONG":
+            p = (msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6, msg.param7)
+            return self._command_message(msg, msg.command, p, link)
+        if t == "COMMAND_INT":
+            p = (msg.param1, msg.param2, msg.param3, msg.param4, float(msg.x), float(msg.y), msg.z)
+            return self._command_message(msg, msg.command, p, link)
+        if t == "SET_ATTITUDE_TARGET":
+            if self._attitude_target_message(now_s, msg):
+                self._setpoint_flag = True
+            return []
+        if t == "SET_MODE":
+            return self._set_mode_message(msg, link)
+        if t == "PARAM_REQUEST_LIST":
+            self._param_queues[link].extend(range(self.params.count))
+            return []
+        if t == "PARAM_REQUEST_READ":
+            pv = self.params.by_index(msg.param_index) if msg.param_index >= 0 else self.params.by_name(msg.param_id)
+            return [] if pv is None else [Outgoing(self._param_value(pv, by_name=msg.param_index < 0), 1, link)]
+        if t == "PARAM_SET":
+            return self._param_set(msg)
+        if t == "TIMESYNC":
+            if msg.tc1 == 0:
+                return [Outgoing(mavlink.MAVLink_timesync_message(self._now_us * 1000, msg.ts1), 1, link)]
+            return []
+        return []
+
+    def tick(
+        self,
+        now_s: float,
+        world: WorldState,
+        attitude: AttitudeSample,
+        position: PositionSample,
+        load_cell: LoadCellSample | None,
+    ) -> TickOutput:
+        """Advance the emulation to `now_s` (called every physics step) and return what it sends and outputs."""
+        now_us = round(now_s * 1e6)
+        self._now_us = max(self._now_us, now_us)
+        dt = 0.0 if self._last_tick_s is None else min(max(now_s - self._last_tick_s, 0.0), _TICK_DT_MAX_S)
+        self._last_tick_s = now_s
+        self._att, self._pos = attitude, position
+        out: list[Outgoing] = []
+        self._update(dt, now_s, world, out)
+        self._update_battery(dt)
+        self._periodic(now_s, out)
+        for link, msg_id in self._streams.due(self._now_us):
+            msg = self._build(msg_id)
+            if msg is not None:
+                out.append(Outgoing(msg, self.component_id, link))
+        for link, queue in self._param_queues.items():
+            for _ in range(min(self.PARAM_SEND_PER_TICK, len(queue))):
+                pv = self.params.by_index(queue.popleft())
+                if pv is not None:
+                    out.append(Outgoing(self._param_value(pv, by_name=False), 1, link))
+        out.extend(Outgoing(m, self._truth.component) for m in self._truth.tick(self._now_us, world))
+        out.extend(Outgoing(m, self._load_cell.component) for m in self._load_cell.tick(self._now_us, load_cell))
+        servo = {1: round(self._motor_pwm[0]), 2: round(self._motor_pwm[1])}
+        servo.update({3: round(self._motor_pwm[2]), 4: round(self._motor_pwm[3])})
+        servo.update(self._servo_pwm)
+        angle = self.config.arm_servo.angle_rad(self._servo_pwm.get(self.config.arm_servo.servo, 0))
+        return TickOutput(out, self._motor_pwm, angle, servo)
+
+    # ---- subclass hooks ------------------------------------------------------------------------------
+
+    def _update(self, dt_s: float, now_s: float, world: WorldState, out: list[Outgoing]) -> None:
+        """Run modes, arming logic, loops and the spool; set _motor_pwm, _motor_fraction, _throttle_applied."""
+        raise NotImplementedError
+
+    def _periodic(self, now_s: float, out: list[Outgoing]) -> None:
+        """Unrequested messages (banner, TIMESYNC, statistics)."""
+        raise NotImplementedError
+
+    def _command(self, cmd: int, p: tuple[float, ...], src: MAVLinkMessage, link: int) -> tuple[int, list[Outgoing]]:
+        """Flavour commands: (MAV_RESULT, messages to send after the ACK). UNSUPPORTED for unknown ones."""
+        raise NotImplementedError
+
+    def _attitude_target_message(self, now_s: float, msg: MAVLinkMessage) -> bool:
+        """Decode a SET_ATTITUDE_TARGET; True when it was accepted as a setpoint."""
+        raise NotImplementedError
+
+    def _set_mode_message(self, msg: MAVLinkMessage, link: int) -> list[Outgoing]:
+        raise NotImplementedError
+
+    def _msg_heartbeat(self) -> MAVLinkMessage:
+        raise NotImplementedError
+
+    def _sys_status_sensors(self) -> tuple[int, int, int]:
+        """(present, enabled, health) bitmasks of SYS_STATUS."""
+        raise NotImplementedError
+
+    def _landed_state(self) -> int:
+        raise NotImplementedError
+
+    def _msg_autopilot_version(self) -> MAVLinkMessage:
+        raise NotImplementedError
+
+    def _stream_allowed(self, msg_id: int) -> bool:
+        return msg_id in self.STREAMABLE
+
+    # ---- commands ------------------------------------------------------------------------------------
+
+    def _ack(self, src: MAVLinkMessage, command: int, result: int, link: int) -> Outgoing:
+        msg = mavlink.MAVLink_command_ack_message(command, result, 0, 0, src.get_srcSystem(), src.get_srcComponent())
+        return Outgoing(msg, self.component_id, link)
+
+    def _command_message(self, src: MAVLinkMessage, cmd: int, p: tuple[float, ...], link: int) -> list[Outgoing]:
+        if not all(math.isfinite(v) for v in p[:4]):
+            # NaN in the first four params is "unused" for some commands; treat as 0 there (MAVLink spec)
+            p = tuple(0.0 if not math.isfinite(v) else v for v in p[:4]) + tuple(p[4:])
+        result, extras = self._common_command(cmd, p, link)
+        if result is None:
+            result, extras = self._command(cmd, p, src, link)
+        return [self._ack(src, cmd, result, link), *extras]
+
+    def _common_command(self, cmd: int, p: tuple[float, ...], link: int) -> tuple[int | None, list[Outgoing]]:
+        if cmd == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
+            msg_id, interval = int(p[0]), int(p[1])
+            if not self._stream_allowed(msg_id):
+                return self._unknown_stream(msg_id)
+            self._streams.set_interval(link, msg_id, interval, self._now_us)
+            return ACCEPTED, []
+        if cmd == mavlink.MAV_CMD_GET_MESSAGE_INTERVAL:
+            msg_id = int(p[0])
+            interval = self._streams.interval_us(link, msg_id) if self._stream_allowed(msg_id) else 0
+            return ACCEPTED, [Outgoing(mavlink.MAVLink_message_interval_message(msg_id, interval), 1, link)]
+        if cmd == mavlink.MAV_CMD_REQUEST_MESSAGE:
+            msg_id = int(p[0])
+            msg = self._build(msg_id) if self._stream_allowed(msg_id) else None
+            if msg is None:
+                return FAILED, []
+            return ACCEPTED, [Outgoing(msg, self.component_id, link)]
+        if cmd == mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
+            return ACCEPTED, [Outgoing(self._msg_autopilot_version(), self.component_id, link)]
+        if cmd == mavlink.MAV_CMD_DO_SET_SERVO:
+            servo, pwm = int(p[0]), round(p[1])
+            if not 5 <= servo <= 16 or not 0 <= pwm <= 65535:
+                return FAILED, []  # 1-4 are the motors
+            self._servo_pwm[servo] = pwm
+            return ACCEPTED, []
+        return None, []
+
+    def _unknown_stream(self, msg_id: int) -> tuple[int, list[Outgoing]]:
+        return DENIED, []
+
+    # ---- parameters ----------------------------------------------------------------------------------
+
+    def _param_value(self, pv: ParamValue, by_name: bool) -> MAVLinkMessage:
+        value = encode_bytewise(pv.value, pv.mav_type) if self.param_bytewise else float(pv.value)
+        return mavlink.MAVLink_param_value_message(pv.name.encode("ascii"), value, int(pv.mav_type), pv.count, pv.index)
+
+    def _param_set(self, msg: MAVLinkMessage) -> list[Outgoing]:
+        name = msg.param_id
+        if name not in self.params:
+            return []  # ArduPilot and PX4 ignore an unknown name
+        d = self.params.definition(name)
+        value = decode_bytewise(msg.param_value, d.mav_type) if self.param_bytewise else msg.param_value
+        pv = self.params.set(name, value)
+        if pv is None:
+            return []
+        self._param_changed(name)
+        return [Outgoing(self._param_value(pv, by_name=True), 1, None)]  # a set is announced on every link
+
+    def _param_changed(self, name: str) -> None:
+        """Hook: a parameter was set over MAVLink."""
+
+    def _announce_param(self, name: str) -> Outgoing:
+        pv = self.params.by_name(name)
+        if pv is None:
+            raise KeyError(name)
+        return Outgoing(self._param_value(pv, by_name=True), 1, None)
+
+    # ---- state shared by the flavours ----------------------------------------------------------------
+
+    def _update_land_detector(self, dt_s: float, world: WorldState, spooled_up: bool, throttle_floor: bool) -> None:
+        hover = self._hover_throttle()
+        self._land.update(
+            dt_s,
+            self.armed,
+            spooled_up,
+            self._throttle_applied,
+            throttle_floor,
+            0.5 * hover,
+            earth_accel_ned(world.q_wxyz, world.specific_force_frd_m_s2),
+            self._pos.vel_ned_m_s[2],
+        )
+
+    def _hover_throttle(self) -> float:
+        raise NotImplementedError
+
+    def _update_battery(self, dt_s: float) -> None:
+        self._charge_used_mah += self._battery_current_a() * dt_s / 3.6
+
+    def _battery_current_a(self) -> float:
+        if not self.armed:
+            return 0.0
+        return self.config.battery_current_at_full_a * sum(self._motor_fraction) / 4.0
+
+    def _battery_capacity_mah(self) -> float:
+        raise NotImplementedError
+
+    def _set_origin(self, out: list[Outgoing]) -> None:
+        self._origin_set = True
+        out.append(Outgoing(self._msg_gps_global_origin(), 1, None))
+        out.append(Outgoing(self._msg_home_position(), 1, None))
+
+    def _set_home_here(self, out: list[Outgoing]) -> None:
+        if self._origin_set:
+            self._home_ned_m = self._pos.pos_ned_m
+            out.append(Outgoing(self._msg_gps_global_origin(), 1, None))
+            out.append(Outgoing(self._msg_home_position(), 1, None))
+
+    def _attitude_demand_level(self, throttle: float) -> AttitudeDemand:
+        """Level at the current target yaw, zero rates."""
+        return level_attitude_demand(self.attitude.target_q_wxyz, throttle)
+
+    def _fly(self, dt_s: float, demand: AttitudeDemand, spool: float) -> None:
+        """Run the attitude controller and the mixer (motors spooled up or spooling)."""
+        axes = self.attitude.update(max(dt_s, 1e-6), demand, self._att)
+        output = self.mixer.mix(axes, True, spool)
+        self.attitude.note_mixer_limits(output)
+        self._motor_pwm = output.pwm_us
+        self._motor_fraction = output.thrust_fraction
+        self._throttle_applied = min(max(axes.throttle, 0.0), 1.0)
+        self._mixer_output = output
+
+    def _idle(self, pwm_us: float) -> None:
+        """Motors not under control: all at one PWM, the attitude target follows the vehicle."""
+        self.attitude.reset(self._att.q_wxyz)
+        self._motor_pwm = (pwm_us, pwm_us, pwm_us, pwm_us)
+        self._motor_fraction = (0.0, 0.0, 0.0, 0.0)
+        self._throttle_applied = 0.0
+        self._mixer_output = None
+
+    # ---- message builders ----------------------------------------------------------------------------
+
+    def _build(self, msg_id: int) -> MAVLinkMessage | None:
+        name = self.STREAMABLE.get(msg_id)
+        return None if name is None else getattr(self, name)()
+
+    @property
+    def _time_boot_ms(self) -> int:
+        return self._now_us // 1000
+
+    def _msg_sys_status(self) -> MAVLinkMessage:
+        present, enabled, health = self._sys_status_sensors()
+        capacity = self._battery_capacity_mah()
+        remaining = 100 if capacity <= 0 else max(0, min(100, round(100.0 * (1.0 - self._charge_used_mah / capacity))))
+        current_ca = round(self._battery_current_a() * 100.0)
+        return mavlink.MAVLink_sys_status_message(
+            present, enabled, health, 0, 12600, current_ca, remaining, 0, 0, 0, 0, 0, 0, 0, 0, 0
+        )
+
+    def _msg_system_time(self) -> MAVLinkMessage:
+        unix_us = round((self.config.unix_time_at_boot_s * 1e6) + self._now_us) if self._origin_set else 0
+        return mavlink.MAVLink_system_time_message(unix_us, self._time_boot_ms)
+
+    def _msg_attitude(self) -> MAVLinkMessage:
+        roll, pitch, yaw = euler_from_quat(self._att.q_wxyz)
+        p, q, r = self._att.omega_frd_rad_s
+        return mavlink.MAVLink_attitude_message(self._time_boot_ms, roll, pitch, yaw, p, q, r)
+
+    def _msg_attitude_quaternion(self) -> MAVLinkMessage:
+        w, x, y, z = self._att.q_wxyz
+        p, q, r = self._att.omega_frd_rad_s
+        return mavlink.MAVLink_attitude_quaternion_message(self._time_boot_ms, w, x, y, z, p, q, r, [0.0] * 4)
+
+    def _msg_local_position_ned(self) -> MAVLinkMessage | None:
+        if not self._origin_set:
+            return None  # no position estimate yet: nothing to send (ArduPilot sends none)
+        n, e, d = self._pos.pos_ned_m
+        vn, ve, vd = self._pos.vel_ned_m_s
+        return mavlink.MAVLink_local_position_ned_message(self._time_boot_ms, n, e, d, vn, ve, vd)
+
+    def _msg_global_position_int(self) -> MAVLinkMessage | None:
+        if not self._origin_set:
+            return None
+        n, e, d = self._pos.pos_ned_m
+        vn, ve, vd = self._pos.vel_ned_m_s
+        lat, lon = ned_to_lat_lon(self.config.home_lat_deg, self.config.home_lon_deg, n, e)
+        yaw = euler_from_quat(self._att.q_wxyz)[2]
+        hdg = round(math.degrees(yaw) * 100.0) % 36000
+        return mavlink.MAVLink_global_position_int_message(
+            self._time_boot_ms,
+            round(lat * 1e7),
+            round(lon * 1e7),
+            round((self.config.home_alt_m - d) * 1000.0),
+            round((self._home_ned_m[2] - d) * 1000.0),
+            round(vn * 100.0),
+            round(ve * 100.0),
+            round(vd * 100.0),
+            hdg,
+        )
+
+    def _msg_servo_output_raw(self) -> MAVLinkMessage:
+        motors = [round(v) for v in self._motor_pwm]
+        extra = [self._servo_pwm[n] for n in range(5, 17)]
+        return mavlink.MAVLink_servo_output_raw_message(self._now_us, 0, *motors, *extra)
+
+    def _msg_vfr_hud(self) -> MAVLinkMessage:
+        vn, ve, vd = self._pos.vel_ned_m_s
+        speed = math.hypot(vn, ve)
+        heading = round(math.degrees(euler_from_quat(self._att.q_wxyz)[2])) % 360
+        alt = self.config.home_alt_m - self._pos.pos_ned_m[2]
+        return mavlink.MAVLink_vfr_hud_message(speed, speed, heading, round(self._throttle_applied * 100.0), alt, -vd)
+
+    def _msg_attitude_target(self) -> MAVLinkMessage:
+        q = self.attitude.target_q_wxyz
+        r = self.attitude.target_rates_frd_rad_s
+        return mavlink.MAVLink_attitude_target_message(
+            self._time_boot_ms, 0, list(q), r[0], r[1], r[2], self._throttle_applied
+        )
+
+    def _msg_extended_sys_state(self) -> MAVLinkMessage:
+        return mavlink.MAVLink_extended_sys_state_message(mavlink.MAV_VTOL_STATE_UNDEFINED, self._landed_state())
+
+    def _msg_altitude(self) -> MAVLinkMessage:
+        d = self._pos.pos_ned_m[2]
+        amsl = self.config.home_alt_m - d
+        nan = float("nan")
+        return mavlink.MAVLink_altitude_message(self._now_us, amsl, amsl, -d, self._home_ned_m[2] - d, nan, nan)
+
+    def _msg_home_position(self) -> MAVLinkMessage | None:
+        if not self._origin_set:
+            return None
+        n, e, d = self._home_ned_m
+        lat, lon = ned_to_lat_lon(self.config.home_lat_deg, self.config.home_lon_deg, n, e)
+        nan = float("nan")
+        return mavlink.MAVLink_home_position_message(
+            round(lat * 1e7),
+            round(lon * 1e7),
+            round((self.config.home_alt_m - d) * 1000.0),
+            n,
+            e,
+            d,
+            [nan, nan, nan, nan],
+            0.0,
+            0.0,
+            0.0,
+            self._now_us,
+        )
+
+    def _msg_gps_global_origin(self) -> MAVLinkMessage | None:
+        if not self._origin_set:
+            return None
+        c = self.config
+        return mavlink.MAVLink_gps_global_origin_message(
+            round(c.home_lat_deg * 1e7), round(c.home_lon_deg * 1e7), round(c.home_alt_m * 1000.0), self._now_us
+        )
+
+
+def param_type_name(mav_type: int) -> str:
+    """For logs and reports: MAV_PARAM_TYPE number -> name."""
+    return MavParamType(mav_type).name

@@ -1,0 +1,104 @@
+"""Four rotors in quad X, ArduPilot's order and spin directions, with a static thrust curve and motor lag.
+
+Motor 1 front-right CCW, 2 back-left CCW, 3 front-left CW, 4 back-right CW, each at 45 deg from the
+body axes and `motor_arm_m` from the centre (body FRD). Thrust acts along -z_B. A CCW rotor (seen from
+above) drags the body clockwise seen from above, which is +yaw in FRD: yaw torque = +k_yaw * thrust for
+CCW rotors, -k_yaw * thrust for CW rotors.
+
+Static thrust curve (ArduPilot's MOT_THST_EXPO model, so an autopilot with matching MOT_SPIN_MIN,
+MOT_SPIN_MAX and MOT_THST_EXPO inverts it exactly):
+    a = clamp((pwm - 1000) / 1000, 0, 1)
+    x = clamp((a - spin_min) / (spin_max - spin_min), 0, 1)
+    thrust = thrust_max * ((1 - expo) x + expo x^2)
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+from sitl.physics.presets import RotorParams
+
+PWM_MIN_US = 1000.0
+PWM_RANGE_US = 1000.0
+
+# (x, y) unit directions of the motors in FRD, and their spin sign (+1 CCW, -1 CW), motor order 1..4
+_S = math.sqrt(0.5)
+MOTOR_DIRECTIONS_FRD: tuple[tuple[float, float], ...] = ((_S, _S), (-_S, -_S), (_S, -_S), (-_S, _S))
+MOTOR_SPIN_CCW: tuple[int, ...] = (1, 1, -1, -1)
+
+
+def thrust_fraction_for_pwm(pwm_us: float, spin_min: float, spin_max: float, expo: float) -> float:
+    """Static thrust as a fraction of the maximum (0..1) for a motor PWM in microseconds."""
+    a = (pwm_us - PWM_MIN_US) / PWM_RANGE_US
+    a = 0.0 if a < 0.0 else (1.0 if a > 1.0 else a)
+    x = (a - spin_min) / (spin_max - spin_min)
+    x = 0.0 if x < 0.0 else (1.0 if x > 1.0 else x)
+    return (1.0 - expo) * x + expo * x * x
+
+
+def thrust_for_pwm(pwm_us: float, thrust_max_n: float, spin_min: float, spin_max: float, expo: float) -> float:
+    """Static thrust of one rotor (N, >= 0, <= thrust_max_n) for a motor PWM in microseconds."""
+    return thrust_max_n * thrust_fraction_for_pwm(pwm_us, spin_min, spin_max, expo)
+
+
+def pwm_for_thrust(thrust_n: float, thrust_max_n: float, spin_min: float, spin_max: float, expo: float) -> float:
+    """Inverse of `thrust_for_pwm` (us). Thrust is clamped to [0, thrust_max_n]; 0 N gives the spin_min PWM."""
+    frac = thrust_n / thrust_max_n
+    frac = 0.0 if frac < 0.0 else (1.0 if frac > 1.0 else frac)
+    if expo <= 0.0:
+        x = frac
+    else:
+        # root of expo x^2 + (1 - expo) x - frac = 0 in [0, 1] (the form ArduPilot uses)
+        x = ((expo - 1.0) + math.sqrt((1.0 - expo) * (1.0 - expo) + 4.0 * expo * frac)) / (2.0 * expo)
+        x = 0.0 if x < 0.0 else (1.0 if x > 1.0 else x)  # round-off at the ends
+    a = spin_min + (spin_max - spin_min) * x
+    return PWM_MIN_US + PWM_RANGE_US * a
+
+
+class Rotors:
+    """The four motors' thrust states (first-order lag toward the static curve's thrust)."""
+
+    __slots__ = ("_alpha", "_dt", "_expo", "_spin_max", "_spin_min", "_tau", "thrust_max_n", "thrusts_n")
+
+    def __init__(self, params: RotorParams, thrust_max_n: float, dt_s: float, initial_pwm_us: float) -> None:
+        """`thrust_max_n` is the real rotor's maximum (the preset's scaled by any thrust-model error)."""
+        self.thrust_max_n = thrust_max_n
+        self._spin_min = params.motor_spin_min
+        self._spin_max = params.motor_spin_max
+        self._expo = params.motor_thrust_expo
+        self._tau = params.motor_time_constant_s
+        self._dt = dt_s
+        # exact discretisation of T' = (T_cmd - T) / tau with T_cmd held over the step
+        self._alpha = 1.0 - math.exp(-dt_s / params.motor_time_constant_s)
+        t0 = self.static_thrust(initial_pwm_us)
+        self.thrusts_n: list[float] = [t0, t0, t0, t0]
+
+    def static_thrust(self, pwm_us: float) -> float:
+        return thrust_for_pwm(pwm_us, self.thrust_max_n, self._spin_min, self._spin_max, self._expo)
+
+    def update(self, motor_pwm_us: Sequence[float]) -> list[float]:
+        """Advance the lag by one step with the PWMs held; returns the thrusts (N) at the end of the step."""
+        if len(motor_pwm_us) != 4:
+            raise ValueError(f"motor_pwm_us must have 4 values (motors 1..4), got {len(motor_pwm_us)}")
+        th = self.thrusts_n
+        al = self._alpha
+        for i in range(4):
+            pwm = float(motor_pwm_us[i])
+            # a NaN PWM (a broken command) is treated as motor off rather than poisoning the state
+            cmd = self.static_thrust(pwm) if pwm == pwm else 0.0
+            th[i] += (cmd - th[i]) * al
+        return th
+
+
+def rotor_body_torque(thrusts_n: Sequence[float], motor_arm_m: float, k_yaw_m: float) -> tuple[float, float, float]:
+    """Body torque (N m, FRD) of the four rotor thrusts (along -z_B) and their yaw reactions."""
+    tx = ty = tz = 0.0
+    for i in range(4):
+        t = thrusts_n[i]
+        dx, dy = MOTOR_DIRECTIONS_FRD[i]
+        # r x F with r = L (dx, dy, 0), F = (0, 0, -t)
+        tx -= motor_arm_m * dy * t
+        ty += motor_arm_m * dx * t
+        tz += MOTOR_SPIN_CCW[i] * k_yaw_m * t
+    return (tx, ty, tz)

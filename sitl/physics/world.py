@@ -1,0 +1,531 @@
+"""The simulated world: vehicle, arm, target, ground, air and sensors, advanced one fixed physics step at a time.
+
+Frames: local NED (origin at home on the ground, down = 0 is the ground plane), body FRD, quaternion
+(w, x, y, z) body -> NED. Per step: the motor lag and the servo advance with their inputs held, the
+environment is evaluated at the vehicle, the rigid body takes one RK4 step (contact forces are evaluated
+inside every stage, stick anchors held), then the contacts are committed, crashes checked and the
+sensors sample. After a crash the state is frozen (time still advances) so callers see it.
+
+Forces: gravity, rotor thrusts along -z_B, quadratic drag on the air-relative velocity, the target's
+reaction at the arm tip, the ground at the four feet, the paper's disturbance (optional) and an
+external disturbance force. Torques: rotor moments (X geometry) and yaw reactions, the tip's and feet's
+contact moments about the centre of mass, the arm joint's reaction (+I_arm delta'' about y_B, see
+`arm.py`), the external disturbance torque, and the gyroscopic -omega x I omega. The arm's mass is
+lumped into the body (its shift of the centre of mass and its weight moment are neglected).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Sequence
+
+import numpy as np
+
+from companion.control.frames import quat_from_euler
+from companion.control.params import param, validate
+from sitl.physics.arm import ArmServo, joint_reaction_torque_y, tip_position_frd, tip_velocity_frd
+from sitl.physics.contact import NO_CONTACT, FrictionPoint, PointContact, TargetParams
+from sitl.physics.environment import Environment, FanParams, PaperDisturbanceParams, WindParams
+from sitl.physics.presets import Preset, as_vec3, check_bool
+from sitl.physics.rigid_body import rigid_body_derivative, rk4_step
+from sitl.physics.rotors import MOTOR_DIRECTIONS_FRD, Rotors, rotor_body_torque
+from sitl.physics.sensors import Sensors
+from sitl.physics.types import AttitudeSample, ContactState, LoadCellSample, PositionSample, Vec3, WorldState
+
+_NO_CONTACT_STATE = ContactState(False, 0.0, 0.0, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), False)
+_GROUND_NORMAL_NED = (0.0, 0.0, -1.0)  # out of the ground = up
+_CONTACT_MARGIN_M = 0.1  # contacts are evaluated only when their point could be this close to the plane
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class WorldScenario:
+    """Everything about a run that is not the vehicle: target, air, disturbances, initial state, model errors."""
+
+    target: TargetParams = dataclasses.field(default_factory=TargetParams)
+    wind: WindParams = dataclasses.field(default_factory=WindParams)
+    fan: FanParams = dataclasses.field(default_factory=FanParams)
+    paper_disturbance: PaperDisturbanceParams = dataclasses.field(default_factory=PaperDisturbanceParams)
+    load_cell_fitted: bool = False
+    # True: resting on the ground (on its feet, spring settled) at the north/east of initial_pos_ned_m,
+    # with the yaw of initial_euler_frd_rad (its roll and pitch must then be 0)
+    initial_on_ground: bool = True
+    initial_pos_ned_m: Vec3 = (0.0, 0.0, 0.0)
+    initial_vel_ned_m_s: Vec3 = (0.0, 0.0, 0.0)
+    initial_euler_frd_rad: Vec3 = (0.0, 0.0, 0.0)  # roll, pitch, yaw (FRD, ZYX)
+    initial_arm_rad: float = param(0.0, unit="rad", min=-math.pi, max=math.pi, doc="joint angle at t = 0 (rest)")
+    initial_motor_pwm_us: float = param(
+        1000.0, unit="us", min=0.0, max=2500.0, doc="motors already spinning at this PWM at t = 0 (1000 = stopped)"
+    )
+    thrust_error_fraction: float = param(
+        0.0, unit="-", min=-0.5, max=1.0, doc="real rotor thrust_max = preset * (1 + this): thrust-model error"
+    )
+    mass_error_fraction: float = param(
+        0.0, unit="-", min=-0.5, max=1.0, doc="real mass = preset * (1 + this) (inertia unchanged)"
+    )
+    # TEST ONLY: hold the attitude fixed (rates zero) so closed forms of held pitch and thrust can be checked
+    lock_attitude: bool = False
+
+    def __post_init__(self) -> None:
+        for name in ("load_cell_fitted", "initial_on_ground", "lock_attitude"):
+            check_bool("WorldScenario", name, getattr(self, name))
+        for name in ("initial_pos_ned_m", "initial_vel_ned_m_s", "initial_euler_frd_rad"):
+            object.__setattr__(self, name, as_vec3("WorldScenario", name, getattr(self, name)))
+        validate(self)
+        if self.initial_on_ground and (self.initial_euler_frd_rad[0] != 0.0 or self.initial_euler_frd_rad[1] != 0.0):
+            raise ValueError(
+                f"WorldScenario.initial_euler_frd_rad = {self.initial_euler_frd_rad!r}: roll and pitch must be 0 "
+                "when initial_on_ground is true"
+            )
+
+
+class World:
+    """One simulated UAM in its world. Deterministic for a given preset, scenario, seed and input sequence."""
+
+    def __init__(self, preset: Preset, scenario: WorldScenario, seed: int) -> None:
+        self.preset = preset
+        self.scenario = scenario
+        self.physics_step_s: float = preset.physics_step_s
+        dt = self.physics_step_s
+        seqs = np.random.SeedSequence(seed).spawn(6)
+        rngs = [np.random.Generator(np.random.PCG64(sq)) for sq in seqs]
+
+        body, gear, arm, aero = preset.body, preset.gear, preset.arm, preset.aero
+        self.mass_kg = body.mass_kg * (1.0 + scenario.mass_error_fraction)
+        self._inertia = (body.ixx_kg_m2, body.iyy_kg_m2, body.izz_kg_m2)
+        self._g = body.gravity_m_s2
+        self._lock = scenario.lock_attitude
+        half_rho = 0.5 * aero.air_density_kg_m3
+        self._kd = (
+            half_rho * aero.drag_cd_x * aero.drag_area_x_m2,
+            half_rho * aero.drag_cd_y * aero.drag_area_y_m2,
+            half_rho * aero.drag_cd_z * aero.drag_area_z_m2,
+        )
+        self._motor_arm = preset.rotors.motor_arm_m
+        self._k_yaw = preset.rotors.motor_yaw_torque_per_thrust_m
+        self.rotors = Rotors(
+            preset.rotors,
+            preset.rotors.motor_thrust_max_n * (1.0 + scenario.thrust_error_fraction),
+            dt,
+            scenario.initial_motor_pwm_us,
+        )
+        self.servo = ArmServo(arm, dt, scenario.initial_arm_rad)
+        self._arm_len = arm.arm_length_m
+        self._arm_off = arm.arm_base_offset_m
+        self._arm_inertia = arm.arm_inertia_about_joint_kg_m2
+
+        tg = scenario.target
+        self._target_point = tg.point_ned_m
+        self._target: FrictionPoint | None = None
+        if tg.enabled:
+            self._target = FrictionPoint(
+                tg.point_ned_m,
+                tg.normal_ned(),
+                tg.stiffness_n_m,
+                tg.damping_n_s_m,
+                tg.tangential_stiffness_n_m,
+                tg.tangential_damping_n_s_m,
+                tg.mu,
+            )
+        self._feet_frd: tuple[Vec3, ...] = tuple(
+            (sx * gear.gear_foot_x_m, sy * gear.gear_foot_y_m, gear.gear_height_m)
+            for sx, sy in ((1.0, 1.0), (1.0, -1.0), (-1.0, 1.0), (-1.0, -1.0))
+        )
+        self._feet = [
+            FrictionPoint(
+                (0.0, 0.0, 0.0),
+                _GROUND_NORMAL_NED,
+                gear.ground_stiffness_n_m,
+                gear.ground_damping_n_s_m,
+                gear.ground_tangential_stiffness_n_m,
+                gear.ground_tangential_damping_n_s_m,
+                gear.ground_mu,
+            )
+            for _ in range(4)
+        ]
+        self._ground_law = (
+            gear.ground_stiffness_n_m,
+            gear.ground_damping_n_s_m,
+            gear.ground_tangential_stiffness_n_m,
+            gear.ground_tangential_damping_n_s_m,
+            gear.ground_mu,
+        )
+        self._foot_reach = math.sqrt(gear.gear_foot_x_m**2 + gear.gear_foot_y_m**2 + gear.gear_height_m**2)
+        self._tip_reach = arm.arm_length_m + arm.arm_base_offset_m
+        self._crash_speed = gear.crash_touchdown_speed_m_s
+        self._cos_tilt_limit = math.cos(math.radians(gear.crash_tilt_deg))
+        self._body_radius = gear.body_crash_radius_m
+
+        # initial state
+        pos = scenario.initial_pos_ned_m
+        if scenario.initial_on_ground:
+            # feet compressed by the static load so the vehicle starts at rest
+            sink = self.mass_kg * self._g / (4.0 * gear.ground_stiffness_n_m)
+            pos = (pos[0], pos[1], -gear.gear_height_m + sink)
+        q0 = quat_from_euler(scenario.initial_euler_frd_rad)
+        v0 = scenario.initial_vel_ned_m_s
+        self._s: list[float] = [*pos, *v0, *q0, 0.0, 0.0, 0.0]
+        self._step_count = 0
+        self._time_s = 0.0
+
+        # per-step held inputs
+        self._thrust_total = 0.0
+        self._rotor_torque = (0.0, 0.0, 0.0)
+        self._wind = (0.0, 0.0, 0.0)
+        self._ext_force = (0.0, 0.0, 0.0)
+        self._ext_torque = (0.0, 0.0, 0.0)
+        self._dist_force = (0.0, 0.0, 0.0)
+        self._dist_torque = (0.0, 0.0, 0.0)
+        self._tip_b: Vec3 = (0.0, 0.0, 0.0)
+        self._tip_rate_b: Vec3 = (0.0, 0.0, 0.0)
+        self._joint_torque = 0.0
+        self._tip_active = False
+        self._ground_active = False
+        self._hold_inputs()
+
+        self.env = Environment(
+            scenario.wind,
+            scenario.fan,
+            scenario.paper_disturbance,
+            tg.azimuth_rad,
+            dt,
+            rngs[0],
+            rngs[1],
+            rngs[2],
+        )
+        self._tip_contact: PointContact = NO_CONTACT
+        self._contact_state = _NO_CONTACT_STATE
+        self._feet_contact = [NO_CONTACT] * 4
+        self._on_ground = False
+        self._commit_contacts()
+        self.crashed = False
+        self.crash_reason: str | None = None
+        s = self._s
+        self.sensors = Sensors(
+            preset.sensors,
+            scenario.load_cell_fitted,
+            rngs[3],
+            rngs[4],
+            rngs[5],
+            (s[6], s[7], s[8], s[9]),
+            (s[10], s[11], s[12]),
+            (s[0], s[1], s[2]),
+            (s[3], s[4], s[5]),
+            self._axial_force(),
+        )
+
+    # ------------------------------------------------------------------ per-step inputs
+    def _hold_inputs(self) -> None:
+        """Inputs held over the coming step: thrust, rotor torque, arm geometry and reaction, active contacts."""
+        th = self.rotors.thrusts_n
+        self._thrust_total = th[0] + th[1] + th[2] + th[3]
+        self._rotor_torque = rotor_body_torque(th, self._motor_arm, self._k_yaw)
+        sv = self.servo
+        self._tip_b = tip_position_frd(sv.angle_rad, self._arm_len, self._arm_off)
+        self._tip_rate_b = tip_velocity_frd(sv.angle_rad, sv.rate_rad_s, self._arm_len)
+        self._joint_torque = joint_reaction_torque_y(self._arm_inertia, sv.accel_rad_s2)
+        s = self._s
+        tgt = self._target
+        self._tip_active = tgt is not None and tgt.signed_distance(s[0], s[1], s[2]) < (
+            self._tip_reach + _CONTACT_MARGIN_M
+        )
+        self._ground_active = s[2] > -(self._foot_reach + _CONTACT_MARGIN_M)
+
+    # ------------------------------------------------------------------ dynamics
+    def _deriv(self, s: list[float]) -> list[float]:
+        qw, qx, qy, qz = s[6], s[7], s[8], s[9]
+        wp, wq, wr = s[10], s[11], s[12]
+        # body FRD -> NED rotation
+        r00 = 1.0 - 2.0 * (qy * qy + qz * qz)
+        r01 = 2.0 * (qx * qy - qw * qz)
+        r02 = 2.0 * (qx * qz + qw * qy)
+        r10 = 2.0 * (qx * qy + qw * qz)
+        r11 = 1.0 - 2.0 * (qx * qx + qz * qz)
+        r12 = 2.0 * (qy * qz - qw * qx)
+        r20 = 2.0 * (qx * qz - qw * qy)
+        r21 = 2.0 * (qy * qz + qw * qx)
+        r22 = 1.0 - 2.0 * (qx * qx + qy * qy)
+        vn, ve, vd = s[3], s[4], s[5]
+        # air-relative velocity in the body frame, quadratic drag per axis
+        an, ae, ad = vn - self._wind[0], ve - self._wind[1], vd - self._wind[2]
+        ub = r00 * an + r10 * ae + r20 * ad
+        vb = r01 * an + r11 * ae + r21 * ad
+        wb = r02 * an + r12 * ae + r22 * ad
+        kd = self._kd
+        fbx = -kd[0] * abs(ub) * ub
+        fby = -kd[1] * abs(vb) * vb
+        fbz = -kd[2] * abs(wb) * wb - self._thrust_total
+        ef, df = self._ext_force, self._dist_force
+        fn_ = r00 * fbx + r01 * fby + r02 * fbz + ef[0] + df[0]
+        fe_ = r10 * fbx + r11 * fby + r12 * fbz + ef[1] + df[1]
+        fd_ = r20 * fbx + r21 * fby + r22 * fbz + ef[2] + df[2]
+        rt, et, dt_ = self._rotor_torque, self._ext_torque, self._dist_torque
+        tx = rt[0] + et[0] + dt_[0]
+        ty = rt[1] + et[1] + dt_[1] + self._joint_torque
+        tz = rt[2] + et[2] + dt_[2]
+        if self._tip_active:
+            fp = self._target
+            rx, ry, rz = self._tip_b
+            pn = s[0] + r00 * rx + r01 * ry + r02 * rz
+            pe = s[1] + r10 * rx + r11 * ry + r12 * rz
+            pd = s[2] + r20 * rx + r21 * ry + r22 * rz
+            if fp.signed_distance(pn, pe, pd) < 0.0:  # type: ignore[union-attr]
+                # tip velocity: v + R (omega x r + r'), r' from the joint's motion
+                rdx, rdy, rdz = self._tip_rate_b
+                cx = wq * rz - wr * ry + rdx
+                cy = wr * rx - wp * rz + rdy
+                cz = wp * ry - wq * rx + rdz
+                fx, fy, fz = fp.force(  # type: ignore[union-attr]
+                    pn,
+                    pe,
+                    pd,
+                    vn + r00 * cx + r01 * cy + r02 * cz,
+                    ve + r10 * cx + r11 * cy + r12 * cz,
+                    vd + r20 * cx + r21 * cy + r22 * cz,
+                )
+                fn_ += fx
+                fe_ += fy
+                fd_ += fz
+                # moment about the centre of mass, in the body frame
+                bx = r00 * fx + r10 * fy + r20 * fz
+                by = r01 * fx + r11 * fy + r21 * fz
+                bz = r02 * fx + r12 * fy + r22 * fz
+                tx += ry * bz - rz * by
+                ty += rz * bx - rx * bz
+                tz += rx * by - ry * bx
+        if self._ground_active:
+            # the ground plane is down = 0 with normal up: the same law as FrictionPoint, written out for speed
+            gk, gc, gkt, gct, gmu = self._ground_law
+            for foot, (rx, ry, rz) in zip(self._feet, self._feet_frd, strict=True):
+                pd = s[2] + r20 * rx + r21 * ry + r22 * rz
+                if pd <= 0.0:
+                    continue
+                pn = s[0] + r00 * rx + r01 * ry + r02 * rz
+                pe = s[1] + r10 * rx + r11 * ry + r12 * rz
+                cx = wq * rz - wr * ry
+                cy = wr * rx - wp * rz
+                cz = wp * ry - wq * rx
+                un = vn + r00 * cx + r01 * cy + r02 * cz
+                ue = ve + r10 * cx + r11 * cy + r12 * cz
+                ud = vd + r20 * cx + r21 * cy + r22 * cz
+                fz = gk * pd + gc * ud
+                if fz < 0.0:
+                    fz = 0.0
+                a = foot.anchor
+                dn, de = (0.0, 0.0) if a is None else (pn - a[0], pe - a[1])
+                fx = -gkt * dn - gct * un
+                fy = -gkt * de - gct * ue
+                trial = math.sqrt(fx * fx + fy * fy)
+                cap = gmu * fz
+                if trial > cap:
+                    sc = cap / trial
+                    fx *= sc
+                    fy *= sc
+                fz = -fz  # the normal force points up (-down)
+                fn_ += fx
+                fe_ += fy
+                fd_ += fz
+                bx = r00 * fx + r10 * fy + r20 * fz
+                by = r01 * fx + r11 * fy + r21 * fz
+                bz = r02 * fx + r12 * fy + r22 * fz
+                tx += ry * bz - rz * by
+                ty += rz * bx - rx * bz
+                tz += rx * by - ry * bx
+        return rigid_body_derivative(s, (fn_, fe_, fd_), (tx, ty, tz), self.mass_kg, self._inertia, self._g, self._lock)
+
+    def _point_kinematics(
+        self, rb: Vec3, rdot_b: Vec3, rot: tuple[Vec3, Vec3, Vec3] | None = None
+    ) -> tuple[Vec3, Vec3]:
+        """Position and velocity (NED) of a body point at `rb` moving at `rdot_b` in the body frame
+        (`rot`: the current body -> NED rotation, if already computed)."""
+        s = self._s
+        (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = _rotation(s) if rot is None else rot
+        wp, wq, wr = s[10], s[11], s[12]
+        rx, ry, rz = rb
+        cx = wq * rz - wr * ry + rdot_b[0]
+        cy = wr * rx - wp * rz + rdot_b[1]
+        cz = wp * ry - wq * rx + rdot_b[2]
+        p = (
+            s[0] + r00 * rx + r01 * ry + r02 * rz,
+            s[1] + r10 * rx + r11 * ry + r12 * rz,
+            s[2] + r20 * rx + r21 * ry + r22 * rz,
+        )
+        v = (
+            s[3] + r00 * cx + r01 * cy + r02 * cz,
+            s[4] + r10 * cx + r11 * cy + r12 * cz,
+            s[5] + r20 * cx + r21 * cy + r22 * cz,
+        )
+        return p, v
+
+    def _commit_contacts(self) -> None:
+        """Evaluate the contacts at the current state, update the stick anchors and record the contact state."""
+        tgt = self._target
+        if tgt is not None and (self._tip_active or tgt.anchor is not None or self._contact_state.in_contact):
+            p, v = self._point_kinematics(self._tip_b, self._tip_rate_b)
+            c = tgt.commit(*p, *v)
+            self._tip_contact = c
+            if c.in_contact:
+                fr = c.friction_on_point_ned_n
+                ft = (-fr[0], -fr[1], -fr[2])
+                fn = c.normal_force_n
+                tot = (ft[0] - fn * tgt.nx, ft[1] - fn * tgt.ny, ft[2] - fn * tgt.nz)
+                self._contact_state = ContactState(True, c.penetration_m, fn, ft, tot, c.slipping)
+            else:
+                self._contact_state = _NO_CONTACT_STATE
+        if self._ground_active or self._on_ground:
+            zero = (0.0, 0.0, 0.0)
+            rot = _rotation(self._s)
+            for i, (foot, rb) in enumerate(zip(self._feet, self._feet_frd, strict=True)):
+                p, v = self._point_kinematics(rb, zero, rot)
+                self._feet_contact[i] = foot.commit(*p, *v)
+            fc = self._feet_contact
+            self._on_ground = fc[0].in_contact or fc[1].in_contact or fc[2].in_contact or fc[3].in_contact
+
+    def _axial_force(self) -> float:
+        """Force the tip exerts on the target along the arm (N, positive = pushing)."""
+        c = self._contact_state
+        if not c.in_contact:
+            return 0.0
+        rot = _rotation(self._s)
+        d = self.servo.angle_rad
+        ax, az = math.cos(d), math.sin(d)
+        f = c.force_on_target_ned_n
+        return sum(f[i] * (rot[i][0] * ax + rot[i][2] * az) for i in range(3))
+
+    def _check_crash(self) -> None:
+        s = self._s
+        if not math.isfinite(sum(s)):
+            self._crash("numerical divergence (non-finite state)")
+            return
+        if self._on_ground:
+            if s[5] > self._crash_speed:
+                self._crash(f"touchdown at {s[5]:.2f} m/s (limit {self._crash_speed:g} m/s)")
+                return
+            cos_tilt = 1.0 - 2.0 * (s[7] * s[7] + s[8] * s[8])
+            if cos_tilt < self._cos_tilt_limit:
+                tilt = math.degrees(math.acos(max(-1.0, min(1.0, cos_tilt))))
+                self._crash(f"ground contact at {tilt:.1f} deg tilt (limit {self.preset.gear.crash_tilt_deg:g} deg)")
+                return
+        tgt = self._target
+        if tgt is not None and self._tip_active:
+            dist = tgt.signed_distance(s[0], s[1], s[2])
+            if dist < self._body_radius:
+                self._crash(f"body hit the target ({dist:.3f} m from the plane, limit {self._body_radius:g} m)")
+                return
+            # rotor hubs: distance = centre's + (R h) . n = centre's + h . (R^T n)
+            rot = _rotation(s)
+            nbx = rot[0][0] * tgt.nx + rot[1][0] * tgt.ny + rot[2][0] * tgt.nz
+            nby = rot[0][1] * tgt.nx + rot[1][1] * tgt.ny + rot[2][1] * tgt.nz
+            for i, (dx, dy) in enumerate(MOTOR_DIRECTIONS_FRD):
+                if dist + self._motor_arm * (dx * nbx + dy * nby) < 0.0:
+                    self._crash(f"rotor {i + 1} hit the target")
+                    return
+
+    def _crash(self, reason: str) -> None:
+        self.crashed = True
+        self.crash_reason = reason
+        # frozen: nothing moves any more
+        self._s[3:6] = [0.0, 0.0, 0.0]
+        self._s[10:13] = [0.0, 0.0, 0.0]
+
+    # ------------------------------------------------------------------ public API
+    def step(self, motor_pwm_us: Sequence[float], servo_angle_cmd_rad: float) -> None:
+        """Advance one physics step (`physics_step_s`) with the motor PWMs (us, motors 1..4) and the servo's
+        commanded joint angle (rad, positive = tip down) held over it."""
+        if self.crashed:
+            self._advance_time()
+            return
+        dt = self.physics_step_s
+        self.rotors.update(motor_pwm_us)
+        self.servo.update(float(servo_angle_cmd_rad))
+        s = self._s
+        self.env.update(self._time_s, (s[0], s[1], s[2]))
+        self._wind = self.env.wind_ned_m_s
+        if self.scenario.paper_disturbance.scale > 0.0:
+            dp, da = self.env.paper_accel_ned_m_s2, self.env.paper_ang_accel_frd_rad_s2
+            m, (ixx, iyy, izz) = self.mass_kg, self._inertia
+            self._dist_force = (-m * dp[0], -m * dp[1], -m * dp[2])
+            self._dist_torque = (-ixx * da[0], -iyy * da[1], -izz * da[2])
+        self._hold_inputs()
+        self._s = rk4_step(s, dt, self._deriv)
+        self._commit_contacts()
+        self._check_crash()
+        self._advance_time()
+
+    def _advance_time(self) -> None:
+        self._step_count += 1
+        self._time_s = self._step_count * self.physics_step_s
+        s = self._s
+        t = self._time_s
+        self.sensors.update(
+            t,
+            (s[6], s[7], s[8], s[9]),
+            (s[10], s[11], s[12]),
+            (s[0], s[1], s[2]),
+            (s[3], s[4], s[5]),
+            self._axial_force() if self.sensors.load_cell_due(t) else None,
+        )
+
+    @property
+    def time_s(self) -> float:
+        return self._time_s
+
+    def state(self) -> WorldState:
+        """The true state now (ground truth)."""
+        s = self._s
+        rot = _rotation(s)
+        if self.crashed:
+            sf = (0.0, 0.0, -self._g)
+        else:
+            d = self._deriv(s)
+            a = (d[3], d[4], d[5] - self._g)  # specific force = acceleration minus gravity
+            sf = tuple(rot[0][i] * a[0] + rot[1][i] * a[1] + rot[2][i] * a[2] for i in range(3))
+        tip, _ = self._point_kinematics(self._tip_b, (0.0, 0.0, 0.0))
+        th = self.rotors.thrusts_n
+        return WorldState(
+            time_s=self._time_s,
+            pos_ned_m=(s[0], s[1], s[2]),
+            vel_ned_m_s=(s[3], s[4], s[5]),
+            q_wxyz=(s[6], s[7], s[8], s[9]),
+            omega_frd_rad_s=(s[10], s[11], s[12]),
+            specific_force_frd_m_s2=sf,  # type: ignore[arg-type]
+            motor_thrust_n=(th[0], th[1], th[2], th[3]),
+            arm_joint_rad=self.servo.angle_rad,
+            arm_joint_rate_rad_s=self.servo.rate_rad_s,
+            tip_pos_ned_m=tip,
+            contact=self._contact_state,
+            on_ground=self._on_ground,
+            crashed=self.crashed,
+            crash_reason=self.crash_reason,
+        )
+
+    def attitude_sample(self) -> AttitudeSample:
+        return self.sensors.attitude()
+
+    def position_sample(self) -> PositionSample:
+        return self.sensors.position()
+
+    def load_cell_sample(self) -> LoadCellSample | None:
+        return self.sensors.load_cell()
+
+    def set_target_offset(self, offset_ned_m: Vec3) -> None:
+        """Move the target plane by `offset_ned_m` from its scenario point (the tip has to re-stick)."""
+        if self._target is not None:
+            o = as_vec3("set_target_offset", "offset_ned_m", offset_ned_m)
+            p = self._target_point
+            self._target.move((p[0] + o[0], p[1] + o[1], p[2] + o[2]))
+
+    def set_disturbance(self, force_ned_n: Vec3, torque_frd_n_m: Vec3) -> None:
+        """An external disturbance force (NED, N, at the centre of mass) and torque (body FRD, N m), held
+        until changed."""
+        self._ext_force = as_vec3("set_disturbance", "force_ned_n", force_ned_n)
+        self._ext_torque = as_vec3("set_disturbance", "torque_frd_n_m", torque_frd_n_m)
+
+
+def _rotation(s: list[float]) -> tuple[Vec3, Vec3, Vec3]:
+    qw, qx, qy, qz = s[6], s[7], s[8], s[9]
+    return (
+        (1.0 - 2.0 * (qy * qy + qz * qz), 2.0 * (qx * qy - qw * qz), 2.0 * (qx * qz + qw * qy)),
+        (2.0 * (qx * qy + qw * qz), 1.0 - 2.0 * (qx * qx + qz * qz), 2.0 * (qy * qz - qw * qx)),
+        (2.0 * (qx * qz - qw * qy), 2.0 * (qy * qz + qw * qx), 1.0 - 2.0 * (qx * qx + qy * qy)),
+    )
