@@ -26,6 +26,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     paper.add_arguments(p)
     p.set_defaults(func=paper.main)
+    from sitl import app as sitl_app
+
+    s = sub.add_parser(
+        "sitl", help="MAVLink-speaking UAM simulator with ArduPilot or PX4 emulation", description=sitl_app.DESCRIPTION
+    )
+    sitl_app.add_arguments(s)
+    s.set_defaults(func=sitl_app.main)
     b = sub.add_parser("bench", help="benchmarks that print figures", description=bench.DESCRIPTION)
     bench.add_arguments(b)
     return parser

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import collections
 import dataclasses
+import fcntl
 import hashlib
 import logging
 import os
@@ -108,6 +109,7 @@ def load_signing_key(path: Path) -> bytes:
 class LinkStats:
     rx_messages: int = 0
     tx_messages: int = 0
+    tx_dropped: int = 0
     rx_bad: int = 0
     rejected_signing: int = 0
     bad_reasons: collections.Counter = dataclasses.field(default_factory=collections.Counter)
@@ -135,6 +137,12 @@ class Endpoint:
         except Exception as exc:  # pymavlink raises plain exceptions for bad addresses/devices
             raise OSError(f"cannot open endpoint {spec}: {exc}") from exc
         self.conn.mav.robust_parsing = True
+        if spec.kind == "serial":
+            # a UART whose reader stalls must drop output, not block the simulator
+            # (pyserial leaves the descriptor blocking, so make it non-blocking here)
+            fd = self.conn.port.fileno()
+            fcntl.fcntl(fd, fcntl.F_SETFL, fcntl.fcntl(fd, fcntl.F_GETFL) | os.O_NONBLOCK)
+            self.conn.mav.file = _NonBlockingSerial(self.conn, self.stats)
         if signing_key is not None:
             self.conn.setup_signing(
                 signing_key,
@@ -208,6 +216,28 @@ class Endpoint:
             self.conn.close()
         except OSError:
             pass
+
+
+class _NonBlockingSerial:
+    """What pymavlink's encoder writes to for a serial endpoint: drops a frame the device cannot take."""
+
+    def __init__(self, conn: Any, stats: LinkStats) -> None:
+        self._conn, self._stats = conn, stats
+        self._fd = conn.port.fileno()
+
+    def write(self, buf: bytes) -> None:
+        # os.write, not pyserial's write: on a full non-blocking port pyserial retries EAGAIN forever
+        try:
+            n = os.write(self._fd, bytes(buf))
+        except BlockingIOError:
+            self._stats.tx_dropped += 1
+            return
+        except OSError as exc:
+            self._stats.tx_dropped += 1
+            log.debug("serial %s: write failed: %s", self._conn.device, exc)
+            return
+        if n < len(buf):
+            self._stats.tx_dropped += 1  # the tail of this frame was lost, as on an overrun UART
 
 
 def mav_name(msg_id: int) -> str:

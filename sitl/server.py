@@ -115,6 +115,7 @@ class SitlServer:
         self._next_stats_log = STATS_LOG_PERIOD_S
         self._logged_bad = [0] * len(self._links)
         self._last = None  # last TickOutput
+        self._setpoints_pending = 0  # lockstep: SET_ATTITUDE_TARGETs received, not yet paid for in time
 
     # -- lifecycle -------------------------------------------------------------------------------
     def __enter__(self) -> SitlServer:
@@ -188,6 +189,8 @@ class SitlServer:
                 replies = self.flavour.handle_message(self.sim_time_s, msg, ep.link)
                 self._send(replies)
                 handled += 1
+                if msg.get_type() == "SET_ATTITUDE_TARGET":
+                    self._setpoints_pending += 1
         self._log_stats()
         return handled
 
@@ -220,17 +223,27 @@ class SitlServer:
         guard_deadline = wall0 + clock.lockstep_guard_s
         while not self._stop and (end is None or self.sim_time_s < end - 1e-12):
             if clock.lockstep:
-                wall = time.monotonic()
-                self.poll(max(0.0, min(0.005, guard_deadline - wall)))
-                if self.flavour.setpoint_received() or time.monotonic() >= guard_deadline:
+                # every SET_ATTITUDE_TARGET (accepted by the flight controller or not: it is the client's
+                # clock tick) buys one control period; the guard keeps time moving without a client
+                if self._setpoints_pending == 0:
+                    self.poll(max(0.0, min(0.005, guard_deadline - time.monotonic())))
+                if self._setpoints_pending > 0:
+                    self._setpoints_pending -= 1
+                    self.advance(clock.control_period_s)
+                    self.poll(0.0)
+                    guard_deadline = time.monotonic() + clock.lockstep_guard_s
+                elif time.monotonic() >= guard_deadline:
                     self.advance(clock.control_period_s)
                     guard_deadline = time.monotonic() + clock.lockstep_guard_s
             else:
                 target = (time.monotonic() - wall0) * clock.speedup
                 behind = target - self.sim_time_s
                 if behind >= step_s:
-                    # catch up in slices so input is still read often
-                    for _ in range(min(int(behind / step_s), 20)):
+                    # catch up in slices so input is still read often; never past the duration
+                    n = min(int(behind / step_s), 20)
+                    if end is not None:
+                        n = min(n, max(1, round((end - self.sim_time_s) / step_s)))
+                    for _ in range(n):
                         self.step()
                     self.poll(0.0)
                 else:
