@@ -26,6 +26,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     c.add_argument("--method", choices=("rbfnn", "ngftsmc"), default="rbfnn", help="controller (default rbfnn)")
     c.add_argument("--json", action="store_true", help="print the figures as JSON")
     c.set_defaults(func=bench_control_main)
+    s = sub.add_parser(
+        "sitl",
+        help="real-time factor of `uam sitl` in lockstep over MAVLink on loopback",
+        description="Start `uam sitl --lockstep` (1 kHz physics) as its own process, fly it from a pymavlink client "
+        "sending one SET_ATTITUDE_TARGET per 10 ms of simulation time (100 Hz setpoints, ATTITUDE streamed at 100 "
+        "Hz): arm, climb, hover. Prints simulation time over wall time. Goal: at least 20x.",
+    )
+    s.add_argument("--sim-seconds", type=float, default=20.0, help="simulation time to fly (default 20 s)")
+    s.add_argument("--json", action="store_true", help="print the figures as JSON")
+    s.set_defaults(func=bench_sitl_main)
 
 
 def bench_control(steps: int, method: str = "rbfnn", warmup: int = 2000) -> dict[str, Any]:
@@ -91,4 +101,61 @@ def bench_control_main(args: argparse.Namespace) -> int:
             f"mean {res['step_mean_us']:.1f} us   {res['steps_per_s']:.0f} steps/s"
         )
         print(f"  goal: median <= {res['goal_median_us']:.0f} us: {'met' if res['goal_met'] else 'MISSED'}")
+    return 0
+
+
+def bench_sitl(sim_seconds: float) -> dict[str, Any]:
+    from sitl.loopback import Client, Flight, free_udp_port, sitl_process
+
+    port = free_udp_port()
+    with sitl_process(["--mavlink", f"udpin:127.0.0.1:{port}", "--lockstep", "--arming-settle-s", "0"], 1.0):
+        client = Client(port)
+        try:
+            client.heartbeat()
+            pilot = Flight(client)
+            if pilot.wait("HEARTBEAT") is None:
+                raise RuntimeError("uam sitl did not answer")
+            for msg_id, interval_us in ((30, 10000), (32, 20000), (36, 100000)):
+                client.set_interval(msg_id, interval_us)
+            client.command(176, 1, 20)  # GUIDED_NOGPS
+            client.mav.param_set_send(1, 1, b"GUID_OPTIONS", 8.0, 6)
+            client.command(400, 1)  # arm
+            pilot.thrust = 0.5
+            t0_sim, t0_wall = pilot.sim_s(), time.monotonic()
+            pilot.run(3.0)  # spool-up and climb
+            pilot.run(sim_seconds - 3.0, hold_climb_m_s=0.0)
+            sim = pilot.sim_s() - t0_sim
+            wall = time.monotonic() - t0_wall
+            airborne = pilot.alt_m > 0.5
+        finally:
+            client.close()
+    return {
+        "sim_time_s": sim,
+        "wall_time_s": wall,
+        "real_time_factor": sim / wall,
+        "physics_rate_hz": 1000.0,
+        "setpoint_rate_hz": 100.0,
+        "airborne": airborne,
+        "goal_real_time_factor": 20.0,
+        "goal_met": sim / wall >= 20.0,
+    }
+
+
+def bench_sitl_main(args: argparse.Namespace) -> int:
+    if not (math.isfinite(args.sim_seconds) and 5.0 <= args.sim_seconds <= 600.0):
+        print(f"uam bench sitl: --sim-seconds = {args.sim_seconds}; allowed: [5, 600]", file=sys.stderr)
+        return 2
+    res = bench_sitl(args.sim_seconds)
+    if args.json:
+        print(json.dumps(res, indent=2))
+    else:
+        print(
+            f"uam sitl, lockstep, 1 kHz physics, 100 Hz setpoints over loopback UDP: {res['sim_time_s']:.1f} s "
+            f"simulated in {res['wall_time_s']:.2f} s wall"
+        )
+        print(
+            f"  real-time factor {res['real_time_factor']:.1f}x "
+            f"(goal >= {res['goal_real_time_factor']:.0f}x: {'met' if res['goal_met'] else 'MISSED'}); "
+            f"vehicle {'airborne' if res['airborne'] else 'NOT airborne'}"
+        )
     return 0

@@ -121,3 +121,65 @@ class Client:
 
     def attitude_target(self, q_wxyz: Sequence[float], thrust: float, type_mask: int = 7) -> None:
         self.mav.set_attitude_target_send(self.last_boot_ms, 1, 1, type_mask, list(q_wxyz), 0.0, 0.0, 0.0, thrust)
+
+
+class Flight:
+    """A lockstep pilot: one SET_ATTITUDE_TARGET per 10 ms of simulation time seen (or per 50 ms of wall
+    silence), holding `q`/`thrust`; records every message but the 100 Hz ground truth with its sim time."""
+
+    def __init__(self, client: Client) -> None:
+        self.c = client
+        self.q = (1.0, 0.0, 0.0, 0.0)
+        self.thrust = 0.0
+        self.type_mask = 7
+        self.log: list[tuple[float, Any]] = []  # (sim s, msg)
+        self.alt_m = 0.0
+        self.vz_up = 0.0
+        self.attitude: Any = None
+        self._sent_ms = -1
+
+    def _send(self) -> None:
+        self._sent_ms = self.c.last_boot_ms
+        self.c.attitude_target(self.q, self.thrust, self.type_mask)
+
+    def sim_s(self) -> float:
+        return self.c.last_boot_ms / 1000.0
+
+    def tick(self) -> None:
+        msg = self.c.recv(0.05)
+        if msg is None:
+            self._send()
+            return
+        t = msg.get_type()
+        if t not in ("NAMED_VALUE_FLOAT", "DEBUG_VECT"):
+            self.log.append((self.sim_s(), msg))
+        if t == "ATTITUDE":
+            self.attitude = msg
+        # one setpoint per 10 ms of simulation time seen (the lockstep period)
+        if self.c.last_boot_ms >= self._sent_ms + 10:
+            self._send()
+        if t == "LOCAL_POSITION_NED":
+            self.alt_m, self.vz_up = -msg.z, -msg.vz
+
+    def run(self, sim_s: float, hold_climb_m_s: float | None = None, hover: float = 0.37) -> None:
+        end = self.sim_s() + sim_s
+        wall_end = time.monotonic() + 60.0
+        while self.sim_s() < end and time.monotonic() < wall_end:
+            if hold_climb_m_s is not None:  # a P loop on climb rate, as the reference client flew
+                self.thrust = min(0.8, max(0.1, hover + 0.15 * (hold_climb_m_s - self.vz_up)))
+            self.tick()
+
+    def wait(self, mtype: str, cond: Any = None, timeout_s: float = 20.0) -> Any:
+        """Tick until a message of `mtype` (satisfying `cond`) arrives; None after `timeout_s` wall."""
+        n = len(self.log)
+        end = time.monotonic() + timeout_s
+        while time.monotonic() < end:
+            self.tick()
+            for _, m in self.log[n:]:
+                if m.get_type() == mtype and (cond is None or cond(m)):
+                    return m
+            n = len(self.log)
+        return None
+
+    def messages(self, mtype: str, since_s: float = 0.0) -> list[tuple[float, Any]]:
+        return [(t, m) for t, m in self.log if m.get_type() == mtype and t >= since_s]

@@ -41,6 +41,7 @@ EARTH_RADIUS_M = 6378137.0
 GRAVITY_M_S2 = 9.80665
 FORCE_MAGIC = 21196  # MAV_CMD_COMPONENT_ARM_DISARM param2: skip checks
 _TICK_DT_MAX_S = 0.05  # a longer gap between ticks is clamped (the loops see at most this step)
+MAIN_LOOP_PERIOD_US = 2500  # 400 Hz, ArduCopter's SCHED_LOOP_RATE default (PX4's rate loop runs faster, 250 Hz+)
 
 # MAV_RESULT
 ACCEPTED = mavlink.MAV_RESULT_ACCEPTED  # 0
@@ -300,7 +301,8 @@ class Flavour:
         self._links: list[int] = []
         self._param_queues: dict[int, collections.deque[int]] = {}
         self._now_us = 0
-        self._last_tick_s: float | None = None
+        self._last_tick_s: float | None = None  # last main-loop run
+        self._next_loop_us: int | None = None
         self._setpoint_flag = False
         self._setpoint: _Setpoint | None = None
         self.armed = False
@@ -380,12 +382,19 @@ class Flavour:
         """Advance the emulation to `now_s` (called every physics step) and return what it sends and outputs."""
         now_us = round(now_s * 1e6)
         self._now_us = max(self._now_us, now_us)
-        dt = 0.0 if self._last_tick_s is None else min(max(now_s - self._last_tick_s, 0.0), _TICK_DT_MAX_S)
-        self._last_tick_s = now_s
         self._att, self._pos = attitude, position
         out: list[Outgoing] = []
-        self._update(dt, now_s, world, out)
-        self._update_battery(dt)
+        # the main loop (modes, attitude controller, mixer) runs at MAIN_LOOP_HZ like the real scheduler;
+        # between its runs the motor outputs hold, while streams and the truth rig run every physics step
+        if self._next_loop_us is None or now_us >= self._next_loop_us:
+            dt = 0.0 if self._last_tick_s is None else min(max(now_s - self._last_tick_s, 0.0), _TICK_DT_MAX_S)
+            self._last_tick_s = now_s
+            self._update(dt, now_s, world, out)
+            self._update_battery(dt)
+            nxt = now_us if self._next_loop_us is None else self._next_loop_us
+            while nxt <= now_us:
+                nxt += MAIN_LOOP_PERIOD_US
+            self._next_loop_us = nxt
         self._periodic(now_s, out)
         for link, msg_id in self._streams.due(self._now_us):
             msg = self._build(msg_id)

@@ -166,6 +166,7 @@ class World:
         v0 = scenario.initial_vel_ned_m_s
         self._s: list[float] = [*pos, *v0, *q0, 0.0, 0.0, 0.0]
         self._step_count = 0
+        self._accel_ned: Vec3 | None = None  # mean acceleration over the last step (NED)
         self._time_s = 0.0
 
         # per-step held inputs
@@ -448,6 +449,10 @@ class World:
             self._dist_torque = (-ixx * da[0], -iyy * da[1], -izz * da[2])
         self._hold_inputs()
         self._s = rk4_step(s, dt, self._deriv)
+        # mean acceleration over the step (what an accelerometer integrates), so state() needs no
+        # extra derivative evaluation
+        n = self._s
+        self._accel_ned = ((n[3] - s[3]) / dt, (n[4] - s[4]) / dt, (n[5] - s[5]) / dt)
         self._commit_contacts()
         self._check_crash()
         self._advance_time()
@@ -477,8 +482,11 @@ class World:
         if self.crashed:
             sf = (0.0, 0.0, -self._g)
         else:
-            d = self._deriv(s)
-            a = (d[3], d[4], d[5] - self._g)  # specific force = acceleration minus gravity
+            if self._accel_ned is None:  # before the first step
+                d = self._deriv(s)
+                self._accel_ned = (d[3], d[4], d[5])
+            acc = self._accel_ned
+            a = (acc[0], acc[1], acc[2] - self._g)  # specific force = acceleration minus gravity
             sf = tuple(rot[0][i] * a[0] + rot[1][i] * a[1] + rot[2][i] * a[2] for i in range(3))
         tip, _ = self._point_kinematics(self._tip_b, (0.0, 0.0, 0.0))
         th = self.rotors.thrusts_n

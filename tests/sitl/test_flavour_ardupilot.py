@@ -161,7 +161,8 @@ def test_arming_refused_while_settling_then_accepted_then_auto_disarm() -> None:
     s.run(0.2)
     assert not s.f.armed
     disarm_t = [t for t, msg in s.sent("STATUSTEXT") if msg.text == "Disarming motors"]
-    assert disarm_t and abs(disarm_t[0] - armed_at - 10.0) < 0.0015
+    # resolution: one main-loop period (400 Hz, as ArduCopter)
+    assert disarm_t and abs(disarm_t[0] - armed_at - 10.0) <= 0.0026
     pv = [msg for _, msg in s.sent("PARAM_VALUE") if msg.param_id == "MOT_THST_HOVER"]
     assert len(pv) == 1 and pv[0].param_type == 9 and abs(pv[0].param_value - 0.39) < 1e-6
     assert s.heartbeat().base_mode == 89
