@@ -25,6 +25,7 @@ from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
+from sitl.app import build_world_and_flavour
 from sitl.config import SitlConfig
 
 # the capture's vehicle booted this long before the first frame (GPS_GLOBAL_ORIGIN.time_usec 20021988 at
@@ -132,10 +133,10 @@ def replay(
     stop_when: stop early, `stop_grace_s` after the first sent message for which it is true (e.g. the
     "Disarming motors" STATUSTEXT, with a grace for the HEARTBEAT that follows). Mirrors `SitlServer`: per
     physics step, first the messages that have arrived (`handle_message(now)`, replies sent), then
-    `tick(now)` and `world.step`. Messages addressed to another system are dropped as the server does.
+    `tick(now)` and `world.step`. Messages addressed to another system are dropped as the server does;
+    the server's "source system == our system id" echo filter is not mirrored, because the captured
+    client is system 1 too (component 191) and the real ArduPilot answered it.
     """
-    from sitl.app import build_world_and_flavour
-
     if boot_offset_s < 0.0:
         raise ValueError(f"boot_offset_s = {boot_offset_s!r}; allowed: >= 0 s")
     if stop_grace_s < 0.0:

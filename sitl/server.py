@@ -115,7 +115,11 @@ class SitlServer:
         self._next_stats_log = STATS_LOG_PERIOD_S
         self._logged_bad = [0] * len(self._links)
         self._last = None  # last TickOutput
-        self._setpoints_pending = 0  # lockstep: SET_ATTITUDE_TARGETs received, not yet paid for in time
+        self._setpoints_pending = 0
+        cfg = getattr(flavour, "config", None)
+        self._own_components = {1} | (
+            {cfg.ground_truth_component, cfg.load_cell_component} if cfg is not None else set()
+        )  # lockstep: SET_ATTITUDE_TARGETs received, not yet paid for in time
 
     # -- lifecycle -------------------------------------------------------------------------------
     def __enter__(self) -> SitlServer:
@@ -179,10 +183,11 @@ class SitlServer:
             time.sleep(timeout_s)
         handled = 0
         sysid = self.flavour.system_id
+        own = self._own_components
         for ep in self._links:
             for msg in ep.poll(MAX_MESSAGES_PER_POLL):
-                if msg.get_srcSystem() == sysid:
-                    continue  # our own traffic echoed back (e.g. a routing loop)
+                if msg.get_srcSystem() == sysid and msg.get_srcComponent() in own:
+                    continue  # our own traffic echoed back (a routing loop); a companion is 1/191 and is served
                 target = getattr(msg, "target_system", 0)
                 if target not in (0, sysid):
                     continue

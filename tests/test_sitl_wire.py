@@ -231,3 +231,17 @@ def test_px4_offboard_needs_a_setpoint_stream():
         hb = f.wait("HEARTBEAT", lambda m: m.get_srcComponent() == 1 and m.custom_mode == offboard)
         assert hb is not None
         c.close()
+
+
+def test_a_companion_on_the_vehicles_own_system_id_is_served(lockstep_sitl):
+    """The companion computer is 1/191 (MAV_COMP_ID_ONBOARD_COMPUTER on the vehicle's system): not an echo."""
+    proc, _ = lockstep_sitl
+    port = int(proc.args[proc.args.index("--mavlink") + 1].rsplit(":", 1)[1])
+    companion = Client(port, system=1, component=191)
+    try:
+        companion.heartbeat()
+        ack = companion.command(31999)
+        assert ack is not None and ack.result == 3
+        assert (ack.target_system, ack.target_component) == (1, 191)
+    finally:
+        companion.close()

@@ -410,9 +410,11 @@ class ArduPilotFlavour(Flavour):
         q_body = self._att.q_wxyz
         if self.mode == CopterMode.LAND:
             speed = self._p("LAND_SPEED") / 100.0
-            high = self._p("LAND_SPEED_HIGH")
-            if high > 0.0 and -(down - self._home_ned_m[2]) * 100.0 > self._p("LAND_ALT_LOW"):
-                speed = high / 100.0
+            if -(down - self._home_ned_m[2]) * 100.0 > self._p("LAND_ALT_LOW"):
+                # ArduCopter's land_run_vertical_control: LAND_SPEED_HIGH above LAND_ALT_LOW, or
+                # WPNAV_SPEED_DN when that is 0
+                high = self._p("LAND_SPEED_HIGH")
+                speed = (high if high > 0.0 else self._p("WPNAV_SPEED_DN")) / 100.0
             throttle = self.climb.update(dt_s, -speed, vd, hover)
             return self._attitude_demand_level(angle_boost(throttle, q_body)), throttle
         if self.mode == CopterMode.STABILIZE:
