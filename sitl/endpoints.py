@@ -13,6 +13,7 @@ import fcntl
 import hashlib
 import logging
 import os
+import re
 import select
 from pathlib import Path
 from typing import Any
@@ -182,7 +183,7 @@ class Endpoint:
             mtype = msg.get_type()
             if mtype == "BAD_DATA":
                 self.stats.rx_bad += 1
-                self.stats.bad_reasons[str(getattr(msg, "reason", "bad data"))] += 1
+                self.stats.bad_reasons[bad_data_kind(str(getattr(msg, "reason", "")))] += 1
                 continue
             if mtype.startswith("UNKNOWN"):
                 self.stats.rx_bad += 1
@@ -238,6 +239,16 @@ class _NonBlockingSerial:
             return
         if n < len(buf):
             self._stats.tx_dropped += 1  # the tail of this frame was lost, as on an overrun UART
+
+
+_NUMBERS = re.compile(r"0x[0-9a-fA-F]+|\d+")
+
+
+def bad_data_kind(reason: str) -> str:
+    """pymavlink's reason for a bad frame without the ids and CRC values it quotes, so that the counters
+    hold a few kinds (bad CRC, bad prefix, invalid signature, ...) and not one entry per frame."""
+    kind = _NUMBERS.sub("#", reason).strip()
+    return kind or "bad data"
 
 
 def mav_name(msg_id: int) -> str:
