@@ -245,3 +245,35 @@ def test_a_companion_on_the_vehicles_own_system_id_is_served(lockstep_sitl):
         assert (ack.target_system, ack.target_component) == (1, 191)
     finally:
         companion.close()
+
+
+def _scripted_lockstep_flight() -> list[tuple]:
+    port = free_udp_port()
+    with sitl_process(["--mavlink", f"udpin:127.0.0.1:{port}", *LOCKSTEP], startup_s=1.0):
+        c = Client(port)
+        try:
+            c.heartbeat()
+            f = Flight(c)
+            assert f.wait("HEARTBEAT") is not None
+            start_streams(c)
+            assert c.command(176, 1, 20).result == 0
+            c.mav.param_set_send(1, 1, b"GUID_OPTIONS", 8.0, 6)
+            assert f.wait("PARAM_VALUE", lambda m: m.param_id == "GUID_OPTIONS") is not None
+            f.run(1.2)
+            assert c.command(400, 1).result == 0
+            f.thrust = 0.5
+            f.run(4.0)
+            f.q = quat_from_euler((3 * DEG, -5 * DEG, 0.0))
+            f.run(1.0)
+        finally:
+            c.close()
+    return [(m.time_boot_ms, m.roll, m.pitch, m.yaw, m.rollspeed) for _, m in f.messages("ATTITUDE")]
+
+
+def test_lockstep_runs_are_identical():
+    a, b = _scripted_lockstep_flight(), _scripted_lockstep_flight()
+    assert len(a) > 400
+    assert a[-1][2] < -3 * DEG  # it flew the pitch command
+    n = min(len(a), len(b))  # the runs end where the client stopped; the overlap must agree exactly
+    assert n > 0.95 * max(len(a), len(b))
+    assert a[:n] == b[:n]
