@@ -138,6 +138,12 @@ class Endpoint:
         except Exception as exc:  # pymavlink raises plain exceptions for bad addresses/devices
             raise OSError(f"cannot open endpoint {spec}: {exc}") from exc
         self.conn.mav.robust_parsing = True
+        self._batch: _DatagramBatch | None = None
+        if spec.kind in ("udpin", "udpout"):
+            # frames sent within one step go out as one datagram (MAVLink over UDP allows several frames per
+            # datagram; pymavlink, MAVSDK and MAVProxy parse them): far fewer syscalls at 1 kHz
+            self._batch = _DatagramBatch(self.conn)
+            self.conn.mav.file = self._batch
         if spec.kind == "serial":
             # a UART whose reader stalls must drop output, not block the simulator
             # (pyserial leaves the descriptor blocking, so make it non-blocking here)
@@ -212,11 +218,41 @@ class Endpoint:
             mav.srcComponent = 1
         self.stats.tx_messages += 1
 
+    def flush(self) -> None:
+        """Send what `send` queued (UDP); a no-op for streams, which write at once."""
+        if self._batch is not None:
+            self._batch.flush()
+
     def close(self) -> None:
         try:
             self.conn.close()
         except OSError:
             pass
+
+
+class _DatagramBatch:
+    """What pymavlink's encoder writes to for a UDP endpoint: frames collect until `flush` (or until the
+    datagram would pass ~1400 bytes, to stay within a typical MTU off loopback)."""
+
+    MAX_DATAGRAM_BYTES = 1400
+
+    def __init__(self, conn: Any) -> None:
+        self._conn = conn
+        self._parts: list[bytes] = []
+        self._size = 0
+
+    def write(self, buf: bytes) -> None:
+        if self._size + len(buf) > self.MAX_DATAGRAM_BYTES:
+            self.flush()
+        self._parts.append(bytes(buf))
+        self._size += len(buf)
+
+    def flush(self) -> None:
+        if self._parts:
+            data = b"".join(self._parts)
+            self._parts.clear()
+            self._size = 0
+            self._conn.write(data)
 
 
 class _NonBlockingSerial:

@@ -116,6 +116,7 @@ class SitlServer:
         self._logged_bad = [0] * len(self._links)
         self._last = None  # last TickOutput
         self._setpoints_pending = 0
+        self._batching = False
         cfg = getattr(flavour, "config", None)
         self._own_components = {1} | (
             {cfg.ground_truth_component, cfg.load_cell_component} if cfg is not None else set()
@@ -153,11 +154,23 @@ class SitlServer:
         self.physics_steps += 1
         self.sim_time_s = self.physics_steps * world.physics_step_s
         self._last = out
+        if not self._batching:
+            self.flush()
 
     def advance(self, duration_s: float) -> None:
+        """Several steps; what they send leaves together at the end (lockstep: one datagram per period)."""
         n = max(1, round(duration_s / self.world.physics_step_s))
-        for _ in range(n):
-            self.step()
+        self._batching = True
+        try:
+            for _ in range(n):
+                self.step()
+        finally:
+            self._batching = False
+            self.flush()
+
+    def flush(self) -> None:
+        for ep in self._links:
+            ep.flush()
 
     # -- messages --------------------------------------------------------------------------------
     def _send(self, outgoing: Sequence[Any]) -> None:
@@ -193,6 +206,8 @@ class SitlServer:
                     continue
                 replies = self.flavour.handle_message(self.sim_time_s, msg, ep.link)
                 self._send(replies)
+                if replies:
+                    self.flush()
                 handled += 1
                 if msg.get_type() == "SET_ATTITUDE_TARGET":
                     self._setpoints_pending += 1
