@@ -117,28 +117,77 @@ def thrust_heading_rotation_angles(target: Quat, body: Quat) -> tuple[Vec3, floa
     x, y tilt the thrust vector onto the target's; z is the heading rotation left after that.
     Returns (error, thrust_error_angle_rad).
     """
-    up: Vec3 = (0.0, 0.0, -1.0)
-    t_vec = quat_rotate(target, up)
-    b_vec = quat_rotate(body, up)
-    cross = (
-        b_vec[1] * t_vec[2] - b_vec[2] * t_vec[1],
-        b_vec[2] * t_vec[0] - b_vec[0] * t_vec[2],
-        b_vec[0] * t_vec[1] - b_vec[1] * t_vec[0],
-    )
-    dot = b_vec[0] * t_vec[0] + b_vec[1] * t_vec[1] + b_vec[2] * t_vec[2]
-    thrust_error = math.acos(max(-1.0, min(1.0, dot)))
-    length = math.sqrt(cross[0] ** 2 + cross[1] ** 2 + cross[2] ** 2)
+    # Runs on every main-loop step: quat_rotate / quat_conj / quat_mul / the rotation-vector helpers are
+    # inlined with exactly their floating-point operations (so the result is bit-identical to them).
+    sqrt = math.sqrt
+    tw, tx, ty, tz = target
+    bw, bx, by, bz = body
+    # t_vec = quat_rotate(target, up), b_vec = quat_rotate(body, up), up = (0, 0, -1)
+    ux = 2.0 * (ty * -1.0 - tz * 0.0)
+    uy = 2.0 * (tz * 0.0 - tx * -1.0)
+    uz = 2.0 * (tx * 0.0 - ty * 0.0)
+    t0 = 0.0 + tw * ux + (ty * uz - tz * uy)
+    t1 = 0.0 + tw * uy + (tz * ux - tx * uz)
+    t2 = -1.0 + tw * uz + (tx * uy - ty * ux)
+    ux = 2.0 * (by * -1.0 - bz * 0.0)
+    uy = 2.0 * (bz * 0.0 - bx * -1.0)
+    uz = 2.0 * (bx * 0.0 - by * 0.0)
+    b0 = 0.0 + bw * ux + (by * uz - bz * uy)
+    b1 = 0.0 + bw * uy + (bz * ux - bx * uz)
+    b2 = -1.0 + bw * uz + (bx * uy - by * ux)
+    c0 = b1 * t2 - b2 * t1
+    c1 = b2 * t0 - b0 * t2
+    c2 = b0 * t1 - b1 * t0
+    dot = b0 * t0 + b1 * t1 + b2 * t2
+    dot = dot if dot < 1.0 else 1.0  # min(1.0, dot)
+    thrust_error = math.acos(dot if dot > -1.0 else -1.0)  # max(-1.0, .)
+    length = sqrt(c0**2 + c1**2 + c2**2)
     if length < 1e-12 or thrust_error == 0.0:
-        axis = up
+        ax, ay, az = 0.0, 0.0, -1.0
     else:
-        axis = (cross[0] / length, cross[1] / length, cross[2] / length)
-    axis_b = quat_rotate(quat_conj(body), axis)
-    correction = quat_from_rotation_vector(
-        (axis_b[0] * thrust_error, axis_b[1] * thrust_error, axis_b[2] * thrust_error)
-    )
-    rot = quat_to_rotation_vector(correction)
-    heading = quat_mul(quat_mul(quat_conj(correction), quat_conj(body)), target)
-    return (rot[0], rot[1], quat_to_rotation_vector(heading)[2]), thrust_error
+        ax, ay, az = c0 / length, c1 / length, c2 / length
+    # axis_b = quat_rotate(quat_conj(body), axis)
+    nx, ny, nz = -bx, -by, -bz
+    ux = 2.0 * (ny * az - nz * ay)
+    uy = 2.0 * (nz * ax - nx * az)
+    uz = 2.0 * (nx * ay - ny * ax)
+    v0 = (ax + bw * ux + (ny * uz - nz * uy)) * thrust_error
+    v1 = (ay + bw * uy + (nz * ux - nx * uz)) * thrust_error
+    v2 = (az + bw * uz + (nx * uy - ny * ux)) * thrust_error
+    # correction = quat_from_rotation_vector(axis_b * thrust_error)
+    angle = sqrt(v0 * v0 + v1 * v1 + v2 * v2)
+    if angle < 1e-12:
+        cw, cx, cy, cz = 1.0, 0.5 * v0, 0.5 * v1, 0.5 * v2
+    else:
+        s = math.sin(0.5 * angle) / angle
+        cw, cx, cy, cz = math.cos(0.5 * angle), v0 * s, v1 * s, v2 * s
+    # rot = quat_to_rotation_vector(correction)
+    w, x, y, z = (-cw, -cx, -cy, -cz) if cw < 0.0 else (cw, cx, cy, cz)
+    sin_half = sqrt(x * x + y * y + z * z)
+    if sin_half < 1e-12:
+        r0, r1 = 2.0 * x, 2.0 * y
+    else:
+        k = 2.0 * math.atan2(sin_half, w) / sin_half
+        r0, r1 = x * k, y * k
+    # heading = quat_conj(correction) * quat_conj(body) * target
+    aw, ax, ay, az = cw, -cx, -cy, -cz
+    hw = aw * bw - ax * nx - ay * ny - az * nz
+    hx = aw * nx + ax * bw + ay * nz - az * ny
+    hy = aw * ny - ax * nz + ay * bw + az * nx
+    hz = aw * nz + ax * ny - ay * nx + az * bw
+    w = hw * tw - hx * tx - hy * ty - hz * tz
+    x = hw * tx + hx * tw + hy * tz - hz * ty
+    y = hw * ty - hx * tz + hy * tw + hz * tx
+    z = hw * tz + hx * ty - hy * tx + hz * tw
+    # its rotation vector's z (quat_to_rotation_vector)
+    if w < 0.0:
+        w, x, y, z = -w, -x, -y, -z
+    sin_half = sqrt(x * x + y * y + z * z)
+    if sin_half < 1e-12:
+        r2 = 2.0 * z
+    else:
+        r2 = z * (2.0 * math.atan2(sin_half, w) / sin_half)
+    return (r0, r1, r2), thrust_error
 
 
 def sqrt_controller(error: float, p: float, second_ord_lim: float, dt_s: float) -> float:
@@ -155,9 +204,10 @@ def sqrt_controller(error: float, p: float, second_ord_lim: float, dt_s: float) 
             rate = -math.sqrt(2.0 * second_ord_lim * (-error - linear_dist / 2.0))
         else:
             rate = error * p
-    # Do not overshoot the error in one step.
+    # Do not overshoot the error in one step: max(-bound, min(bound, rate)), as comparisons.
     bound = abs(error) / dt_s
-    return max(-bound, min(bound, rate))
+    rate = rate if rate < bound else bound
+    return rate if rate > -bound else -bound
 
 
 def input_shaping_angle(
@@ -170,12 +220,23 @@ def input_shaping_angle(
     dt_s: float,
 ) -> float:
     """ArduPilot's input_shaping_angle: the shaped target's new rate about one axis (rad/s)."""
-    rate = desired_rate + sqrt_controller(error, 1.0 / max(input_tc_s, 0.01), accel_max, dt_s)
+    return _shaped_rate(error, 1.0 / max(input_tc_s, 0.01), accel_max, target_rate, desired_rate, rate_max, dt_s)
+
+
+def _shaped_rate(
+    error: float, p: float, accel_max: float, target_rate: float, desired_rate: float, rate_max: float, dt_s: float
+) -> float:
+    """input_shaping_angle with p = 1 / max(ATC_INPUT_TC, 0.01) given; every max/min written as a comparison."""
+    rate = desired_rate + sqrt_controller(error, p, accel_max, dt_s)
     if rate_max > 0.0:
-        rate = max(-rate_max, min(rate_max, rate))
+        rate = rate if rate < rate_max else rate_max
+        rate = rate if rate > -rate_max else -rate_max
     if accel_max > 0.0:
         delta = accel_max * dt_s
-        rate = max(target_rate - delta, min(target_rate + delta, rate))
+        hi = target_rate + delta
+        lo = target_rate - delta
+        rate = rate if rate < hi else hi
+        rate = rate if rate > lo else lo
     return rate
 
 
@@ -194,29 +255,21 @@ def _clamp1(v: float) -> float:
     return -1.0 if v < -1.0 else 1.0 if v > 1.0 else v
 
 
-def _check_dt(dt_s: float) -> float:
-    if not math.isfinite(dt_s) or dt_s <= 0.0:
-        raise ValueError(f"dt_s = {dt_s!r} must be a positive finite number of seconds")
-    return min(max(dt_s, DT_MIN_S), DT_MAX_S)
-
-
 def _check_demand(demand: AttitudeDemand) -> tuple[Quat, Vec3 | None]:
+    isfinite = math.isfinite
     q = demand.q_wxyz
-    if not _finite(q):
+    w, x, y, z = q
+    if not (isfinite(w) and isfinite(x) and isfinite(y) and isfinite(z)):
         raise ValueError(f"AttitudeDemand.q_wxyz = {q!r} is not finite")
-    norm = math.sqrt(sum(c * c for c in q))
+    norm = math.sqrt(w * w + x * x + y * y + z * z)
     if abs(norm - 1.0) > UNIT_QUAT_TOLERANCE:
         raise ValueError(f"AttitudeDemand.q_wxyz = {q!r} has norm {norm:.6g}, not 1 (the flavour must ignore it)")
     rates = demand.body_rates_frd_rad_s
-    if rates is not None and not _finite(rates):
+    if rates is not None and not (isfinite(rates[0]) and isfinite(rates[1]) and isfinite(rates[2])):
         raise ValueError(f"AttitudeDemand.body_rates_frd_rad_s = {rates!r} is not finite")
-    if not math.isfinite(demand.throttle):
+    if not isfinite(demand.throttle):
         raise ValueError(f"AttitudeDemand.throttle = {demand.throttle!r} is not finite")
-    return quat_normalize(q), rates
-
-
-def _sample_ok(sample: AttitudeSample) -> bool:
-    return _finite(sample.q_wxyz) and _finite(sample.omega_frd_rad_s) and any(c != 0.0 for c in sample.q_wxyz)
+    return (w / norm, x / norm, y / norm, z / norm), rates  # quat_normalize(q)
 
 
 # --- parameters --------------------------------------------------------------------------------------
@@ -327,12 +380,14 @@ class ArduAttitudeParams:
 class InputShaper:
     """ArduPilot's shaped attitude target (what ATTITUDE_TARGET reports), body FRD -> NED."""
 
-    __slots__ = ("_accel", "_enabled", "_rate_max", "_tc", "q_wxyz", "rates_frd_rad_s")
+    __slots__ = ("_accel", "_enabled", "_p", "_rate_limited", "_rate_max", "_tc", "q_wxyz", "rates_frd_rad_s")
 
     def __init__(self, input_tc_s: float, accel_max_rad_s2: Vec3, rate_max_rad_s: Vec3, enabled: bool) -> None:
         self._tc = input_tc_s
+        self._p = 1.0 / max(input_tc_s, 0.01)  # input_shaping_angle's sqrt-controller gain
         self._accel = accel_max_rad_s2
         self._rate_max = rate_max_rad_s
+        self._rate_limited = any(m > 0.0 for m in rate_max_rad_s)
         self._enabled = enabled
         self.q_wxyz: Quat = (1.0, 0.0, 0.0, 0.0)
         self.rates_frd_rad_s: Vec3 = _ZERO3  # in the target's own body frame
@@ -348,37 +403,82 @@ class InputShaper:
             self.q_wxyz = desired_q
             self.rates_frd_rad_s = rates_in
             return
-        err_q = quat_mul(quat_conj(self.q_wxyz), desired_q)
-        err = quat_to_rotation_vector(err_q)
+        # err_q = quat_conj(q) * desired_q, then its rotation vector (quat_to_rotation_vector), inlined.
+        aw, ax, ay, az = self.q_wxyz
+        ax, ay, az = -ax, -ay, -az
+        bw, bx, by, bz = desired_q
+        ew = aw * bw - ax * bx - ay * by - az * bz
+        ex = aw * bx + ax * bw + ay * bz - az * by
+        ey = aw * by - ax * bz + ay * bw + az * bx
+        ez = aw * bz + ax * by - ay * bx + az * bw
+        w, x, y, z = (-ew, -ex, -ey, -ez) if ew < 0.0 else (ew, ex, ey, ez)
+        sin_half = math.sqrt(x * x + y * y + z * z)
+        if sin_half < 1e-12:
+            err0, err1, err2 = 2.0 * x, 2.0 * y, 2.0 * z
+        else:
+            k = 2.0 * math.atan2(sin_half, w) / sin_half
+            err0, err1, err2 = x * k, y * k, z * k
         rmax = self._rate_max
-        rates_in = tuple(
-            max(-m, min(m, r)) if m > 0.0 else r for r, m in zip(rates_in, rmax, strict=True)
-        )  # ang_vel_limit
-        ff = quat_rotate(err_q, rates_in)  # desired frame -> target frame
+        vx, vy, vz = rates_in
+        if self._rate_limited:  # ang_vel_limit: max(-m, min(m, r)) where m > 0
+            m = rmax[0]
+            if m > 0.0:
+                vx = vx if vx < m else m
+                vx = vx if vx > -m else -m
+            m = rmax[1]
+            if m > 0.0:
+                vy = vy if vy < m else m
+                vy = vy if vy > -m else -m
+            m = rmax[2]
+            if m > 0.0:
+                vz = vz if vz < m else m
+                vz = vz if vz > -m else -m
+        # ff = quat_rotate(err_q, rates_in): desired frame -> target frame
+        tx = 2.0 * (ey * vz - ez * vy)
+        ty = 2.0 * (ez * vx - ex * vz)
+        tz = 2.0 * (ex * vy - ey * vx)
         cur = self.rates_frd_rad_s
+        accel = self._accel
+        p = self._p
         self.rates_frd_rad_s = (
-            input_shaping_angle(err[0], self._tc, self._accel[0], cur[0], ff[0], rmax[0], dt_s),
-            input_shaping_angle(err[1], self._tc, self._accel[1], cur[1], ff[1], rmax[1], dt_s),
-            input_shaping_angle(err[2], self._tc, self._accel[2], cur[2], ff[2], rmax[2], dt_s),
+            _shaped_rate(err0, p, accel[0], cur[0], vx + ew * tx + (ey * tz - ez * ty), rmax[0], dt_s),
+            _shaped_rate(err1, p, accel[1], cur[1], vy + ew * ty + (ez * tx - ex * tz), rmax[1], dt_s),
+            _shaped_rate(err2, p, accel[2], cur[2], vz + ew * tz + (ex * ty - ey * tx), rmax[2], dt_s),
         )
 
     def advance(self, dt_s: float) -> None:
         if not self._enabled:
             return
         r = self.rates_frd_rad_s
-        step = quat_from_rotation_vector((r[0] * dt_s, r[1] * dt_s, r[2] * dt_s))
-        self.q_wxyz = quat_normalize(quat_mul(self.q_wxyz, step))
+        # quat_normalize(q * quat_from_rotation_vector(rates * dt)), inlined
+        v0, v1, v2 = r[0] * dt_s, r[1] * dt_s, r[2] * dt_s
+        angle = math.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
+        if angle < 1e-12:
+            bw, bx, by, bz = 1.0, 0.5 * v0, 0.5 * v1, 0.5 * v2
+        else:
+            s = math.sin(0.5 * angle) / angle
+            bw, bx, by, bz = math.cos(0.5 * angle), v0 * s, v1 * s, v2 * s
+        aw, ax, ay, az = self.q_wxyz
+        w = aw * bw - ax * bx - ay * by - az * bz
+        x = aw * bx + ax * bw + ay * bz - az * by
+        y = aw * by - ax * bz + ay * bw + az * bx
+        z = aw * bz + ax * by - ay * bx + az * bw
+        n = math.sqrt(w * w + x * x + y * y + z * z)
+        self.q_wxyz = (w / n, x / n, y / n, z / n)
 
 
 class RatePid:
     """ArduPilot's AC_PID::update_all on one axis (output in normalized demand units)."""
 
-    __slots__ = ("_d", "_ff", "_fltd", "_flte", "_fltt", "_i", "_imax", "_p", "_reset", "derivative", "error",
-                 "integrator", "target")  # fmt: skip
+    __slots__ = ("_alpha_d", "_alpha_dt", "_alpha_e", "_alpha_t", "_d", "_ff", "_fltd", "_flte", "_fltt", "_i",
+                 "_imax", "_p", "_reset", "derivative", "error", "integrator", "target")  # fmt: skip
 
     def __init__(self, p: float, i: float, d: float, imax: float, fltt: float, flte: float, fltd: float, ff: float):
         self._p, self._i, self._d, self._imax, self._ff = p, i, d, imax, ff
         self._fltt, self._flte, self._fltd = fltt, flte, fltd
+        # The three filter coefficients, recomputed only when dt changes (it is constant in flight).
+        self._alpha_dt = math.nan
+        self._alpha_t = self._alpha_e = self._alpha_d = 1.0
         self.reset()
 
     def reset(self) -> None:
@@ -391,22 +491,32 @@ class RatePid:
     def update(self, target: float, measurement: float, dt_s: float, limit: bool) -> float:
         if self._reset:
             self._reset = False
-            self.target = target
-            self.error = target - measurement
-            self.derivative = 0.0
+            self.target = filtered = target
+            self.error = error = target - measurement
+            self.derivative = derivative = 0.0
         else:
+            if dt_s != self._alpha_dt:
+                self._alpha_dt = dt_s
+                self._alpha_t = _lowpass_alpha(dt_s, self._fltt)
+                self._alpha_e = _lowpass_alpha(dt_s, self._flte)
+                self._alpha_d = _lowpass_alpha(dt_s, self._fltd)
             last = self.error
-            self.target += _lowpass_alpha(dt_s, self._fltt) * (target - self.target)
-            self.error += _lowpass_alpha(dt_s, self._flte) * ((self.target - measurement) - self.error)
-            self.derivative += _lowpass_alpha(dt_s, self._fltd) * ((self.error - last) / dt_s - self.derivative)
+            filtered = self.target
+            self.target = filtered = filtered + self._alpha_t * (target - filtered)
+            self.error = error = last + self._alpha_e * ((filtered - measurement) - last)
+            derivative = self.derivative
+            self.derivative = derivative = derivative + self._alpha_d * ((error - last) / dt_s - derivative)
         if self._i > 0.0:
             # Integrate unless a motor limit is hit, and then only in the direction that unwinds.
-            if not limit or (self.integrator > 0.0 > self.error) or (self.integrator < 0.0 < self.error):
-                self.integrator += self.error * self._i * dt_s
-                self.integrator = max(-self._imax, min(self._imax, self.integrator))
+            integrator = self.integrator
+            if not limit or (integrator > 0.0 > error) or (integrator < 0.0 < error):
+                integrator += error * self._i * dt_s
+                imax = self._imax
+                integrator = integrator if integrator < imax else imax  # max(-imax, min(imax, .))
+                self.integrator = integrator = integrator if integrator > -imax else -imax
         else:
-            self.integrator = 0.0
-        return self.error * self._p + self.integrator + self.derivative * self._d + self.target * self._ff
+            self.integrator = integrator = 0.0
+        return error * self._p + integrator + derivative * self._d + filtered * self._ff
 
 
 class _Base:
@@ -416,6 +526,8 @@ class _Base:
         self._shaper = shaper
         self._gyro_hz = gyro_filter_hz
         self._gyro: Vec3 | None = None
+        self._gyro_alpha_dt = math.nan  # the gyro filter's coefficient, recomputed only when dt changes
+        self._gyro_alpha = 1.0
         self._initialised = False
         self._limit_rp = False
         self._limit_yaw = False
@@ -446,28 +558,47 @@ class _Base:
         self._initialised = True
         self._limit_rp = self._limit_yaw = False
 
-    def _filtered_gyro(self, omega: Vec3, dt_s: float) -> Vec3:
-        if self._gyro is None:
-            self._gyro = omega
-        else:
-            a = _lowpass_alpha(dt_s, self._gyro_hz)
-            g = self._gyro
-            self._gyro = (g[0] + a * (omega[0] - g[0]), g[1] + a * (omega[1] - g[1]), g[2] + a * (omega[2] - g[2]))
-        return self._gyro
-
     def _prepare(self, dt_s: float, demand: AttitudeDemand, measured: AttitudeSample):
         """Checks; returns None on a rejected sample, else (dt, body q, gyro, desired q, desired rates)."""
-        dt = _check_dt(dt_s)
+        isfinite = math.isfinite
+        # Inline (this runs every main-loop step): dt clamped to DT_MIN_S..DT_MAX_S; a sample is usable when
+        # all seven values are finite and q is non-zero; the gyro is low-passed at INS_GYRO_FILTER.
+        if not isfinite(dt_s) or dt_s <= 0.0:
+            raise ValueError(f"dt_s = {dt_s!r} must be a positive finite number of seconds")
+        dt = DT_MIN_S if DT_MIN_S > dt_s else dt_s
+        dt = DT_MAX_S if DT_MAX_S < dt else dt
         q_des, rates = _check_demand(demand)
-        if not _sample_ok(measured):
+        q = measured.q_wxyz
+        omega = measured.omega_frd_rad_s
+        w, x, y, z = q
+        if not (
+            isfinite(w)
+            and isfinite(x)
+            and isfinite(y)
+            and isfinite(z)
+            and isfinite(omega[0])
+            and isfinite(omega[1])
+            and isfinite(omega[2])
+            and (w != 0.0 or x != 0.0 or y != 0.0 or z != 0.0)
+        ):
             self.rejected_samples += 1
             self.last_sample_rejected = True
             return None
         self.last_sample_rejected = False
-        body = quat_normalize(measured.q_wxyz)
+        n = math.sqrt(w * w + x * x + y * y + z * z)
+        body = (w / n, x / n, y / n, z / n)
         if not self._initialised:
             self.reset(body)
-        return dt, body, self._filtered_gyro(measured.omega_frd_rad_s, dt), q_des, rates
+        g = self._gyro
+        if g is None:
+            self._gyro = g = omega
+        else:
+            if dt != self._gyro_alpha_dt:
+                self._gyro_alpha_dt = dt
+                self._gyro_alpha = _lowpass_alpha(dt, self._gyro_hz)
+            a = self._gyro_alpha
+            self._gyro = g = (g[0] + a * (omega[0] - g[0]), g[1] + a * (omega[1] - g[1]), g[2] + a * (omega[2] - g[2]))
+        return dt, body, g, q_des, rates
 
     def reset(self, q_wxyz: Quat) -> None:  # pragma: no cover - overridden
         raise NotImplementedError
@@ -497,6 +628,7 @@ class ArduAttitudeController(_Base):
             min(max(accel[2] / 2.0, ACCEL_Y_CONTROLLER_MIN_RAD_S2), ACCEL_Y_CONTROLLER_MAX_RAD_S2),
         )
         self._angle_p = (p.ang_rll_p, p.ang_pit_p, p.ang_yaw_p)
+        self._rate_max = p.rate_max_rad_s
         self.rate_targets_frd_rad_s: Vec3 = _ZERO3  # what the rate PIDs were asked for on the last step
         self.attitude_error_rad: Vec3 = _ZERO3  # body-frame rotation from the body to the target
 
@@ -516,29 +648,60 @@ class ArduAttitudeController(_Base):
         dt, body, gyro, q_des, rates = prep
         shaper = self._shaper
         shaper.shape(q_des, rates, dt)
-        err, thrust_err = thrust_heading_rotation_angles(shaper.q_wxyz, body)
-        rate_max = self.params.rate_max_rad_s
-        target = [
-            sqrt_controller(err[i], self._angle_p[i], self._angle_accel[i], dt) for i in range(3)
-        ]  # update_ang_vel_target_from_att_error
-        for i in range(3):
-            if rate_max[i] > 0.0:
-                target[i] = max(-rate_max[i], min(rate_max[i], target[i]))
-        ff = quat_rotate(quat_mul(quat_conj(body), shaper.q_wxyz), shaper.rates_frd_rad_s)
-        target = [target[0] + ff[0], target[1] + ff[1], target[2] + ff[2]]
+        target_q = shaper.q_wxyz
+        err, thrust_err = thrust_heading_rotation_angles(target_q, body)
+        angle_p = self._angle_p
+        angle_accel = self._angle_accel
+        # update_ang_vel_target_from_att_error
+        t0 = sqrt_controller(err[0], angle_p[0], angle_accel[0], dt)
+        t1 = sqrt_controller(err[1], angle_p[1], angle_accel[1], dt)
+        t2 = sqrt_controller(err[2], angle_p[2], angle_accel[2], dt)
+        rate_max = self._rate_max
+        m = rate_max[0]
+        if m > 0.0:  # max(-m, min(m, t)) as comparisons
+            t0 = t0 if t0 < m else m
+            t0 = t0 if t0 > -m else -m
+        m = rate_max[1]
+        if m > 0.0:
+            t1 = t1 if t1 < m else m
+            t1 = t1 if t1 > -m else -m
+        m = rate_max[2]
+        if m > 0.0:
+            t2 = t2 if t2 < m else m
+            t2 = t2 if t2 > -m else -m
+        # ff = quat_rotate(quat_conj(body) * target_q, target rates), inlined
+        aw, ax, ay, az = body
+        ax, ay, az = -ax, -ay, -az
+        bw, bx, by, bz = target_q
+        w = aw * bw - ax * bx - ay * by - az * bz
+        x = aw * bx + ax * bw + ay * bz - az * by
+        y = aw * by - ax * bz + ay * bw + az * bx
+        z = aw * bz + ax * by - ay * bx + az * bw
+        vx, vy, vz = shaper.rates_frd_rad_s
+        ux = 2.0 * (y * vz - z * vy)
+        uy = 2.0 * (z * vx - x * vz)
+        uz = 2.0 * (x * vy - y * vx)
+        t0 = t0 + (vx + w * ux + (y * uz - z * uy))
+        t1 = t1 + (vy + w * uy + (z * ux - x * uz))
+        t2 = t2 + (vz + w * uz + (x * uy - y * ux))
         # Large tilt errors: hand yaw back to the gyro so the thrust vector is corrected first.
         if thrust_err > 2.0 * THRUST_ERROR_ANGLE_RAD:
-            target[2] = gyro[2]
+            t2 = gyro[2]
         elif thrust_err > THRUST_ERROR_ANGLE_RAD:
             k = 1.0 - (thrust_err - THRUST_ERROR_ANGLE_RAD) / THRUST_ERROR_ANGLE_RAD
-            target[2] = gyro[2] * (1.0 - k) + target[2] * k
+            t2 = gyro[2] * (1.0 - k) + t2 * k
         shaper.advance(dt)
         self.attitude_error_rad = err
-        self.rate_targets_frd_rad_s = (target[0], target[1], target[2])
-        roll = self._pids[0].update(target[0], gyro[0], dt, self._limit_rp)
-        pitch = self._pids[1].update(target[1], gyro[1], dt, self._limit_rp)
-        yaw = self._pids[2].update(target[2], gyro[2], dt, self._limit_yaw)
-        return AxisDemands(_clamp1(roll), _clamp1(pitch), _clamp1(yaw), demand.throttle)
+        self.rate_targets_frd_rad_s = (t0, t1, t2)
+        pids = self._pids
+        roll = pids[0].update(t0, gyro[0], dt, self._limit_rp)
+        pitch = pids[1].update(t1, gyro[1], dt, self._limit_rp)
+        yaw = pids[2].update(t2, gyro[2], dt, self._limit_yaw)
+        # _clamp1 on each axis
+        roll = -1.0 if roll < -1.0 else 1.0 if roll > 1.0 else roll
+        pitch = -1.0 if pitch < -1.0 else 1.0 if pitch > 1.0 else pitch
+        yaw = -1.0 if yaw < -1.0 else 1.0 if yaw > 1.0 else yaw
+        return AxisDemands(roll, pitch, yaw, demand.throttle)
 
     @property
     def integrators(self) -> Vec3:

@@ -25,7 +25,6 @@ from companion.control.params import param, validate
 from sitl.autopilot.attitude import (
     quat_from_rotation_vector,
     quat_normalize,
-    quat_rotate,
     sqrt_controller,
     yaw_of,
 )
@@ -86,32 +85,47 @@ class ClimbRateController:
 
     def update(self, dt_s: float, climb_rate_target_m_s: float, vel_down_m_s: float, hover_throttle: float) -> float:
         """Throttle 0..1 for the climb-rate target (m/s, + up) given the measured NED down velocity."""
-        _check_finite(
-            "ClimbRateController.update",
-            dt_s=dt_s,
-            climb_rate_target_m_s=climb_rate_target_m_s,
-            vel_down_m_s=vel_down_m_s,
-            hover_throttle=hover_throttle,
-        )
+        isfinite = math.isfinite
+        if not (
+            isfinite(dt_s) and isfinite(climb_rate_target_m_s) and isfinite(vel_down_m_s) and isfinite(hover_throttle)
+        ):  # only then build the keyword arguments for the message
+            _check_finite(
+                "ClimbRateController.update",
+                dt_s=dt_s,
+                climb_rate_target_m_s=climb_rate_target_m_s,
+                vel_down_m_s=vel_down_m_s,
+                hover_throttle=hover_throttle,
+            )
         if dt_s <= 0.0:
             raise ValueError(f"ClimbRateController.update: dt_s = {dt_s!r} must be positive")
         if not 0.0 < hover_throttle < 1.0:
             raise ValueError(f"ClimbRateController.update: hover_throttle = {hover_throttle!r} must lie in (0, 1)")
         p = self.params
-        dt = min(dt_s, 0.1)
+        dt = 0.1 if 0.1 < dt_s else dt_s  # min(dt_s, 0.1)
         climb = -vel_down_m_s
         err = climb_rate_target_m_s - climb
-        if self._last_climb is not None:
-            raw = -(climb - self._last_climb) / dt  # D on the measurement: no kick on a target step
-            a = 1.0 if p.filt_d_hz <= 0.0 else dt / (dt + 1.0 / (2.0 * math.pi * p.filt_d_hz))
-            self._d += a * (raw - self._d)
+        d = self._d
+        last_climb = self._last_climb
+        if last_climb is not None:
+            raw = -(climb - last_climb) / dt  # D on the measurement: no kick on a target step
+            filt_d_hz = p.filt_d_hz
+            a = 1.0 if filt_d_hz <= 0.0 else dt / (dt + 1.0 / (2.0 * math.pi * filt_d_hz))
+            self._d = d = d + a * (raw - d)
         self._last_climb = climb
-        unsat = hover_throttle + p.kp * err + self.integrator + p.kd * self._d
+        kp_err = p.kp * err
+        kd_d = p.kd * d
+        throttle_min, throttle_max = p.throttle_min, p.throttle_max
+        integrator = self.integrator
+        unsat = hover_throttle + kp_err + integrator + kd_d
         # Integrate unless the output is pinned at a limit in the direction the error pushes.
-        if not ((unsat >= p.throttle_max and err > 0.0) or (unsat <= p.throttle_min and err < 0.0)):
-            self.integrator = max(-p.imax, min(p.imax, self.integrator + p.ki * err * dt))
-        out = hover_throttle + p.kp * err + self.integrator + p.kd * self._d
-        return max(p.throttle_min, min(p.throttle_max, out))
+        if not ((unsat >= throttle_max and err > 0.0) or (unsat <= throttle_min and err < 0.0)):
+            imax = p.imax
+            integrator = integrator + p.ki * err * dt
+            integrator = integrator if integrator < imax else imax  # max(-imax, min(imax, .))
+            self.integrator = integrator = integrator if integrator > -imax else -imax
+        out = hover_throttle + kp_err + integrator + kd_d
+        out = out if out < throttle_max else throttle_max  # max(throttle_min, min(throttle_max, out))
+        return out if out > throttle_min else throttle_min
 
 
 def level_attitude_demand(target_q_wxyz: Quat, throttle: float) -> AttitudeDemand:
@@ -125,10 +139,16 @@ def level_attitude_demand(target_q_wxyz: Quat, throttle: float) -> AttitudeDeman
 
 def angle_boost(throttle: float, q_body_wxyz: Quat) -> float:
     """ArduPilot's get_throttle_boosted: throttle / cos(tilt), faded to 0 when nearly inverted."""
-    up = quat_rotate(q_body_wxyz, (0.0, 0.0, -1.0))
-    cos_tilt = -up[2]  # cos of the thrust vector's angle from vertical
-    inverted_factor = max(0.0, min(1.0, 10.0 * cos_tilt))
-    return throttle * inverted_factor / max(cos_tilt, 0.1)
+    # up = quat_rotate(q_body_wxyz, (0, 0, -1)), only its z component, inlined operation for operation
+    w, x, y, z = q_body_wxyz
+    tx = 2.0 * (y * -1.0 - z * 0.0)
+    ty = 2.0 * (z * 0.0 - x * -1.0)
+    tz = 2.0 * (x * 0.0 - y * 0.0)
+    cos_tilt = -(-1.0 + w * tz + (x * ty - y * tx))  # cos of the thrust vector's angle from vertical
+    f = 10.0 * cos_tilt
+    f = f if f < 1.0 else 1.0  # max(0.0, min(1.0, f))
+    inverted_factor = f if f > 0.0 else 0.0
+    return throttle * inverted_factor / (0.1 if 0.1 > cos_tilt else cos_tilt)
 
 
 class LevelHoldFallback:

@@ -130,11 +130,14 @@ class QuadXMixer:
         attitude control (its `_throttle_avg_max`, 0..1); None = 1, attitude always wins.
         Non-finite demands raise ValueError (the caller must never send them to motors).
         """
-        for name in ("roll", "pitch", "yaw", "throttle"):
-            v = getattr(demands, name)
-            if not math.isfinite(v):
-                raise ValueError(f"QuadXMixer.mix: demands.{name} = {v!r} is not finite")
-        if not math.isfinite(spool) or not 0.0 <= spool <= 1.0:
+        isfinite = math.isfinite
+        roll, pitch, yaw, throttle = demands.roll, demands.pitch, demands.yaw, demands.throttle
+        if not (isfinite(roll) and isfinite(pitch) and isfinite(yaw) and isfinite(throttle)):
+            for name in ("roll", "pitch", "yaw", "throttle"):
+                v = getattr(demands, name)
+                if not isfinite(v):
+                    raise ValueError(f"QuadXMixer.mix: demands.{name} = {v!r} is not finite")
+        if not isfinite(spool) or not 0.0 <= spool <= 1.0:
             raise ValueError(f"QuadXMixer.mix: spool = {spool!r} must lie in [0, 1]")
         p = self.params
         if not armed:
@@ -143,10 +146,10 @@ class QuadXMixer:
         if spool == 0.0:
             return self.idle(1.0)
 
-        roll = _clamp(demands.roll, -1.0, 1.0)
-        pitch = _clamp(demands.pitch, -1.0, 1.0)
-        yaw = _clamp(demands.yaw, -1.0, 1.0)
-        throttle = demands.throttle
+        # _clamp(v, -1, 1) on each axis; every max/min below is written as the comparison it makes.
+        roll = -1.0 if roll < -1.0 else 1.0 if roll > 1.0 else roll
+        pitch = -1.0 if pitch < -1.0 else 1.0 if pitch > 1.0 else pitch
+        yaw = -1.0 if yaw < -1.0 else 1.0 if yaw > 1.0 else yaw
         throttle_max = spool  # ArduPilot's _throttle_thrust_max, ramped while spooling up
         lim_rp = lim_yaw = lim_lo = lim_hi = False
         if throttle <= 0.0:
@@ -154,33 +157,53 @@ class QuadXMixer:
         if throttle >= throttle_max:
             throttle, lim_hi = throttle_max, True
         avg_max = 1.0 if throttle_avg_max is None else throttle_avg_max
-        if not math.isfinite(avg_max):
+        if not isfinite(avg_max):
             raise ValueError(f"QuadXMixer.mix: throttle_avg_max = {avg_max!r} is not finite")
-        avg_max = _clamp(avg_max, throttle, throttle_max)
-        best_rpy = min(0.5, avg_max)
+        avg_max = throttle if avg_max < throttle else throttle_max if avg_max > throttle_max else avg_max
+        best_rpy = avg_max if avg_max < 0.5 else 0.5
 
         # Roll and pitch first; the yaw each motor can still take around the best collective.
-        rp = [roll * f[0] + pitch * f[1] for f in QUAD_X_FACTORS]
+        (r1, p1, y1), (r2, p2, y2), (r3, p3, y3), (r4, p4, y4) = QUAD_X_FACTORS
+        rp1 = roll * r1 + pitch * p1
+        rp2 = roll * r2 + pitch * p2
+        rp3 = roll * r3 + pitch * p3
+        rp4 = roll * r4 + pitch * p4
         yaw_allowed = 1.0
-        for out, f in zip(rp, QUAD_X_FACTORS, strict=True):
-            yf = f[2]
-            if yaw * yf > 0.0:
-                room = max(1.0 - (best_rpy + out), 0.0) / abs(yf)
-            else:
-                room = max(best_rpy + out, 0.0) / abs(yf)
-            yaw_allowed = min(yaw_allowed, room)
-        yaw_allowed = max(yaw_allowed, p.yaw_headroom * 0.001)
+        for out, yf in ((rp1, y1), (rp2, y2), (rp3, y3), (rp4, y4)):
+            room = 1.0 - (best_rpy + out) if yaw * yf > 0.0 else best_rpy + out
+            room = (0.0 if 0.0 > room else room) / abs(yf)
+            yaw_allowed = room if room < yaw_allowed else yaw_allowed
+        headroom = p.yaw_headroom * 0.001
+        yaw_allowed = headroom if headroom > yaw_allowed else yaw_allowed
         if abs(yaw) > yaw_allowed:
-            yaw = _clamp(yaw, -yaw_allowed, yaw_allowed)
+            yaw = -yaw_allowed if yaw < -yaw_allowed else yaw_allowed if yaw > yaw_allowed else yaw
             lim_yaw = True
 
-        rpy = [out + yaw * f[2] for out, f in zip(rp, QUAD_X_FACTORS, strict=True)]
-        rpy_low, rpy_high = min(rpy), max(rpy)
+        v1 = rp1 + yaw * y1
+        v2 = rp2 + yaw * y2
+        v3 = rp3 + yaw * y3
+        v4 = rp4 + yaw * y4
+        # min() / max() of the four, keeping the first of equal values as they do
+        rpy_low = v1
+        if v2 < rpy_low:
+            rpy_low = v2
+        if v3 < rpy_low:
+            rpy_low = v3
+        if v4 < rpy_low:
+            rpy_low = v4
+        rpy_high = v1
+        if v2 > rpy_high:
+            rpy_high = v2
+        if v3 > rpy_high:
+            rpy_high = v3
+        if v4 > rpy_high:
+            rpy_high = v4
         scale = 1.0
         if rpy_high - rpy_low > 1.0:
             scale = 1.0 / (rpy_high - rpy_low)
         if avg_max + rpy_low < 0.0:
-            scale = min(scale, -avg_max / rpy_low)
+            s = -avg_max / rpy_low
+            scale = s if s < scale else scale
         rpy_low *= scale
         rpy_high *= scale
         best_rpy = -rpy_low
@@ -199,10 +222,30 @@ class QuadXMixer:
             lim_hi = True
         collective = best_rpy + thr_adj
         # Float round-off only: by construction every value already lies in 0..1.
-        fractions = tuple(_clamp(collective + scale * v, 0.0, 1.0) for v in rpy)
+        f1 = collective + scale * v1
+        f2 = collective + scale * v2
+        f3 = collective + scale * v3
+        f4 = collective + scale * v4
+        fractions = (
+            0.0 if f1 < 0.0 else 1.0 if f1 > 1.0 else f1,
+            0.0 if f2 < 0.0 else 1.0 if f2 > 1.0 else f2,
+            0.0 if f3 < 0.0 else 1.0 if f3 > 1.0 else f3,
+            0.0 if f4 < 0.0 else 1.0 if f4 > 1.0 else f4,
+        )
         if spool < 1.0:
             lim_rp = lim_yaw = lim_lo = lim_hi = True
-        pwm = tuple(self.thrust_to_pwm(t) for t in fractions)
+        # thrust_to_pwm (inverse_thrust_curve -> actuator_to_pwm) on each motor, inlined
+        expo = p.thst_expo
+        spin_min = p.spin_min
+        spin_span = p.spin_max - spin_min
+        pwm_min = p.pwm_min
+        pwm_span = p.pwm_max - pwm_min
+        pwm = []
+        for t in fractions:
+            if expo != 0.0:
+                a = 1.0 - expo
+                t = (-a + math.sqrt(a * a + 4.0 * expo * t)) / (2.0 * expo)
+            pwm.append(pwm_min + pwm_span * (spin_min + spin_span * t))
         return MixerOutput(
             (pwm[0], pwm[1], pwm[2], pwm[3]),
             (fractions[0], fractions[1], fractions[2], fractions[3]),
