@@ -117,6 +117,17 @@ class Spool(enum.Enum):
     THROTTLE_UNLIMITED = 2
 
 
+# module-level aliases for the main loop (an enum class attribute lookup per comparison adds up at 400 Hz)
+_STABILIZE, _ALT_HOLD, _GUIDED, _LAND, _GUIDED_NOGPS = (
+    CopterMode.STABILIZE,
+    CopterMode.ALT_HOLD,
+    CopterMode.GUIDED,
+    CopterMode.LAND,
+    CopterMode.GUIDED_NOGPS,
+)
+_SHUT_DOWN, _GROUND_IDLE, _THROTTLE_UNLIMITED = Spool.SHUT_DOWN, Spool.GROUND_IDLE, Spool.THROTTLE_UNLIMITED
+
+
 class ArduPilotFlavour(Flavour):
     """ArduCopter (4.7.0-dev) in the modes of `CopterMode`."""
 
@@ -160,6 +171,7 @@ class ArduPilotFlavour(Flavour):
         self._disarm_timer_s = 0.0
         self._banner_next = 0
         self._ready = False
+        self._booted = False  # banner sent, ready and origin set: `_periodic` only has its timers left
         self._next_timesync_us = TIMESYNC_INTERVAL_US
         self._next_stats_us = STATS_INTERVAL_US
         self._flight_time_s = 0.0
@@ -177,7 +189,8 @@ class ArduPilotFlavour(Flavour):
         return self._p("BATT_CAPACITY")
 
     def _guided(self) -> bool:
-        return self.mode in (CopterMode.GUIDED, CopterMode.GUIDED_NOGPS)
+        mode = self.mode
+        return mode == _GUIDED or mode == _GUIDED_NOGPS
 
     def climb_rate_from_thrust(self, thrust: float) -> float:
         """ArduPilot's SET_ATTITUDE_TARGET thrust -> climb rate (m/s, + up) without GUID_OPTIONS bit 3."""
@@ -185,8 +198,8 @@ class ArduPilotFlavour(Flavour):
         if t == 0.5:
             return 0.0
         if t > 0.5:
-            return (t - 0.5) * 2.0 * self._p("WPNAV_SPEED_UP") / 100.0
-        return (0.5 - t) * 2.0 * -self._p("WPNAV_SPEED_DN") / 100.0
+            return (t - 0.5) * 2.0 * self._param_values()["WPNAV_SPEED_UP"] / 100.0
+        return (0.5 - t) * 2.0 * -self._param_values()["WPNAV_SPEED_DN"] / 100.0
 
     def _positive_demand(self) -> bool:
         sp = self._setpoint
@@ -330,22 +343,22 @@ class ArduPilotFlavour(Flavour):
             q = self.attitude.target_q_wxyz  # rates only: the current target carries on
         else:
             q = tuple(float(c) for c in msg.q)
-            if not all(math.isfinite(c) for c in q) or abs(1.0 - quat_norm(q)) > QUAT_UNIT_TOLERANCE:
-                return False  # silently ignored; the timeout clock keeps running
             n = quat_norm(q)
+            if not all(map(math.isfinite, q)) or abs(1.0 - n) > QUAT_UNIT_TOLERANCE:
+                return False  # silently ignored; the timeout clock keeps running
             q = (q[0] / n, q[1] / n, q[2] / n, q[3] / n)
         rates = None if rate_bits else (msg.body_roll_rate, msg.body_pitch_rate, msg.body_yaw_rate)
-        if rates is not None and not all(math.isfinite(r) for r in rates):
+        if rates is not None and not all(map(math.isfinite, rates)):
             return False
         if not math.isfinite(msg.thrust):
             return False
-        self._use_thrust = bool(int(self._p("GUID_OPTIONS")) & USE_THRUST_BIT)
+        self._use_thrust = bool(int(self._param_values()["GUID_OPTIONS"]) & USE_THRUST_BIT)
         thrust = min(max(msg.thrust, -1.0), 1.0) if self._use_thrust else min(max(msg.thrust, 0.0), 1.0)
         self._setpoint = _Setpoint(q, rates, thrust, now_s)
         self._guided_update_s = now_s
         if self._fallback.active:
             self._fallback.stop()
-            if not self._use_thrust and self._spool == Spool.THROTTLE_UNLIMITED:
+            if not self._use_thrust and self._spool == _THROTTLE_UNLIMITED:
                 self.climb.reset(self._throttle_applied - self._hover_throttle())
         if self.armed and self._positive_demand():
             self._auto_armed = True
@@ -356,72 +369,77 @@ class ArduPilotFlavour(Flavour):
     def _ground_handling(self) -> bool:
         """The mode keeps the motors at ground idle (no thrust demand while landed)."""
         if self._guided():
-            return not self._auto_armed or (self.land_complete and not self._positive_demand())
-        return self.land_complete  # STABILIZE (no RC throttle), ALT_HOLD, LAND: nothing lifts off by itself
+            return not self._auto_armed or (self._land.landed and not self._positive_demand())
+        return self._land.landed  # STABILIZE (no RC throttle), ALT_HOLD, LAND: nothing lifts off by itself
 
     def _update(self, dt_s: float, now_s: float, world: WorldState, out: list[Outgoing]) -> None:
+        pv = self._param_values()
+        mode, armed, land = self.mode, self.armed, self._land
         ground = self._ground_handling()
-        in_delay = self.armed and now_s - self._arm_time_s < ARMING_DELAY_S
+        in_delay = armed and now_s - self._arm_time_s < ARMING_DELAY_S
         self._guided_bit = (
-            self.mode == CopterMode.LAND
-            or (self.mode == CopterMode.GUIDED_NOGPS and (not self.armed or ground))
-            or (self.mode == CopterMode.GUIDED and (self._setpoint is None or not self.armed or ground))
+            mode == _LAND
+            or (mode == _GUIDED_NOGPS and (not armed or ground))
+            or (mode == _GUIDED and (self._setpoint is None or not armed or ground))
         )
-        self._angle_control = self.armed and self._guided() and not ground and self._setpoint is not None
-        spin_min = self._p("MOT_SPIN_MIN")
-        step = dt_s / self._p("MOT_SPOOL_TIME")
-        if not self.armed or in_delay:
-            self._spool, self._spin_up_ratio = Spool.SHUT_DOWN, 0.0
+        self._angle_control = armed and self._guided() and not ground and self._setpoint is not None
+        spin_min = pv["MOT_SPIN_MIN"]
+        step = dt_s / pv["MOT_SPOOL_TIME"]
+        if not armed or in_delay:
+            self._spool, self._spin_up_ratio = _SHUT_DOWN, 0.0
         elif ground:
-            if self._spool == Spool.THROTTLE_UNLIMITED:
-                self._spool, self._spin_up_ratio = Spool.GROUND_IDLE, 1.0
+            if self._spool == _THROTTLE_UNLIMITED:
+                self._spool, self._spin_up_ratio = _GROUND_IDLE, 1.0
                 self._fallback.stop()
-            self._spool = Spool.GROUND_IDLE
-            target = self._p("MOT_SPIN_ARM") / spin_min if spin_min > 0.0 else 0.0
+            self._spool = _GROUND_IDLE
+            target = pv["MOT_SPIN_ARM"] / spin_min if spin_min > 0.0 else 0.0
             self._spin_up_ratio += min(max(target - self._spin_up_ratio, -step), step)
-        elif self._spool != Spool.THROTTLE_UNLIMITED:
+        elif self._spool != _THROTTLE_UNLIMITED:
             self._spin_up_ratio = min(1.0, self._spin_up_ratio + step)
             if self._spin_up_ratio >= 1.0:
-                self._spool = Spool.THROTTLE_UNLIMITED
+                self._spool = _THROTTLE_UNLIMITED
                 self.climb.reset(0.0)
 
-        if self._spool == Spool.THROTTLE_UNLIMITED:
-            demand, reported = self._demand(dt_s, now_s)
+        spooled_up = self._spool == _THROTTLE_UNLIMITED
+        if spooled_up:
+            demand, reported = self._demand(dt_s, now_s, pv)
             self._fly(dt_s, demand, 1.0)
             self._throttle_applied = reported
         else:
-            pwm_min, pwm_max = self._p("MOT_PWM_MIN"), self._p("MOT_PWM_MAX")
-            actuator = self._spin_up_ratio * spin_min if self.armed else 0.0
+            pwm_min, pwm_max = pv["MOT_PWM_MIN"], pv["MOT_PWM_MAX"]
+            actuator = self._spin_up_ratio * spin_min if armed else 0.0
             self._idle(pwm_min + (pwm_max - pwm_min) * actuator)
 
         floor = self._mixer_output is not None and self._mixer_output.limit_throttle_lower
-        was_landed = self.land_complete
-        self._update_land_detector(dt_s, world, self._spool == Spool.THROTTLE_UNLIMITED, floor)
-        if self.armed and not self.land_complete:
+        was_landed = land.landed
+        self._update_land_detector(dt_s, world, spooled_up, floor)
+        if armed and not land.landed:
             self._flight_time_s += dt_s
-        if self.armed and self.mode == CopterMode.LAND and self.land_complete and not was_landed:
+        if armed and mode == _LAND and land.landed and not was_landed:
             self._disarm(out)
-        self._auto_disarm(dt_s, out)
+        self._auto_disarm(dt_s, out, pv["DISARM_DELAY"])
 
-    def _demand(self, dt_s: float, now_s: float) -> tuple[AttitudeDemand, float]:
+    def _demand(self, dt_s: float, now_s: float, pv: Mapping[str, float]) -> tuple[AttitudeDemand, float]:
         """(attitude demand for the controller, throttle reported in ATTITUDE_TARGET) while spooled up."""
-        hover = self._hover_throttle()
-        down, vd = self._pos.pos_ned_m[2], self._pos.vel_ned_m_s[2]
+        hover = pv["MOT_THST_HOVER"]
+        pos = self._pos
+        down, vd = pos.pos_ned_m[2], pos.vel_ned_m_s[2]
         q_body = self._att.q_wxyz
-        if self.mode == CopterMode.LAND:
-            speed = self._p("LAND_SPEED") / 100.0
-            if -(down - self._home_ned_m[2]) * 100.0 > self._p("LAND_ALT_LOW"):
+        mode = self.mode
+        if mode == _LAND:
+            speed = pv["LAND_SPEED"] / 100.0
+            if -(down - self._home_ned_m[2]) * 100.0 > pv["LAND_ALT_LOW"]:
                 # ArduCopter's land_run_vertical_control: LAND_SPEED_HIGH above LAND_ALT_LOW, or
                 # WPNAV_SPEED_DN when that is 0
-                high = self._p("LAND_SPEED_HIGH")
-                speed = (high if high > 0.0 else self._p("WPNAV_SPEED_DN")) / 100.0
+                high = pv["LAND_SPEED_HIGH"]
+                speed = (high if high > 0.0 else pv["WPNAV_SPEED_DN"]) / 100.0
             throttle = self.climb.update(dt_s, -speed, vd, hover)
             return self._attitude_demand_level(angle_boost(throttle, q_body)), throttle
-        if self.mode == CopterMode.STABILIZE:
+        if mode == _STABILIZE:
             return self._attitude_demand_level(0.0), 0.0
         sp = self._setpoint
-        timed_out = now_s - self._guided_update_s > self._p("GUID_TIMEOUT")
-        if self.mode == CopterMode.ALT_HOLD or sp is None or timed_out:
+        timed_out = now_s - self._guided_update_s > pv["GUID_TIMEOUT"]
+        if mode == _ALT_HOLD or sp is None or timed_out:
             if not self._fallback.active:
                 self._fallback.start(self.attitude.target_q_wxyz, down, self._throttle_applied, hover)
                 self._use_thrust = False
@@ -433,9 +451,9 @@ class ArduPilotFlavour(Flavour):
             throttle = self.climb.update(dt_s, self.climb_rate_from_thrust(sp.thrust), vd, hover)
         return AttitudeDemand(sp.q_wxyz, sp.body_rates_frd_rad_s, angle_boost(throttle, q_body)), throttle
 
-    def _auto_disarm(self, dt_s: float, out: list[Outgoing]) -> None:
-        delay = self._p("DISARM_DELAY")
-        if not self.armed or delay <= 0.0 or not self.land_complete:
+    def _auto_disarm(self, dt_s: float, out: list[Outgoing], delay: float) -> None:
+        """DISARM_DELAY (`delay`, s) after landing with the motors armed."""
+        if not self.armed or delay <= 0.0 or not self._land.landed:
             self._disarm_timer_s = 0.0
             return
         self._disarm_timer_s += dt_s
@@ -445,6 +463,15 @@ class ArduPilotFlavour(Flavour):
     # ---- unrequested messages --------------------------------------------------------------------------------------
 
     def _periodic(self, now_s: float, out: list[Outgoing]) -> None:
+        if not self._booted:
+            self._boot_messages(now_s, out)
+        now_us = self._now_us
+        if now_us < self._next_timesync_us and now_us < self._next_stats_us:
+            return
+        self._timers(now_s, out)
+
+    def _boot_messages(self, now_s: float, out: list[Outgoing]) -> None:
+        """The boot banner, "ready" and the EKF origin, each at its sim time."""
         while self._banner_next < len(BOOT_BANNER) and now_s + 1e-9 >= BOOT_BANNER[self._banner_next][0]:
             _, severity, text = BOOT_BANNER[self._banner_next]
             out.append(Outgoing(statustext(severity, text), 1, None))
@@ -456,6 +483,10 @@ class ArduPilotFlavour(Flavour):
             out.append(Outgoing(statustext(6, ORIGIN_TEXTS[0]), 1, None))
             out.append(Outgoing(statustext(6, f"Field Elevation Set: {round(self.config.home_alt_m)}m"), 1, None))
             out.extend(Outgoing(statustext(6, t), 1, None) for t in ORIGIN_TEXTS[1:])
+        self._booted = self._banner_next >= len(BOOT_BANNER) and self._ready and self._origin_set
+
+    def _timers(self, now_s: float, out: list[Outgoing]) -> None:
+        """The TIMESYNC every 10 s and the statistics parameters every 30 s."""
         if self._now_us >= self._next_timesync_us:
             out.append(Outgoing(mavlink.MAVLink_timesync_message(0, self._now_us * 1000), 1, None))
             self._next_timesync_us += TIMESYNC_INTERVAL_US

@@ -21,12 +21,13 @@ from __future__ import annotations
 import collections
 import dataclasses
 import math
+import operator
 from collections.abc import Mapping
 from typing import ClassVar, Protocol
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from companion.control.frames import euler_from_quat, rotation_from_quat
+from companion.control.frames import euler_from_quat
 from companion.control.params import param, validate
 from sitl.autopilot.climb import level_attitude_demand
 from sitl.autopilot.params import MavParamType, ParamTable, ParamValue, decode_bytewise, encode_bytewise
@@ -177,7 +178,7 @@ def statustext(severity: int, text: str) -> MAVLinkMessage:
 
 
 def quat_norm(q: tuple[float, ...]) -> float:
-    return math.sqrt(sum(c * c for c in q))
+    return math.sqrt(sum(map(operator.mul, q, q)))
 
 
 def ned_to_lat_lon(lat0_deg: float, lon0_deg: float, north_m: float, east_m: float) -> tuple[float, float]:
@@ -189,10 +190,15 @@ def ned_to_lat_lon(lat0_deg: float, lon0_deg: float, north_m: float, east_m: flo
 
 def earth_accel_ned(q_wxyz: Quat, specific_force_frd: Vec3) -> Vec3:
     """Acceleration in NED from an accelerometer reading: R f + g e_down."""
-    r = rotation_from_quat(q_wxyz)
-    f = specific_force_frd
-    a = tuple(r[i][0] * f[0] + r[i][1] * f[1] + r[i][2] * f[2] for i in range(3))
-    return (a[0], a[1], a[2] + GRAVITY_M_S2)
+    # rotation_from_quat's matrix written out (the same arithmetic, without building the matrix): this runs
+    # in every main loop
+    w, x, y, z = q_wxyz
+    f0, f1, f2 = specific_force_frd
+    return (
+        (1 - 2 * (y * y + z * z)) * f0 + 2 * (x * y - w * z) * f1 + 2 * (x * z + w * y) * f2,
+        2 * (x * y + w * z) * f0 + (1 - 2 * (x * x + z * z)) * f1 + 2 * (y * z - w * x) * f2,
+        2 * (x * z - w * y) * f0 + 2 * (y * z + w * x) * f1 + (1 - 2 * (x * x + y * y)) * f2 + GRAVITY_M_S2,
+    )
 
 
 @dataclasses.dataclass(slots=True)
@@ -213,7 +219,7 @@ class LandDetector:
     with the motors spooled up.
     """
 
-    __slots__ = ("_accel_filt", "_trigger_s", "landed", "timer_s")
+    __slots__ = ("_accel_filt", "_alpha", "_alpha_dt_s", "_trigger_s", "landed", "timer_s")
 
     ACCEL_MAX_M_S2 = 1.0
     DESCENT_MAX_M_S = 1.0
@@ -222,6 +228,8 @@ class LandDetector:
     def __init__(self, trigger_s: float) -> None:
         self._trigger_s = trigger_s
         self._accel_filt: Vec3 = (0.0, 0.0, 0.0)
+        self._alpha_dt_s: float | None = None  # the step `_alpha` was computed for (the loop's is constant)
+        self._alpha = 0.0
         self.landed = True
         self.timer_s = 0.0
 
@@ -236,8 +244,14 @@ class LandDetector:
         accel_ned: Vec3,
         vel_down_m_s: float,
     ) -> None:
-        a = 1.0 - math.exp(-2.0 * math.pi * self.ACCEL_LPF_HZ * dt_s) if dt_s > 0.0 else 0.0
-        self._accel_filt = tuple(f + a * (v - f) for f, v in zip(self._accel_filt, accel_ned, strict=True))
+        if dt_s != self._alpha_dt_s:
+            self._alpha_dt_s = dt_s
+            self._alpha = 1.0 - math.exp(-2.0 * math.pi * self.ACCEL_LPF_HZ * dt_s) if dt_s > 0.0 else 0.0
+        a = self._alpha
+        fx, fy, fz = self._accel_filt
+        vx, vy, vz = accel_ned
+        fx, fy, fz = fx + a * (vx - fx), fy + a * (vy - fy), fz + a * (vz - fz)
+        self._accel_filt = (fx, fy, fz)
         if not armed:
             self.landed, self.timer_s = True, 0.0
             return
@@ -246,7 +260,7 @@ class LandDetector:
             if spooled_up and throttle > takeoff_throttle:
                 self.landed = False
             return
-        still = math.sqrt(sum(c * c for c in self._accel_filt)) <= self.ACCEL_MAX_M_S2
+        still = math.sqrt(fx * fx + fy * fy + fz * fz) <= self.ACCEL_MAX_M_S2
         if throttle_floor and still and abs(vel_down_m_s) < self.DESCENT_MAX_M_S:
             self.timer_s += dt_s
             if self.timer_s >= self._trigger_s:
@@ -320,6 +334,14 @@ class Flavour:
         self._pos: PositionSample = PositionSample(0.0, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
         self._truth = GroundTruthPublisher(config.ground_truth_component, config.ground_truth_rate_hz)
         self._load_cell = LoadCellPublisher(config.load_cell_component)
+        # caches for the per-step work (see `_param_values` and `tick`)
+        self._param_cache: dict[str, float] = {}
+        self._param_cache_key: tuple[ParamTable, int] | None = None
+        self._servo_dirty = True  # _servo_pwm changed since the servo outputs were last built
+        self._out_motor_pwm: tuple[float, float, float, float] | None = None
+        self._out_servo: dict[int, int] = {}
+        self._out_angle_rad = 0.0
+        self._idle_output: TickOutput | None = None  # the last tick's output when it sent nothing
 
     # ---- public interface ----------------------------------------------------------------------------
 
@@ -345,16 +367,16 @@ class Flavour:
         if link not in self._links:
             self.add_link(link)
         t = msg.get_type()
+        if t == "SET_ATTITUDE_TARGET":  # first: by far the most frequent
+            if self._attitude_target_message(now_s, msg):
+                self._setpoint_flag = True
+            return []
         if t == "COMMAND_LONG":
             p = (msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6, msg.param7)
             return self._command_message(msg, msg.command, p, link)
         if t == "COMMAND_INT":
             p = (msg.param1, msg.param2, msg.param3, msg.param4, float(msg.x), float(msg.y), msg.z)
             return self._command_message(msg, msg.command, p, link)
-        if t == "SET_ATTITUDE_TARGET":
-            if self._attitude_target_message(now_s, msg):
-                self._setpoint_flag = True
-            return []
         if t == "SET_MODE":
             return self._set_mode_message(msg, link)
         if t == "PARAM_REQUEST_LIST":
@@ -381,37 +403,61 @@ class Flavour:
     ) -> TickOutput:
         """Advance the emulation to `now_s` (called every physics step) and return what it sends and outputs."""
         now_us = round(now_s * 1e6)
-        self._now_us = max(self._now_us, now_us)
+        if now_us > self._now_us:
+            self._now_us = now_us
         self._att, self._pos = attitude, position
         out: list[Outgoing] = []
         # the main loop (modes, attitude controller, mixer) runs at MAIN_LOOP_HZ like the real scheduler;
         # between its runs the motor outputs hold, while streams and the truth rig run every physics step
-        if self._next_loop_us is None or now_us >= self._next_loop_us:
+        next_loop_us = self._next_loop_us
+        if next_loop_us is None or now_us >= next_loop_us:
             dt = 0.0 if self._last_tick_s is None else min(max(now_s - self._last_tick_s, 0.0), _TICK_DT_MAX_S)
             self._last_tick_s = now_s
             self._update(dt, now_s, world, out)
             self._update_battery(dt)
-            nxt = now_us if self._next_loop_us is None else self._next_loop_us
+            nxt = now_us if next_loop_us is None else next_loop_us
             while nxt <= now_us:
                 nxt += MAIN_LOOP_PERIOD_US
             self._next_loop_us = nxt
         self._periodic(now_s, out)
-        for link, msg_id in self._streams.due(self._now_us):
+        t_us = self._now_us
+        for link, msg_id in self._streams.due(t_us):
             msg = self._build(msg_id)
             if msg is not None:
                 out.append(Outgoing(msg, self.component_id, link))
         for link, queue in self._param_queues.items():
-            for _ in range(min(self.PARAM_SEND_PER_TICK, len(queue))):
-                pv = self.params.by_index(queue.popleft())
-                if pv is not None:
-                    out.append(Outgoing(self._param_value(pv, by_name=False), 1, link))
-        out.extend(Outgoing(m, self._truth.component) for m in self._truth.tick(self._now_us, world))
-        out.extend(Outgoing(m, self._load_cell.component) for m in self._load_cell.tick(self._now_us, load_cell))
-        servo = {1: round(self._motor_pwm[0]), 2: round(self._motor_pwm[1])}
-        servo.update({3: round(self._motor_pwm[2]), 4: round(self._motor_pwm[3])})
-        servo.update(self._servo_pwm)
-        angle = self.config.arm_servo.angle_rad(self._servo_pwm.get(self.config.arm_servo.servo, 0))
-        return TickOutput(out, self._motor_pwm, angle, servo)
+            if queue:
+                for _ in range(min(self.PARAM_SEND_PER_TICK, len(queue))):
+                    pv = self.params.by_index(queue.popleft())
+                    if pv is not None:
+                        out.append(Outgoing(self._param_value(pv, by_name=False), 1, link))
+        truth = self._truth.tick(t_us, world)
+        if truth:
+            component = self._truth.component
+            out.extend(Outgoing(m, component) for m in truth)
+        cell = self._load_cell.tick(t_us, load_cell)
+        if cell:
+            component = self._load_cell.component
+            out.extend(Outgoing(m, component) for m in cell)
+        return self._tick_output(out)
+
+    def _tick_output(self, out: list[Outgoing]) -> TickOutput:
+        """The tick's TickOutput; the servo map and (when nothing is sent) the object itself are reused while the
+        outputs hold, which they do between main-loop runs (the objects are never mutated once returned)."""
+        motor = self._motor_pwm
+        if self._servo_dirty or motor != self._out_motor_pwm:
+            servo = {1: round(motor[0]), 2: round(motor[1]), 3: round(motor[2]), 4: round(motor[3])}
+            servo.update(self._servo_pwm)
+            if self._servo_dirty:
+                arm = self.config.arm_servo
+                self._out_angle_rad = arm.angle_rad(self._servo_pwm.get(arm.servo, 0))
+                self._servo_dirty = False
+            self._out_motor_pwm, self._out_servo, self._idle_output = motor, servo, None
+        if out:
+            return TickOutput(out, motor, self._out_angle_rad, self._out_servo)
+        if self._idle_output is None:
+            self._idle_output = TickOutput([], motor, self._out_angle_rad, self._out_servo)
+        return self._idle_output
 
     # ---- subclass hooks ------------------------------------------------------------------------------
 
@@ -489,6 +535,7 @@ class Flavour:
             if not 5 <= servo <= 16 or not 0 <= pwm <= 65535:
                 return FAILED, []  # 1-4 are the motors
             self._servo_pwm[servo] = pwm
+            self._servo_dirty = True
             return ACCEPTED, []
         return None, []
 
@@ -496,6 +543,15 @@ class Flavour:
         return DENIED, []
 
     # ---- parameters ----------------------------------------------------------------------------------
+
+    def _param_values(self) -> dict[str, float]:
+        """Every parameter value by name, re-read only after the table changed (per-name lookups in every loop
+        cost more than the loop's arithmetic)."""
+        table = self.params
+        key = (table, table.version)
+        if key != self._param_cache_key:
+            self._param_cache, self._param_cache_key = table.snapshot(), key
+        return self._param_cache
 
     def _param_value(self, pv: ParamValue, by_name: bool) -> MAVLinkMessage:
         value = encode_bytewise(pv.value, pv.mav_type) if self.param_bytewise else float(pv.value)
@@ -541,7 +597,8 @@ class Flavour:
         raise NotImplementedError
 
     def _update_battery(self, dt_s: float) -> None:
-        self._charge_used_mah += self._battery_current_a() * dt_s / 3.6
+        if self.armed:  # else the current is 0 (and adding 0.0 changes nothing)
+            self._charge_used_mah += self._battery_current_a() * dt_s / 3.6
 
     def _battery_current_a(self) -> float:
         if not self.armed:

@@ -98,7 +98,7 @@ class ParamValue:
 class ParamTable:
     """Ordered parameter store with the PARAM protocol's semantics (lookup by name or index, clamped sets)."""
 
-    __slots__ = ("_defs", "_index", "_set_default_quirk", "_values")
+    __slots__ = ("_defs", "_index", "_set_default_quirk", "_values", "_version")
 
     def __init__(
         self,
@@ -112,6 +112,7 @@ class ParamTable:
             raise ValueError("ParamTable: duplicate parameter names")
         self._values = [self._coerce(d, d.default if d.initial is None else d.initial) for d in self._defs]
         self._set_default_quirk = set_default_quirk
+        self._version = 0  # bumped on every change, so users may cache values between changes
         for name, value in (initial_values or {}).items():
             i = self._index.get(name)
             if i is None:
@@ -130,6 +131,15 @@ class ParamTable:
             return float32(v)
         lo, hi = _INT_LIMITS[d.mav_type]
         return float(min(max(math.trunc(v), lo), hi))  # C++ float -> int conversion truncates
+
+    @property
+    def version(self) -> int:
+        """Changes whenever a value may have changed (`set`, `set_internal`): a cache key for `snapshot`."""
+        return self._version
+
+    def snapshot(self) -> dict[str, float]:
+        """Every current value by name (a new dict; valid until `version` changes)."""
+        return {d.name: v for d, v in zip(self._defs, self._values, strict=True)}
 
     @property
     def count(self) -> int:
@@ -173,6 +183,7 @@ class ParamTable:
         old = self._values[i]
         new = self._coerce(d, value)
         self._values[i] = new
+        self._version += 1
         reply_type = d.mav_type
         if self._set_default_quirk and d.grouped and new == old and new == self._coerce(d, d.default):
             reply_type = MavParamType.REAL32
@@ -182,6 +193,7 @@ class ParamTable:
         """Set by the emulation itself (statistics, learned values): clamped, no reply."""
         i = self._index[name]
         self._values[i] = self._coerce(self._defs[i], value)
+        self._version += 1
 
 
 _R = MavParamType.REAL32

@@ -362,17 +362,18 @@ class Px4Flavour(Flavour):
     # ---- the loop ------------------------------------------------------------------------------------------------
 
     def _update(self, dt_s: float, now_s: float, world: WorldState, out: list[Outgoing]) -> None:
+        pv = self._param_values()
         if self.mode == OFFBOARD and self.armed and not self.failsafe:
             last = self._stream_last_s
-            if last is None or now_s - last > self._p("COM_OF_LOSS_T"):
+            if last is None or now_s - last > pv["COM_OF_LOSS_T"]:
                 self._offboard_lost(out)
         if not self.armed:
             self._flying = False
-            self._idle(self._p("PWM_MAIN_MIN"))
+            self._idle(pv["PWM_MAIN_MIN"])
         else:
-            spool_t = self._p("COM_SPOOLUP_TIME")
+            spool_t = pv["COM_SPOOLUP_TIME"]
             spool = 1.0 if spool_t <= 0.0 else min(1.0, (now_s - self._arm_time_s) / spool_t)
-            demand = self._demand(dt_s, now_s)
+            demand = self._demand(dt_s, now_s, pv)
             if demand is None or spool <= 0.0:
                 self._flying = False
                 self.attitude.reset(self._att.q_wxyz)
@@ -385,15 +386,15 @@ class Px4Flavour(Flavour):
                 self._flying = True
                 self._fly(dt_s, demand, spool)
         floor = self._mixer_output is not None and self._mixer_output.limit_throttle_lower
-        was_landed = self.land_complete
+        was_landed = self._land.landed
         self._update_land_detector(dt_s, world, self._flying, floor)
-        if not self.land_complete:
+        if not self._land.landed:
             self._taken_off = True
-        self._auto_disarm(dt_s, now_s, was_landed, out)
+        self._auto_disarm(dt_s, now_s, was_landed, out, pv)
 
-    def _demand(self, dt_s: float, now_s: float) -> AttitudeDemand | None:
+    def _demand(self, dt_s: float, now_s: float, pv: Mapping[str, float]) -> AttitudeDemand | None:
         """Attitude demand while armed, None = motors idle on the ground."""
-        hover = self._hover_throttle()
+        hover = pv["MPC_THR_HOVER"]
         down, vd = self._pos.pos_ned_m[2], self._pos.vel_ned_m_s[2]
         q_body = self._att.q_wxyz
         if self.mode == OFFBOARD and not self.failsafe:
@@ -403,15 +404,15 @@ class Px4Flavour(Flavour):
             return AttitudeDemand(sp.q_wxyz, sp.body_rates_frd_rad_s, sp.thrust)
         if self.mode == TAKEOFF:
             height = self._home_ned_m[2] - down
-            if height >= self._p("MIS_TAKEOFF_ALT"):
+            if height >= pv["MIS_TAKEOFF_ALT"]:
                 self._enter(LOITER)
             else:
-                throttle = self.climb.update(dt_s, self._p("MPC_TKO_SPEED"), vd, hover)
+                throttle = self.climb.update(dt_s, pv["MPC_TKO_SPEED"], vd, hover)
                 return self._attitude_demand_level(angle_boost(throttle, q_body))
         if self.land_complete:
             return None
         if self.mode in (LAND, RTL):
-            throttle = self.climb.update(dt_s, -self._p("MPC_LAND_SPEED"), vd, hover)
+            throttle = self.climb.update(dt_s, -pv["MPC_LAND_SPEED"], vd, hover)
             return self._attitude_demand_level(angle_boost(throttle, q_body))
         # Hold, Position, Altitude (after a failsafe): level, hold the altitude
         if not self._fallback.active:
@@ -428,14 +429,16 @@ class Px4Flavour(Flavour):
         self._enter(mode)
         self.failsafe = True
 
-    def _auto_disarm(self, dt_s: float, now_s: float, was_landed: bool, out: list[Outgoing]) -> None:
+    def _auto_disarm(
+        self, dt_s: float, now_s: float, was_landed: bool, out: list[Outgoing], pv: Mapping[str, float]
+    ) -> None:
         if not self.armed:
             return
-        prflt = self._p("COM_DISARM_PRFLT")
+        prflt = pv["COM_DISARM_PRFLT"]
         if not self._taken_off and prflt > 0.0 and now_s - self._arm_time_s >= prflt - 1e-9:
             self._disarm("auto preflight disarming", out)
             return
-        land_t = self._p("COM_DISARM_LAND")
+        land_t = pv["COM_DISARM_LAND"]
         if self._taken_off and self.land_complete and land_t > 0.0:
             self._landed_timer_s = 0.0 if not was_landed else self._landed_timer_s + dt_s
             if self._landed_timer_s >= land_t - 1e-9:

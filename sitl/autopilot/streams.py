@@ -22,15 +22,16 @@ DEFAULT = 0
 class StreamScheduler:
     """Which (link, message id) pairs are due at a given time."""
 
-    __slots__ = ("_defaults", "_streams")
+    __slots__ = ("_defaults", "_next_due_us", "_streams")
 
     def __init__(self, default_intervals_us: Mapping[int, int]) -> None:
         for msg_id, interval in default_intervals_us.items():
             if interval <= 0:
                 raise ValueError(f"StreamScheduler: default interval for message {msg_id} must be > 0 us")
         self._defaults = dict(default_intervals_us)
-        # link -> message id -> [interval_us, next_due_us]
+        # link -> message id -> [interval_us, next_due_us], each link's dict kept in message-id order
         self._streams: dict[int, dict[int, list[int]]] = {}
+        self._next_due_us: int | None = None  # earliest next_due_us of all streams (None = no stream)
 
     def add_link(self, link: int, now_us: int) -> None:
         """A new client endpoint: it gets the default streams (no-op if the link exists)."""
@@ -39,7 +40,8 @@ class StreamScheduler:
         streams: dict[int, list[int]] = {}
         for msg_id, interval in self._defaults.items():
             streams[msg_id] = [interval, (now_us // interval + 1) * interval]
-        self._streams[link] = streams
+        self._streams[link] = dict(sorted(streams.items()))
+        self._update_next_due()
 
     def links(self) -> tuple[int, ...]:
         return tuple(self._streams)
@@ -58,6 +60,13 @@ class StreamScheduler:
             streams.pop(msg_id, None)
         else:
             streams[msg_id] = [interval_us, now_us]
+        self._streams[link] = dict(sorted(streams.items()))
+        self._update_next_due()
+
+    def _update_next_due(self) -> None:
+        self._next_due_us = min(
+            (entry[1] for streams in self._streams.values() for entry in streams.values()), default=None
+        )
 
     def interval_us(self, link: int, msg_id: int) -> int:
         """Current interval on `link`, or -1 when the stream is off (MESSAGE_INTERVAL semantics)."""
@@ -67,12 +76,14 @@ class StreamScheduler:
     def due(self, now_us: int) -> list[tuple[int, int]]:
         """(link, message id) pairs to send now, advancing their schedule; ordered by link, then message id."""
         out: list[tuple[int, int]] = []
+        if self._next_due_us is None or now_us < self._next_due_us:
+            return out  # the common case: nothing due this tick
         for link, streams in self._streams.items():
-            for msg_id in sorted(streams):
-                entry = streams[msg_id]
+            for msg_id, entry in streams.items():
                 if now_us >= entry[1]:
                     out.append((link, msg_id))
                     entry[1] += entry[0]
                     if entry[1] <= now_us:
                         entry[1] = now_us + entry[0]
+        self._update_next_due()
         return out

@@ -45,6 +45,8 @@ class GroundTruthPublisher:
     def tick(self, now_us: int, world: WorldState) -> list[mavlink.MAVLink_message]:
         """Messages due at `now_us` (the caller sends them from `component` to every link)."""
         out: list[mavlink.MAVLink_message] = []
+        if now_us < self._next_us and now_us < self._next_hb_us:
+            return out  # the common case: nothing due this tick
         if now_us >= self._next_hb_us:
             out.append(_heartbeat())
             self._next_hb_us = max(self._next_hb_us + HEARTBEAT_INTERVAL_US, now_us + 1)

@@ -57,15 +57,16 @@ class ArmServo:
 
     def update(self, angle_cmd_rad: float) -> None:
         """Advance one step towards `angle_cmd_rad` (a NaN command holds the angle)."""
-        cmd = self.angle_rad if angle_cmd_rad != angle_cmd_rad else min(max(angle_cmd_rad, self._lo), self._hi)
-        target = cmd + (self.angle_rad - cmd) * self._decay
-        rate = (target - self.angle_rad) / self._dt
-        if rate > self._rate_max:
-            rate = self._rate_max
-        elif rate < -self._rate_max:
-            rate = -self._rate_max
-        new = min(max(self.angle_rad + rate * self._dt, self._lo), self._hi)
-        rate = (new - self.angle_rad) / self._dt
-        self.accel_rad_s2 = (rate - self.rate_rad_s) / self._dt
+        lo, hi, dt, rate_max, angle = self._lo, self._hi, self._dt, self._rate_max, self.angle_rad
+        cmd = angle if angle_cmd_rad != angle_cmd_rad else min(max(angle_cmd_rad, lo), hi)
+        target = cmd + (angle - cmd) * self._decay
+        rate = (target - angle) / dt
+        if rate > rate_max:
+            rate = rate_max
+        elif rate < -rate_max:
+            rate = -rate_max
+        new = min(max(angle + rate * dt, lo), hi)
+        rate = (new - angle) / dt
+        self.accel_rad_s2 = (rate - self.rate_rad_s) / dt
         self.rate_rad_s = rate
         self.angle_rad = new

@@ -83,22 +83,32 @@ class Rotors:
             raise ValueError(f"motor_pwm_us must have 4 values (motors 1..4), got {len(motor_pwm_us)}")
         th = self.thrusts_n
         al = self._alpha
+        tmax, spin_min, expo = self.thrust_max_n, self._spin_min, self._expo
+        spin_range = self._spin_max - spin_min
         for i in range(4):
             pwm = float(motor_pwm_us[i])
             # a NaN PWM (a broken command) is treated as motor off rather than poisoning the state
-            cmd = self.static_thrust(pwm) if pwm == pwm else 0.0
+            if pwm == pwm:
+                # thrust_for_pwm, written out (same arithmetic) to save two calls per motor at 1 kHz
+                a = (pwm - PWM_MIN_US) / PWM_RANGE_US
+                a = 0.0 if a < 0.0 else (1.0 if a > 1.0 else a)
+                x = (a - spin_min) / spin_range
+                x = 0.0 if x < 0.0 else (1.0 if x > 1.0 else x)
+                cmd = tmax * ((1.0 - expo) * x + expo * x * x)
+            else:
+                cmd = 0.0
             th[i] += (cmd - th[i]) * al
         return th
 
 
 def rotor_body_torque(thrusts_n: Sequence[float], motor_arm_m: float, k_yaw_m: float) -> tuple[float, float, float]:
     """Body torque (N m, FRD) of the four rotor thrusts (along -z_B) and their yaw reactions."""
-    tx = ty = tz = 0.0
-    for i in range(4):
-        t = thrusts_n[i]
-        dx, dy = MOTOR_DIRECTIONS_FRD[i]
-        # r x F with r = L (dx, dy, 0), F = (0, 0, -t)
-        tx -= motor_arm_m * dy * t
-        ty += motor_arm_m * dx * t
-        tz += MOTOR_SPIN_CCW[i] * k_yaw_m * t
+    t1, t2, t3, t4 = thrusts_n[0], thrusts_n[1], thrusts_n[2], thrusts_n[3]
+    (x1, y1), (x2, y2), (x3, y3), (x4, y4) = MOTOR_DIRECTIONS_FRD
+    c1, c2, c3, c4 = MOTOR_SPIN_CCW
+    la = motor_arm_m
+    # r x F with r = L (dx, dy, 0), F = (0, 0, -t), summed motor by motor from zero (unrolled)
+    tx = 0.0 - la * y1 * t1 - la * y2 * t2 - la * y3 * t3 - la * y4 * t4
+    ty = 0.0 + la * x1 * t1 + la * x2 * t2 + la * x3 * t3 + la * x4 * t4
+    tz = 0.0 + c1 * k_yaw_m * t1 + c2 * k_yaw_m * t2 + c3 * k_yaw_m * t3 + c4 * k_yaw_m * t4
     return (tx, ty, tz)

@@ -97,7 +97,8 @@ class Sensors:
         `axial_force_n` is only read when the load cell is due (pass None when it is not fitted)."""
         p = self._p
         att = self._att
-        if att.due(t_s):
+        due_t = t_s + _EPS_S  # `_Channel.due`, inlined: compared with each channel's next sample time
+        if due_t >= att.next_s:
             n = self._n_att
             sa = p.attitude_noise_rad
             ex, ey, ez = sa * n.next(), sa * n.next(), sa * n.next()
@@ -115,15 +116,17 @@ class Sensors:
             sg = p.gyro_noise_rad_s
             om = (omega[0] + sg * n.next(), omega[1] + sg * n.next(), omega[2] + sg * n.next())
             att.push(t_s, AttitudeSample(t_s, qm, om))
-        att.deliver(t_s)
+        if att._pending:
+            att.deliver(t_s)
         ps = self._pos
-        if ps.due(t_s):
+        if due_t >= ps.next_s:
             n = self._n_pos
             sp, sv = p.position_noise_m, p.velocity_noise_m_s
             pm = (pos[0] + sp * n.next(), pos[1] + sp * n.next(), pos[2] + sp * n.next())
             vm = (vel[0] + sv * n.next(), vel[1] + sv * n.next(), vel[2] + sv * n.next())
             ps.push(t_s, PositionSample(t_s, pm, vm))
-        ps.deliver(t_s)
+        if ps._pending:
+            ps.deliver(t_s)
         lc = self._load
         if lc is not None:
             if lc.due(t_s):

@@ -28,7 +28,7 @@ from sitl.physics.arm import ArmServo, joint_reaction_torque_y, tip_position_frd
 from sitl.physics.contact import NO_CONTACT, FrictionPoint, PointContact, TargetParams
 from sitl.physics.environment import Environment, FanParams, PaperDisturbanceParams, WindParams
 from sitl.physics.presets import Preset, as_vec3, check_bool
-from sitl.physics.rigid_body import rigid_body_derivative, rk4_step
+from sitl.physics.rigid_body import rk4_step
 from sitl.physics.rotors import MOTOR_DIRECTIONS_FRD, Rotors, rotor_body_torque
 from sitl.physics.sensors import Sensors
 from sitl.physics.types import AttitudeSample, ContactState, LoadCellSample, PositionSample, Vec3, WorldState
@@ -95,6 +95,9 @@ class World:
         self._inertia = (body.ixx_kg_m2, body.iyy_kg_m2, body.izz_kg_m2)
         self._g = body.gravity_m_s2
         self._lock = scenario.lock_attitude
+        ixx, iyy, izz = self._inertia
+        # the rigid body's constants for `_deriv` (which writes out `rigid_body_derivative`)
+        self._body_consts = (1.0 / self.mass_kg, self._g, ixx, iyy, izz, izz - iyy, ixx - izz, iyy - ixx, self._lock)
         half_rho = 0.5 * aero.air_density_kg_m3
         self._kd = (
             half_rho * aero.drag_cd_x * aero.drag_area_x_m2,
@@ -143,6 +146,8 @@ class World:
             )
             for _ in range(4)
         ]
+        # (foot, x, y, z FRD) per foot, so the 1 kHz derivative loops over one tuple
+        self._feet_geom = tuple((foot, *rb) for foot, rb in zip(self._feet, self._feet_frd, strict=True))
         self._ground_law = (
             gear.ground_stiffness_n_m,
             gear.ground_damping_n_s_m,
@@ -182,6 +187,10 @@ class World:
         self._joint_torque = 0.0
         self._tip_active = False
         self._ground_active = False
+        self._paper_on = scenario.paper_disturbance.scale > 0.0
+        # servo angle and rate the held arm geometry was computed for (NaN: not yet)
+        self._tip_for = (math.nan, math.nan)
+        self._tip_held: tuple[float, ...] = ()  # the target's constants for `_deriv` while the tip is active
         self._hold_inputs()
 
         self.env = Environment(
@@ -201,6 +210,7 @@ class World:
         self._commit_contacts()
         self.crashed = False
         self.crash_reason: str | None = None
+        self._state: WorldState | None = None  # state() of the current step, built on first request
         s = self._s
         self.sensors = Sensors(
             preset.sensors,
@@ -222,8 +232,12 @@ class World:
         self._thrust_total = th[0] + th[1] + th[2] + th[3]
         self._rotor_torque = rotor_body_torque(th, self._motor_arm, self._k_yaw)
         sv = self.servo
-        self._tip_b = tip_position_frd(sv.angle_rad, self._arm_len, self._arm_off)
-        self._tip_rate_b = tip_velocity_frd(sv.angle_rad, sv.rate_rad_s, self._arm_len)
+        angle, rate = sv.angle_rad, sv.rate_rad_s
+        # the arm geometry changes only while the servo moves (it rests at its command most of the time)
+        if (angle, rate) != self._tip_for:
+            self._tip_b = tip_position_frd(angle, self._arm_len, self._arm_off)
+            self._tip_rate_b = tip_velocity_frd(angle, rate, self._arm_len)
+            self._tip_for = (angle, rate)
         self._joint_torque = joint_reaction_torque_y(self._arm_inertia, sv.accel_rad_s2)
         s = self._s
         tgt = self._target
@@ -231,11 +245,63 @@ class World:
             self._tip_reach + _CONTACT_MARGIN_M
         )
         self._ground_active = s[2] > -(self._foot_reach + _CONTACT_MARGIN_M)
+        self._pack_held()
+
+    def _pack_held(self) -> None:
+        """Everything `_deriv` reads that is held over the step, as one tuple it unpacks once per evaluation
+        (the constant part of the torque summed here, in the order the derivative used to sum it)."""
+        w, kd, ef, df = self._wind, self._kd, self._ext_force, self._dist_force
+        rt, et, dt_ = self._rotor_torque, self._ext_torque, self._dist_torque
+        self._held = (
+            w[0],
+            w[1],
+            w[2],
+            kd[0],
+            kd[1],
+            kd[2],
+            self._thrust_total,
+            ef[0],
+            ef[1],
+            ef[2],
+            df[0],
+            df[1],
+            df[2],
+            rt[0] + et[0] + dt_[0],
+            rt[1] + et[1] + dt_[1] + self._joint_torque,
+            rt[2] + et[2] + dt_[2],
+            self._tip_active,
+            self._ground_active,
+        )
+        fp = self._target
+        if self._tip_active and fp is not None:
+            tb, tr = self._tip_b, self._tip_rate_b
+            # the plane, its law and the tip's held geometry (the stick anchor is read live)
+            self._tip_held = (
+                fp.ox,
+                fp.oy,
+                fp.oz,
+                fp.nx,
+                fp.ny,
+                fp.nz,
+                fp.k,
+                fp.c,
+                fp.kt,
+                fp.ct,
+                fp.mu,
+                tb[0],
+                tb[1],
+                tb[2],
+                tr[0],
+                tr[1],
+                tr[2],
+            )
 
     # ------------------------------------------------------------------ dynamics
     def _deriv(self, s: list[float]) -> list[float]:
-        qw, qx, qy, qz = s[6], s[7], s[8], s[9]
-        wp, wq, wr = s[10], s[11], s[12]
+        sn, se, sd, vn, ve, vd, qw, qx, qy, qz, wp, wq, wr = s
+        wn, we, wd, kdx, kdy, kdz, thrust, efn, efe, efd, dfn, dfe, dfd, tx, ty, tz, tip_active, ground_active = (
+            self._held
+        )
         # body FRD -> NED rotation
         r00 = 1.0 - 2.0 * (qy * qy + qz * qz)
         r01 = 2.0 * (qx * qy - qw * qz)
@@ -246,44 +312,54 @@ class World:
         r20 = 2.0 * (qx * qz - qw * qy)
         r21 = 2.0 * (qy * qz + qw * qx)
         r22 = 1.0 - 2.0 * (qx * qx + qy * qy)
-        vn, ve, vd = s[3], s[4], s[5]
         # air-relative velocity in the body frame, quadratic drag per axis
-        an, ae, ad = vn - self._wind[0], ve - self._wind[1], vd - self._wind[2]
+        an, ae, ad = vn - wn, ve - we, vd - wd
         ub = r00 * an + r10 * ae + r20 * ad
         vb = r01 * an + r11 * ae + r21 * ad
         wb = r02 * an + r12 * ae + r22 * ad
-        kd = self._kd
-        fbx = -kd[0] * abs(ub) * ub
-        fby = -kd[1] * abs(vb) * vb
-        fbz = -kd[2] * abs(wb) * wb - self._thrust_total
-        ef, df = self._ext_force, self._dist_force
-        fn_ = r00 * fbx + r01 * fby + r02 * fbz + ef[0] + df[0]
-        fe_ = r10 * fbx + r11 * fby + r12 * fbz + ef[1] + df[1]
-        fd_ = r20 * fbx + r21 * fby + r22 * fbz + ef[2] + df[2]
-        rt, et, dt_ = self._rotor_torque, self._ext_torque, self._dist_torque
-        tx = rt[0] + et[0] + dt_[0]
-        ty = rt[1] + et[1] + dt_[1] + self._joint_torque
-        tz = rt[2] + et[2] + dt_[2]
-        if self._tip_active:
-            fp = self._target
-            rx, ry, rz = self._tip_b
-            pn = s[0] + r00 * rx + r01 * ry + r02 * rz
-            pe = s[1] + r10 * rx + r11 * ry + r12 * rz
-            pd = s[2] + r20 * rx + r21 * ry + r22 * rz
-            if fp.signed_distance(pn, pe, pd) < 0.0:  # type: ignore[union-attr]
+        fbx = -kdx * abs(ub) * ub
+        fby = -kdy * abs(vb) * vb
+        fbz = -kdz * abs(wb) * wb - thrust
+        fn_ = r00 * fbx + r01 * fby + r02 * fbz + efn + dfn
+        fe_ = r10 * fbx + r11 * fby + r12 * fbz + efe + dfe
+        fd_ = r20 * fbx + r21 * fby + r22 * fbz + efd + dfd
+        # tx, ty, tz: rotor, external and disturbance torques and the joint reaction (held, see _pack_held)
+        if tip_active:
+            # the target's law (FrictionPoint.force, same arithmetic), written out for speed
+            ox, oy, oz, nx, ny, nz, k, c, kt, ct, mu, rx, ry, rz, rdx, rdy, rdz = self._tip_held
+            pn = sn + r00 * rx + r01 * ry + r02 * rz
+            pe = se + r10 * rx + r11 * ry + r12 * rz
+            pd = sd + r20 * rx + r21 * ry + r22 * rz
+            dist = (pn - ox) * nx + (pe - oy) * ny + (pd - oz) * nz
+            if dist < 0.0:
                 # tip velocity: v + R (omega x r + r'), r' from the joint's motion
-                rdx, rdy, rdz = self._tip_rate_b
                 cx = wq * rz - wr * ry + rdx
                 cy = wr * rx - wp * rz + rdy
                 cz = wp * ry - wq * rx + rdz
-                fx, fy, fz = fp.force(  # type: ignore[union-attr]
-                    pn,
-                    pe,
-                    pd,
-                    vn + r00 * cx + r01 * cy + r02 * cz,
-                    ve + r10 * cx + r11 * cy + r12 * cz,
-                    vd + r20 * cx + r21 * cy + r22 * cz,
-                )
+                un = vn + r00 * cx + r01 * cy + r02 * cz
+                ue = ve + r10 * cx + r11 * cy + r12 * cz
+                ud = vd + r20 * cx + r21 * cy + r22 * cz
+                u_n = un * nx + ue * ny + ud * nz
+                f_n = k * -dist - c * u_n  # penetration -dist, its rate -u.n
+                if f_n < 0.0:
+                    f_n = 0.0  # never pulls
+                a = self._target.anchor  # type: ignore[union-attr]
+                if a is None:
+                    dx = dy = dz = 0.0
+                else:
+                    dx, dy, dz = pn - a[0], pe - a[1], pd - a[2]
+                    dn = dx * nx + dy * ny + dz * nz
+                    dx, dy, dz = dx - dn * nx, dy - dn * ny, dz - dn * nz
+                # stick spring to the anchor and damping of the tangential velocity, capped at mu f
+                fx = -kt * dx - ct * (un - u_n * nx)
+                fy = -kt * dy - ct * (ue - u_n * ny)
+                fz = -kt * dz - ct * (ud - u_n * nz)
+                trial = math.sqrt(fx * fx + fy * fy + fz * fz)
+                cap = mu * f_n
+                if trial > cap:
+                    sc = cap / trial if trial > 0.0 else 0.0
+                    fx, fy, fz = fx * sc, fy * sc, fz * sc
+                fx, fy, fz = f_n * nx + fx, f_n * ny + fy, f_n * nz + fz
                 fn_ += fx
                 fe_ += fy
                 fd_ += fz
@@ -294,15 +370,15 @@ class World:
                 tx += ry * bz - rz * by
                 ty += rz * bx - rx * bz
                 tz += rx * by - ry * bx
-        if self._ground_active:
+        if ground_active:
             # the ground plane is down = 0 with normal up: the same law as FrictionPoint, written out for speed
             gk, gc, gkt, gct, gmu = self._ground_law
-            for foot, (rx, ry, rz) in zip(self._feet, self._feet_frd, strict=True):
-                pd = s[2] + r20 * rx + r21 * ry + r22 * rz
+            for foot, rx, ry, rz in self._feet_geom:
+                pd = sd + r20 * rx + r21 * ry + r22 * rz
                 if pd <= 0.0:
                     continue
-                pn = s[0] + r00 * rx + r01 * ry + r02 * rz
-                pe = s[1] + r10 * rx + r11 * ry + r12 * rz
+                pn = sn + r00 * rx + r01 * ry + r02 * rz
+                pe = se + r10 * rx + r11 * ry + r12 * rz
                 cx = wq * rz - wr * ry
                 cy = wr * rx - wp * rz
                 cz = wp * ry - wq * rx
@@ -313,9 +389,12 @@ class World:
                 if fz < 0.0:
                     fz = 0.0
                 a = foot.anchor
-                dn, de = (0.0, 0.0) if a is None else (pn - a[0], pe - a[1])
-                fx = -gkt * dn - gct * un
-                fy = -gkt * de - gct * ue
+                if a is None:  # not stuck yet: damping only
+                    fx = -gct * un
+                    fy = -gct * ue
+                else:
+                    fx = -gkt * (pn - a[0]) - gct * un
+                    fy = -gkt * (pe - a[1]) - gct * ue
                 trial = math.sqrt(fx * fx + fy * fy)
                 cap = gmu * fz
                 if trial > cap:
@@ -332,54 +411,78 @@ class World:
                 tx += ry * bz - rz * by
                 ty += rz * bx - rx * bz
                 tz += rx * by - ry * bx
-        return rigid_body_derivative(s, (fn_, fe_, fd_), (tx, ty, tz), self.mass_kg, self._inertia, self._g, self._lock)
-
-    def _point_kinematics(
-        self, rb: Vec3, rdot_b: Vec3, rot: tuple[Vec3, Vec3, Vec3] | None = None
-    ) -> tuple[Vec3, Vec3]:
-        """Position and velocity (NED) of a body point at `rb` moving at `rdot_b` in the body frame
-        (`rot`: the current body -> NED rotation, if already computed)."""
-        s = self._s
-        (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = _rotation(s) if rot is None else rot
-        wp, wq, wr = s[10], s[11], s[12]
-        rx, ry, rz = rb
-        cx = wq * rz - wr * ry + rdot_b[0]
-        cy = wr * rx - wp * rz + rdot_b[1]
-        cz = wp * ry - wq * rx + rdot_b[2]
-        p = (
-            s[0] + r00 * rx + r01 * ry + r02 * rz,
-            s[1] + r10 * rx + r11 * ry + r12 * rz,
-            s[2] + r20 * rx + r21 * ry + r22 * rz,
-        )
-        v = (
-            s[3] + r00 * cx + r01 * cy + r02 * cz,
-            s[4] + r10 * cx + r11 * cy + r12 * cz,
-            s[5] + r20 * cx + r21 * cy + r22 * cz,
-        )
-        return p, v
+        # rigid_body_derivative(s, (fn_, fe_, fd_), (tx, ty, tz), mass, inertia, g, lock), written out (same
+        # arithmetic): the call and its argument tuples are a large share of a stage
+        inv_m, g, ixx, iyy, izz, cp, cq, cr, lock = self._body_consts
+        if lock:
+            return [vn, ve, vd, fn_ * inv_m, fe_ * inv_m, fd_ * inv_m + g, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
+        # Euler's equations with the gyroscopic term -omega x I omega
+        return [
+            vn,
+            ve,
+            vd,
+            fn_ * inv_m,
+            fe_ * inv_m,
+            fd_ * inv_m + g,
+            0.5 * (-qx * wp - qy * wq - qz * wr),
+            0.5 * (qw * wp + qy * wr - qz * wq),
+            0.5 * (qw * wq - qx * wr + qz * wp),
+            0.5 * (qw * wr + qx * wq - qy * wp),
+            (tx - cp * wq * wr) / ixx,
+            (ty - cq * wr * wp) / iyy,
+            (tz - cr * wp * wq) / izz,
+        ]
 
     def _commit_contacts(self) -> None:
         """Evaluate the contacts at the current state, update the stick anchors and record the contact state."""
         tgt = self._target
-        if tgt is not None and (self._tip_active or tgt.anchor is not None or self._contact_state.in_contact):
-            p, v = self._point_kinematics(self._tip_b, self._tip_rate_b)
-            c = tgt.commit(*p, *v)
+        tip = tgt is not None and (self._tip_active or tgt.anchor is not None or self._contact_state.in_contact)
+        ground = self._ground_active or self._on_ground
+        if not (tip or ground):
+            return
+        # position and velocity (NED) of the contact points: p + R r and v + R (omega x r + r')
+        s = self._s
+        sn, se, sd, vn, ve, vd = s[0], s[1], s[2], s[3], s[4], s[5]
+        wp, wq, wr = s[10], s[11], s[12]
+        (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = _rotation(s)
+        if tip:
+            rx, ry, rz = self._tip_b
+            rdx, rdy, rdz = self._tip_rate_b
+            cx = wq * rz - wr * ry + rdx
+            cy = wr * rx - wp * rz + rdy
+            cz = wp * ry - wq * rx + rdz
+            c = tgt.commit(  # type: ignore[union-attr]
+                sn + r00 * rx + r01 * ry + r02 * rz,
+                se + r10 * rx + r11 * ry + r12 * rz,
+                sd + r20 * rx + r21 * ry + r22 * rz,
+                vn + r00 * cx + r01 * cy + r02 * cz,
+                ve + r10 * cx + r11 * cy + r12 * cz,
+                vd + r20 * cx + r21 * cy + r22 * cz,
+            )
             self._tip_contact = c
             if c.in_contact:
                 fr = c.friction_on_point_ned_n
                 ft = (-fr[0], -fr[1], -fr[2])
                 fn = c.normal_force_n
-                tot = (ft[0] - fn * tgt.nx, ft[1] - fn * tgt.ny, ft[2] - fn * tgt.nz)
+                tot = (ft[0] - fn * tgt.nx, ft[1] - fn * tgt.ny, ft[2] - fn * tgt.nz)  # type: ignore[union-attr]
                 self._contact_state = ContactState(True, c.penetration_m, fn, ft, tot, c.slipping)
             else:
                 self._contact_state = _NO_CONTACT_STATE
-        if self._ground_active or self._on_ground:
-            zero = (0.0, 0.0, 0.0)
-            rot = _rotation(self._s)
-            for i, (foot, rb) in enumerate(zip(self._feet, self._feet_frd, strict=True)):
-                p, v = self._point_kinematics(rb, zero, rot)
-                self._feet_contact[i] = foot.commit(*p, *v)
+        if ground:
             fc = self._feet_contact
+            for i, (foot, rx, ry, rz) in enumerate(self._feet_geom):
+                # the feet are fixed on the body: r' = 0
+                cx = wq * rz - wr * ry + 0.0
+                cy = wr * rx - wp * rz + 0.0
+                cz = wp * ry - wq * rx + 0.0
+                fc[i] = foot.commit(
+                    sn + r00 * rx + r01 * ry + r02 * rz,
+                    se + r10 * rx + r11 * ry + r12 * rz,
+                    sd + r20 * rx + r21 * ry + r22 * rz,
+                    vn + r00 * cx + r01 * cy + r02 * cz,
+                    ve + r10 * cx + r11 * cy + r12 * cz,
+                    vd + r20 * cx + r21 * cy + r22 * cz,
+                )
             self._on_ground = fc[0].in_contact or fc[1].in_contact or fc[2].in_contact or fc[3].in_contact
 
     def _axial_force(self) -> float:
@@ -413,6 +516,8 @@ class World:
             if dist < self._body_radius:
                 self._crash(f"body hit the target ({dist:.3f} m from the plane, limit {self._body_radius:g} m)")
                 return
+            if dist > 1.001 * self._motor_arm:
+                return  # a hub is at most motor_arm_m from the centre: none can be through the plane
             # rotor hubs: distance = centre's + (R h) . n = centre's + h . (R^T n)
             rot = _rotation(s)
             nbx = rot[0][0] * tgt.nx + rot[1][0] * tgt.ny + rot[2][0] * tgt.nz
@@ -442,7 +547,7 @@ class World:
         s = self._s
         self.env.update(self._time_s, (s[0], s[1], s[2]))
         self._wind = self.env.wind_ned_m_s
-        if self.scenario.paper_disturbance.scale > 0.0:
+        if self._paper_on:
             dp, da = self.env.paper_accel_ned_m_s2, self.env.paper_ang_accel_frd_rad_s2
             m, (ixx, iyy, izz) = self.mass_kg, self._inertia
             self._dist_force = (-m * dp[0], -m * dp[1], -m * dp[2])
@@ -459,16 +564,17 @@ class World:
 
     def _advance_time(self) -> None:
         self._step_count += 1
-        self._time_s = self._step_count * self.physics_step_s
+        self._time_s = t = self._step_count * self.physics_step_s
+        self._state = None  # the state has moved on
         s = self._s
-        t = self._time_s
-        self.sensors.update(
+        sensors = self.sensors
+        sensors.update(
             t,
             (s[6], s[7], s[8], s[9]),
             (s[10], s[11], s[12]),
             (s[0], s[1], s[2]),
             (s[3], s[4], s[5]),
-            self._axial_force() if self.sensors.load_cell_due(t) else None,
+            self._axial_force() if sensors.load_cell_due(t) else None,
         )
 
     @property
@@ -477,35 +583,47 @@ class World:
 
     def state(self) -> WorldState:
         """The true state now (ground truth)."""
+        st = self._state
+        if st is not None:  # already built for this step
+            return st
         s = self._s
-        rot = _rotation(s)
+        (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = _rotation(s)
         if self.crashed:
             sf = (0.0, 0.0, -self._g)
         else:
             if self._accel_ned is None:  # before the first step
                 d = self._deriv(s)
                 self._accel_ned = (d[3], d[4], d[5])
-            acc = self._accel_ned
-            a = (acc[0], acc[1], acc[2] - self._g)  # specific force = acceleration minus gravity
-            sf = tuple(rot[0][i] * a[0] + rot[1][i] * a[1] + rot[2][i] * a[2] for i in range(3))
-        tip, _ = self._point_kinematics(self._tip_b, (0.0, 0.0, 0.0))
-        th = self.rotors.thrusts_n
-        return WorldState(
-            time_s=self._time_s,
-            pos_ned_m=(s[0], s[1], s[2]),
-            vel_ned_m_s=(s[3], s[4], s[5]),
-            q_wxyz=(s[6], s[7], s[8], s[9]),
-            omega_frd_rad_s=(s[10], s[11], s[12]),
-            specific_force_frd_m_s2=sf,  # type: ignore[arg-type]
-            motor_thrust_n=(th[0], th[1], th[2], th[3]),
-            arm_joint_rad=self.servo.angle_rad,
-            arm_joint_rate_rad_s=self.servo.rate_rad_s,
-            tip_pos_ned_m=tip,
-            contact=self._contact_state,
-            on_ground=self._on_ground,
-            crashed=self.crashed,
-            crash_reason=self.crash_reason,
+            an, ae, ad = self._accel_ned
+            ad -= self._g  # specific force = acceleration minus gravity
+            sf = (r00 * an + r10 * ae + r20 * ad, r01 * an + r11 * ae + r21 * ad, r02 * an + r12 * ae + r22 * ad)
+        rx, ry, rz = self._tip_b
+        tip = (
+            s[0] + r00 * rx + r01 * ry + r02 * rz,
+            s[1] + r10 * rx + r11 * ry + r12 * rz,
+            s[2] + r20 * rx + r21 * ry + r22 * rz,
         )
+        th = self.rotors.thrusts_n
+        sv = self.servo
+        # positional (in field order): noticeably cheaper than keywords at one state per physics step
+        st = WorldState(
+            self._time_s,  # time_s
+            (s[0], s[1], s[2]),  # pos_ned_m
+            (s[3], s[4], s[5]),  # vel_ned_m_s
+            (s[6], s[7], s[8], s[9]),  # q_wxyz
+            (s[10], s[11], s[12]),  # omega_frd_rad_s
+            sf,  # specific_force_frd_m_s2
+            (th[0], th[1], th[2], th[3]),  # motor_thrust_n
+            sv.angle_rad,  # arm_joint_rad
+            sv.rate_rad_s,  # arm_joint_rate_rad_s
+            tip,  # tip_pos_ned_m
+            self._contact_state,  # contact
+            self._on_ground,  # on_ground
+            self.crashed,  # crashed
+            self.crash_reason,  # crash_reason
+        )
+        self._state = st
+        return st
 
     def attitude_sample(self) -> AttitudeSample:
         return self.sensors.attitude()
@@ -522,12 +640,14 @@ class World:
             o = as_vec3("set_target_offset", "offset_ned_m", offset_ned_m)
             p = self._target_point
             self._target.move((p[0] + o[0], p[1] + o[1], p[2] + o[2]))
+            self._pack_held()  # for a state() before the first step (each step packs its inputs anew)
 
     def set_disturbance(self, force_ned_n: Vec3, torque_frd_n_m: Vec3) -> None:
         """An external disturbance force (NED, N, at the centre of mass) and torque (body FRD, N m), held
         until changed."""
         self._ext_force = as_vec3("set_disturbance", "force_ned_n", force_ned_n)
         self._ext_torque = as_vec3("set_disturbance", "torque_frd_n_m", torque_frd_n_m)
+        self._pack_held()  # for a state() before the first step (each step packs its inputs anew)
 
 
 def _rotation(s: list[float]) -> tuple[Vec3, Vec3, Vec3]:
