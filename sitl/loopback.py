@@ -137,6 +137,7 @@ class Flight:
         self.vz_up = 0.0
         self.attitude: Any = None
         self._sent_ms = -1
+        self._attitude_ms = -(10**9)
 
     def _send(self) -> None:
         self._sent_ms = self.c.last_boot_ms
@@ -155,8 +156,12 @@ class Flight:
             self.log.append((self.sim_s(), msg))
         if t == "ATTITUDE":
             self.attitude = msg
-        # one setpoint per 10 ms of simulation time seen (the lockstep period)
-        if self.c.last_boot_ms >= self._sent_ms + 10:
+            self._attitude_ms = msg.time_boot_ms
+        # one setpoint per ATTITUDE sample, as a companion that runs its loop on each attitude sample does;
+        # without an ATTITUDE stream, one per 10 ms of simulation time seen (the lockstep period)
+        if t == "ATTITUDE" or (
+            self.c.last_boot_ms >= self._sent_ms + 10 and self.c.last_boot_ms > self._attitude_ms + 20
+        ):
             self._send()
         if t == "LOCAL_POSITION_NED":
             self.alt_m, self.vz_up = -msg.z, -msg.vz
