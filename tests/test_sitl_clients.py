@@ -17,6 +17,7 @@ import contextlib
 import importlib.util
 import math
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -222,12 +223,14 @@ class MavProxy:
         return self._out.read()
 
     def wait_for(self, text: str, timeout_s: float, after: int = 0) -> int:
-        """Wall-time bounded wait until `text` appears in the output past offset `after`; returns its end."""
+        """Wall-time bounded wait until `text` (a regular expression) appears in the output past offset `after`;
+        returns the end of the match."""
+        pattern = re.compile(text)
         end = time.monotonic() + timeout_s
         while time.monotonic() < end:
-            i = self.output().find(text, after)
-            if i >= 0:
-                return i + len(text)
+            found = pattern.search(self.output(), after)
+            if found is not None:
+                return found.end()
             if self.proc.poll() is not None:
                 break
             time.sleep(0.05)
@@ -279,24 +282,29 @@ def test_mavproxy_sets_mode_arms_and_sees_another_clients_changes(tmp_path, no_l
         c = Client(gcs_port)  # a second ground station on the SITL's other link, to check and to command
         try:
             _introduce(c)
-            at = mp.wait_for("online system 1", 10.0)
-            at = mp.wait_for("Mode STABILIZE", 5.0, at)  # the boot mode, from HEARTBEAT.custom_mode 0
+            # MAVProxy (heavy Python) can lag the link by seconds on a loaded 2-core machine: generous wall-time
+            # waits; the order of what it prints is not guaranteed either (its ACK line and its heartbeat-driven
+            # state lines race), so each state line is looked for from the command that caused it
+            at = mp.wait_for("online system 1", 20.0)
+            at = mp.wait_for("Mode STABILIZE", 15.0, at)  # the boot mode, from HEARTBEAT.custom_mode 0
             # MAVProxy commands the vehicle ...
+            sent = len(mp.output())
             mp.send("mode GUIDED_NOGPS")
-            at = mp.wait_for("DO_SET_MODE: ACCEPTED", 5.0, at)
+            mp.wait_for("DO_SET_MODE: ACCEPTED", 15.0, sent)
             assert _heartbeat(c, lambda m: m.custom_mode == COPTER_GUIDED_NOGPS) is not None
-            mp.wait_for("Mode GUIDED_NOGPS", 5.0, at)
+            mp.wait_for("Mode GUIDED_NOGPS", 15.0, sent)
+            sent = len(mp.output())
             mp.send("arm throttle")
-            at = mp.wait_for("COMPONENT_ARM_DISARM: ACCEPTED", 5.0, at)
+            mp.wait_for("COMPONENT_ARM_DISARM: ACCEPTED", 15.0, sent)
             assert _heartbeat(c, lambda m: m.base_mode & MAV_MODE_FLAG_SAFETY_ARMED) is not None
-            at = mp.wait_for("ARMED", 5.0, at)
+            at = mp.wait_for(r"(?<!DIS)ARMED", 15.0, sent)  # ARMED, not the end of DISARMED
             # ... and sees what the other client does
             ack = c.command(400, 0)  # disarm (landed)
             assert ack is not None and ack.result == 0
-            at = mp.wait_for("DISARMED", 5.0, at)
+            at = mp.wait_for("DISARMED", 15.0, at)
             ack = c.command(176, 1, COPTER_LAND)  # DO_SET_MODE, custom mode LAND
             assert ack is not None and ack.result == 0
-            mp.wait_for("Mode LAND", 5.0, at)
+            mp.wait_for("Mode LAND", 15.0, at)
         finally:
             c.close()
             mp.close()
