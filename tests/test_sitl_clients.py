@@ -73,11 +73,11 @@ def _resources() -> tuple[int, int, set[int]]:
 
 @pytest.fixture
 def no_leftovers() -> Iterator[None]:
-    """Fail the test if it leaves a thread, socket or process behind (after a short grace period)."""
+    """Fail the test if it leaves a thread, socket or process behind (after a grace period of up to 10 s)."""
     mavlink2()  # imports the dialect once, before the baseline
     before = _resources()
     yield
-    end = time.monotonic() + 3.0
+    end = time.monotonic() + 10.0  # MAVSDK's C++ threads can take a while to end on a loaded machine
     after = _resources()
     while after != before and time.monotonic() < end:
         time.sleep(0.1)
