@@ -25,8 +25,8 @@ PAPER_FREQUENCY_RAD_S = 0.1
 FAN_JET_SPREAD = 0.2
 
 
-class NormalStream:
-    """Standard normal numbers from a Generator, drawn in blocks."""
+class _BlockStream:
+    """Numbers from a Generator, drawn in blocks of `_BLOCK` (the same sequence as drawing one at a time)."""
 
     __slots__ = ("_buf", "_i", "_rng")
 
@@ -35,32 +35,34 @@ class NormalStream:
         self._buf: list[float] = []
         self._i = 0
 
+    def _draw(self) -> list[float]:
+        raise NotImplementedError
+
     def next(self) -> float:
         if self._i >= len(self._buf):
-            self._buf = self._rng.standard_normal(_BLOCK).tolist()
+            self._buf = self._draw()
             self._i = 0
         v = self._buf[self._i]
         self._i += 1
         return v
 
 
-class UniformStream:
-    """Uniform numbers in [0, 1) from a Generator, drawn in blocks."""
+class NormalStream(_BlockStream):
+    """Standard normal numbers."""
 
-    __slots__ = ("_buf", "_i", "_rng")
+    __slots__ = ()
 
-    def __init__(self, rng: np.random.Generator) -> None:
-        self._rng = rng
-        self._buf: list[float] = []
-        self._i = 0
+    def _draw(self) -> list[float]:
+        return self._rng.standard_normal(_BLOCK).tolist()
 
-    def next(self) -> float:
-        if self._i >= len(self._buf):
-            self._buf = self._rng.random(_BLOCK).tolist()
-            self._i = 0
-        v = self._buf[self._i]
-        self._i += 1
-        return v
+
+class UniformStream(_BlockStream):
+    """Uniform numbers in [0, 1)."""
+
+    __slots__ = ()
+
+    def _draw(self) -> list[float]:
+        return self._rng.random(_BLOCK).tolist()
 
 
 @dataclasses.dataclass(frozen=True, slots=True)
