@@ -1,0 +1,694 @@
+"""The companion's MAVLink link: asyncio transports carrying pymavlink's MAVLink 2 codec.
+
+    async with open_link(LinkConfig("udpout:127.0.0.1:14550")) as link:
+        link.add_listener(telemetry.update)
+        result = await link.command_long(1, 1, 400, (1.0,))
+
+Transports (pymavlink connection-string syntax): `udpin:HOST:PORT` listens and replies to the last sender,
+`udpout:HOST:PORT` sends to that address and receives its replies, `tcp:HOST:PORT` connects as a TCP
+client, `DEVICE,BAUD` or `DEVICE` opens a serial port (non-blocking, watched with `loop.add_reader`).
+Receiving never blocks and never polls; sending never waits: a frame the transport cannot take now (no UDP
+peer yet, a full serial buffer, a TCP buffer over `WRITE_BUFFER_LIMIT_BYTES`) is dropped and counted.
+
+Framing, CRC and signing are pymavlink's. Malformed input (garbage, truncated frames, bad CRC, bad
+signatures, unknown message ids) is counted in `link.stats` and skipped, never raised. With a signing key,
+every outgoing frame is signed; incoming frames with a valid signature and unsigned frames are accepted
+(unsigned ones are counted in `stats.rx_unsigned`, so a supervisor can decide), frames with a wrong
+signature or a replayed timestamp are rejected (`stats.rx_bad_signature`). Frames from our own
+system + component (a routing loop echoing us back) are ignored (`stats.rx_echo`).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import collections
+import contextlib
+import dataclasses
+import fcntl
+import logging
+import math
+import os
+import struct
+import time
+from collections.abc import AsyncIterator, Callable, Sequence
+from typing import Any
+
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+from companion.control.params import param, validate
+from companion.mavlink.signing import load_signing_key
+
+log = logging.getLogger(__name__)
+
+Message = mavlink.MAVLink_message
+Target = tuple[int, int]  # (system id, component id)
+
+ENDPOINT_FORMS = "udpin:HOST:PORT, udpout:HOST:PORT, tcp:HOST:PORT, DEVICE,BAUD or DEVICE (e.g. /dev/serial0,921600)"
+DEFAULT_BAUD = 115200  # pymavlink's default for a serial device given without a baud rate
+WRITE_BUFFER_LIMIT_BYTES = 65536  # ~0.7 s of a 921600 baud UART: beyond it a frame is stale, drop it
+_SERIAL_READ_BYTES = 4096
+_UDP_READ_BYTES = 65535
+_SIGNING_EPOCH_UNIX_S = 1420070400  # MAVLink 2 signing timestamps count 10 us units since 2015-01-01
+_PARAM_ID_MAX_CHARS = 16
+_MAV_PARAM_TYPE_REAL32 = mavlink.MAV_PARAM_TYPE_REAL32
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class Endpoint:
+    """A parsed endpoint: kind is "udpin", "udpout", "tcp" or "serial"; host/port for the network kinds,
+    device/baud for serial."""
+
+    kind: str
+    host: str = ""
+    port: int = 0
+    device: str = ""
+    baud: int = 0
+
+    def __str__(self) -> str:
+        if self.kind == "serial":
+            return f"{self.device},{self.baud}"
+        return f"{self.kind}:{self.host}:{self.port}"
+
+
+def parse_endpoint(text: str) -> Endpoint:
+    """Parse a connection string; ValueError naming the value and the accepted forms when it is malformed."""
+    if not isinstance(text, str) or not text.strip():
+        raise ValueError(f"endpoint {text!r} is empty; accepted forms: {ENDPOINT_FORMS}")
+    for kind in ("udpin", "udpout", "tcp"):
+        if text.startswith(kind + ":"):
+            host, sep, port = text[len(kind) + 1 :].rpartition(":")
+            if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
+                raise ValueError(
+                    f"endpoint {text!r}: expected {kind}:HOST:PORT with a port in 1..65535; "
+                    f"accepted forms: {ENDPOINT_FORMS}"
+                )
+            return Endpoint(kind, host=host, port=int(port))
+    if text.startswith("/"):
+        device, sep, baud = text.rpartition(",")
+        if not sep:
+            return Endpoint("serial", device=text, baud=DEFAULT_BAUD)
+        if not device or not baud.isdigit() or int(baud) <= 0:
+            raise ValueError(
+                f"endpoint {text!r}: expected DEVICE,BAUD with a positive baud rate; accepted forms: {ENDPOINT_FORMS}"
+            )
+        return Endpoint("serial", device=device, baud=int(baud))
+    raise ValueError(f"endpoint {text!r} not understood; accepted forms: {ENDPOINT_FORMS}")
+
+
+@dataclasses.dataclass(frozen=True)
+class LinkConfig:
+    """How the companion connects to the flight controller."""
+
+    endpoint: str
+    source_system: int = param(1, unit="-", min=1, max=255, doc="our MAVLink system id (the vehicle's)")
+    source_component: int = param(191, unit="-", min=1, max=255, doc="our component id (ONBOARD_COMPUTER)")
+    signing_key_file: str | None = None  # MAVLink 2 signing key file (see signing.py); None = no signing
+    heartbeat_hz: float = param(1.0, unit="Hz", min=0.1, max=10.0, doc="rate of our own HEARTBEAT")
+
+    def __post_init__(self) -> None:
+        validate(self)
+        for name in ("source_system", "source_component"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not float(v).is_integer():
+                raise ValueError(f"LinkConfig.{name} = {v!r} must be an integer in [1, 255]")
+        if self.signing_key_file is not None and not isinstance(self.signing_key_file, str):
+            raise ValueError(f"LinkConfig.signing_key_file = {self.signing_key_file!r} must be a path or None")
+        parse_endpoint(self.endpoint)
+
+    @property
+    def parsed_endpoint(self) -> Endpoint:
+        return parse_endpoint(self.endpoint)
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class Frame:
+    """One MAVLink frame that crossed the link. t_mono_s: event-loop time (s) of receipt or hand-over to the
+    transport; raw: the exact frame bytes (signature included); direction: "rx" or "tx"."""
+
+    msg: Message
+    raw: bytes
+    t_mono_s: float
+    direction: str
+
+
+@dataclasses.dataclass(slots=True)
+class LinkStats:
+    """Counters of one link (mutable: the link updates them in place)."""
+
+    rx_frames: int = 0  # decoded frames delivered to listeners
+    tx_frames: int = 0  # frames handed to the transport
+    rx_bytes: int = 0  # every byte received, good or bad
+    tx_bytes: int = 0
+    rx_bad_crc: int = 0
+    rx_bad_signature: int = 0  # wrong signature or replayed timestamp (only with a key)
+    rx_bad_prefix: int = 0  # runs of bytes that are not a frame start (garbage)
+    rx_truncated: int = 0  # a datagram ended inside a frame
+    rx_bad_other: int = 0  # bad length, unknown incompat flags, undecodable payload
+    rx_unknown_id: int = 0  # a valid frame of a message id our dialect does not know
+    rx_unsigned: int = 0  # unsigned frames accepted while a key is set
+    rx_echo: int = 0  # our own frames coming back
+    tx_dropped: int = 0  # frames the transport could not take (no peer, full buffer, closed)
+    listener_errors: int = 0
+    rx_by_type: collections.Counter[str] = dataclasses.field(default_factory=collections.Counter)
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class CommandResult:
+    """The outcome of a COMMAND_LONG. result: MAV_RESULT of the final COMMAND_ACK, None when none came;
+    statustexts: STATUSTEXT texts from the target system between the first send and the ACK (for a
+    refusal also those of severity WARNING or worse within a short grace after it, e.g. ArduPilot's
+    "Arm: ..." reasons, which may follow the ACK)."""
+
+    command: int
+    result: int | None
+    statustexts: tuple[str, ...]
+    attempts: int
+    progress_pct: int | None = None  # the last MAV_RESULT_IN_PROGRESS progress, if any
+    result_param2: int | None = None
+
+    @property
+    def accepted(self) -> bool:
+        return self.result == mavlink.MAV_RESULT_ACCEPTED
+
+    @property
+    def timed_out(self) -> bool:
+        return self.result is None
+
+    @property
+    def result_name(self) -> str:
+        if self.result is None:
+            return "NO_ACK"
+        entry = mavlink.enums["MAV_RESULT"].get(self.result)
+        return entry.name if entry is not None else str(self.result)
+
+    def describe(self) -> str:
+        reasons = f" ({'; '.join(self.statustexts)})" if self.statustexts else ""
+        return f"command {self.command}: {self.result_name} after {self.attempts} attempt(s){reasons}"
+
+
+def _signing_timestamp_now() -> int:
+    return int(max(time.time() - _SIGNING_EPOCH_UNIX_S, 0.0) * 100_000)
+
+
+def _param_id(msg: Message) -> str:
+    pid = msg.param_id
+    return pid.decode("ascii", errors="replace") if isinstance(pid, (bytes, bytearray)) else str(pid)
+
+
+def _int_bits_as_float(value: float) -> float:
+    """PX4's bytewise parameter encoding: the int32's bytes reinterpreted as the float param_value."""
+    return float(struct.unpack("<f", struct.pack("<i", int(value)))[0])
+
+
+def _float_bits_as_int(value: float) -> float:
+    return float(struct.unpack("<i", struct.pack("<f", value))[0])
+
+
+class _MavFile:
+    """What pymavlink's encoder writes to: hands each packed frame to the link's transport."""
+
+    def __init__(self, link: MavlinkLink) -> None:
+        self._link = link
+
+    def write(self, buf: bytes) -> None:
+        self._link._transmit(bytes(buf))
+
+
+class MavlinkLink:
+    """The link. Use `open_link(config)` (or `async with MavlinkLink(config) as link`)."""
+
+    def __init__(self, config: LinkConfig) -> None:
+        self.config = config
+        self.endpoint = config.parsed_endpoint
+        self.stats = LinkStats()
+        self.mav = mavlink.MAVLink(_MavFile(self), config.source_system, config.source_component)
+        self.mav.robust_parsing = True  # bad frames come back as BAD_DATA objects instead of exceptions
+        self.mav.set_send_callback(self._on_sent)
+        self._signing_key: bytes | None = None
+        if config.signing_key_file is not None:
+            self._signing_key = load_signing_key(config.signing_key_file)
+            s = self.mav.signing
+            s.secret_key = self._signing_key
+            s.sign_outgoing = True
+            s.allow_unsigned_callback = self._allow_unsigned
+            s.link_id = 0
+            s.timestamp = _signing_timestamp_now()
+        self._badsig_seen = 0
+        self._listeners: list[Callable[[Frame], None]] = []
+        self._waiters: list[tuple[Callable[[Message], bool], asyncio.Future[Message | None]]] = []
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._transport: Any = None  # asyncio transport (UDP, TCP) or None for serial
+        self._serial: Any = None
+        self._serial_fd = -1
+        self._udp_peer: tuple[Any, ...] | None = None
+        self._pending_drop = False  # the frame being sent was dropped by the transport
+        self._closed = True
+        self._heartbeat_task: asyncio.Task[None] | None = None
+        self._last_tx: Frame | None = None
+
+    # ---- lifecycle -----------------------------------------------------------------------------------------
+
+    async def __aenter__(self) -> MavlinkLink:
+        self._loop = asyncio.get_running_loop()
+        await self._open()
+        self._closed = False
+        self._heartbeat_task = asyncio.create_task(self._heartbeat_loop(), name="mavlink-heartbeat")
+        return self
+
+    async def __aexit__(self, *exc: object) -> None:
+        task, self._heartbeat_task = self._heartbeat_task, None
+        if task is not None:
+            task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await task
+        self._close()
+
+    async def _open(self) -> None:
+        ep, loop = self.endpoint, self._loop
+        if loop is None:
+            raise RuntimeError("MavlinkLink opened outside an event loop")
+        try:
+            if ep.kind == "udpin":
+                self._transport, _ = await loop.create_datagram_endpoint(
+                    lambda: _UdpProtocol(self), local_addr=(ep.host, ep.port)
+                )
+            elif ep.kind == "udpout":
+                self._transport, _ = await loop.create_datagram_endpoint(
+                    lambda: _UdpProtocol(self), remote_addr=(ep.host, ep.port)
+                )
+                self._udp_peer = (ep.host, ep.port)
+            elif ep.kind == "tcp":
+                self._transport, _ = await loop.create_connection(lambda: _StreamProtocol(self), ep.host, ep.port)
+            else:
+                self._open_serial(loop)
+        except OSError as exc:
+            raise OSError(f"cannot open MAVLink endpoint {ep}: {exc.strerror or exc}") from exc
+        log.info("MAVLink link open on %s as %d/%d", ep, self.config.source_system, self.config.source_component)
+
+    def _open_serial(self, loop: asyncio.AbstractEventLoop) -> None:
+        import serial  # pyserial, only needed for this transport
+
+        ep = self.endpoint
+        try:
+            port = serial.Serial(ep.device, ep.baud, timeout=0, write_timeout=0)
+        except (serial.SerialException, ValueError) as exc:
+            raise OSError(str(exc)) from exc
+        fd = port.fileno()
+        fcntl.fcntl(fd, fcntl.F_SETFL, fcntl.fcntl(fd, fcntl.F_GETFL) | os.O_NONBLOCK)
+        self._serial, self._serial_fd = port, fd
+        loop.add_reader(fd, self._on_serial_readable)
+
+    def _close(self) -> None:
+        self._closed = True
+        if self._serial is not None:
+            if self._loop is not None:
+                self._loop.remove_reader(self._serial_fd)
+            with contextlib.suppress(OSError):
+                self._serial.close()
+            self._serial = None
+        if self._transport is not None:
+            self._transport.close()
+            self._transport = None
+        for _, fut in list(self._waiters):
+            if not fut.done():
+                fut.set_result(None)
+        self._waiters.clear()
+
+    async def _heartbeat_loop(self) -> None:
+        period = 1.0 / self.config.heartbeat_hz
+        hb = self.mav.heartbeat_encode(
+            mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, mavlink.MAV_STATE_ACTIVE
+        )
+        while True:
+            self.send(hb)
+            await asyncio.sleep(period)
+
+    # ---- listeners and waiters -------------------------------------------------------------------------------
+
+    def add_listener(self, fn: Callable[[Frame], None]) -> None:
+        """Call `fn(frame)` synchronously for every decoded received frame and every sent frame."""
+        self._listeners.append(fn)
+
+    def remove_listener(self, fn: Callable[[Frame], None]) -> None:
+        with contextlib.suppress(ValueError):
+            self._listeners.remove(fn)
+
+    def wait_for(self, predicate: Callable[[Message], bool], timeout_s: float) -> asyncio.Future[Message | None]:
+        """A future of the next received message satisfying `predicate`, or None after `timeout_s` (s, event-loop
+        time) or when the link closes. The waiter is registered at call time, so a message that arrives between
+        this call and the `await` is not missed; `await link.wait_for(...)` is the usual form."""
+        loop = self._require_loop()
+        fut: asyncio.Future[Message | None] = loop.create_future()
+        if self._closed:
+            fut.set_result(None)
+            return fut
+        entry = (predicate, fut)
+        self._waiters.append(entry)
+        handle = loop.call_later(max(timeout_s, 0.0), lambda: fut.done() or fut.set_result(None))
+
+        def _done(_: asyncio.Future[Message | None]) -> None:
+            handle.cancel()
+            with contextlib.suppress(ValueError):
+                self._waiters.remove(entry)
+
+        fut.add_done_callback(_done)
+        return fut
+
+    def _require_loop(self) -> asyncio.AbstractEventLoop:
+        if self._loop is None:
+            raise RuntimeError("the MAVLink link is not open (use `async with open_link(config)`)")
+        return self._loop
+
+    # ---- sending ---------------------------------------------------------------------------------------------
+
+    def send(self, msg: Message) -> Frame:
+        """Pack `msg` from our system/component (signed when a key is set) and hand it to the transport without
+        waiting. Returns the frame; when the transport could not take it, it is counted in `stats.tx_dropped`
+        and not shown to listeners."""
+        self._last_tx = None
+        self.mav.send(msg)  # -> _MavFile.write -> _transmit, then _on_sent
+        frame = self._last_tx
+        if frame is None:  # dropped: build the frame for the caller anyway
+            frame = Frame(msg, bytes(msg.get_msgbuf()), self._now(), "tx")
+        return frame
+
+    def _now(self) -> float:
+        return self._loop.time() if self._loop is not None else time.monotonic()
+
+    def _transmit(self, data: bytes) -> None:
+        ok = self._write(data)
+        self._pending_drop = not ok
+        if ok:
+            self.stats.tx_frames += 1
+            self.stats.tx_bytes += len(data)
+        else:
+            self.stats.tx_dropped += 1
+
+    def _write(self, data: bytes) -> bool:
+        if self._closed:
+            return False
+        if self._serial is not None:
+            try:
+                n = os.write(self._serial_fd, data)
+            except BlockingIOError:
+                return False
+            except OSError as exc:
+                log.debug("serial %s: write failed: %s", self.endpoint, exc)
+                return False
+            return n == len(data)  # a partial write loses the frame's tail, as an overrun UART would
+        transport = self._transport
+        if transport is None or transport.is_closing():
+            return False
+        if transport.get_write_buffer_size() > WRITE_BUFFER_LIMIT_BYTES:
+            return False
+        if self.endpoint.kind == "udpin":
+            if self._udp_peer is None:
+                return False  # nobody has spoken to us yet: no one to reply to
+            transport.sendto(data, self._udp_peer)
+        elif self.endpoint.kind == "udpout":
+            transport.sendto(data)
+        else:
+            transport.write(data)
+        return True
+
+    def _on_sent(self, msg: Message) -> None:
+        if self._pending_drop:
+            return
+        frame = Frame(msg, bytes(msg.get_msgbuf()), self._now(), "tx")
+        self._last_tx = frame
+        self._notify(frame)
+
+    # ---- receiving -------------------------------------------------------------------------------------------
+
+    def _on_datagram(self, data: bytes, addr: tuple[Any, ...]) -> None:
+        if self.endpoint.kind == "udpin":
+            self._udp_peer = addr  # reply to the last sender, as pymavlink's udpin does
+        self._on_bytes(data)
+        # a datagram holds whole frames: a frame cut at its end can never be completed
+        if self.mav.buf_len() > 0:
+            self.stats.rx_truncated += 1
+            self._reset_parser()
+
+    def _on_serial_readable(self) -> None:
+        try:
+            data = os.read(self._serial_fd, _SERIAL_READ_BYTES)
+        except BlockingIOError:
+            return
+        except OSError as exc:
+            self._serial_gone(str(exc))
+            return
+        if not data:
+            self._serial_gone("end of file")  # readable at EOF forever: stop watching, or the loop would spin
+            return
+        self._on_bytes(data)
+
+    def _serial_gone(self, why: str) -> None:
+        log.warning("serial %s: read failed (%s); no longer receiving", self.endpoint, why)
+        if self._loop is not None:
+            self._loop.remove_reader(self._serial_fd)
+
+    def _reset_parser(self) -> None:
+        # pymavlink keeps its parse state in these attributes; resetting them discards a partial frame
+        mav = self.mav
+        mav.buf = bytearray()
+        mav.buf_index = 0
+        mav.expected_length = mavlink.HEADER_LEN_V1 + 2
+
+    def _on_bytes(self, data: bytes) -> None:
+        self.stats.rx_bytes += len(data)
+        try:
+            msgs = self.mav.parse_buffer(data)
+        except Exception as exc:  # pymavlink may still raise on inputs its robust mode misses
+            self.stats.rx_bad_other += 1
+            log.debug("MAVLink parse error: %s", exc)
+            self._reset_parser()
+            return
+        if not msgs:
+            return
+        t = self._now()
+        for msg in msgs:
+            self._on_message(msg, t)
+
+    def _allow_unsigned(self, mav: Any, msg_id: int) -> bool:
+        # pymavlink asks the same question for a frame with a bad signature (right after counting it in
+        # badsig_count) and for an unsigned frame: accept only the unsigned ones
+        s = mav.signing
+        if s.badsig_count != self._badsig_seen:
+            self._badsig_seen = s.badsig_count
+            return False
+        return True
+
+    def _on_message(self, msg: Message, t: float) -> None:
+        st = self.stats
+        mtype = msg.get_type()
+        if mtype == "BAD_DATA":
+            reason = str(getattr(msg, "reason", ""))
+            if "CRC" in reason:
+                st.rx_bad_crc += 1
+            elif "signature" in reason:
+                st.rx_bad_signature += 1
+            elif "prefix" in reason:
+                st.rx_bad_prefix += 1
+            else:
+                st.rx_bad_other += 1
+            return
+        if mtype.startswith("UNKNOWN"):
+            st.rx_unknown_id += 1
+            return
+        if msg.get_srcSystem() == self.config.source_system and msg.get_srcComponent() == self.config.source_component:
+            st.rx_echo += 1
+            return
+        if self._signing_key is not None and not msg.get_signed():
+            st.rx_unsigned += 1
+        st.rx_frames += 1
+        st.rx_by_type[mtype] += 1
+        self._notify(Frame(msg, bytes(msg.get_msgbuf()), t, "rx"))
+        if self._waiters:
+            for predicate, fut in list(self._waiters):
+                if fut.done():
+                    continue
+                try:
+                    hit = predicate(msg)
+                except Exception as exc:  # a broken predicate fails its own waiter, not the receive path
+                    fut.set_exception(exc)
+                    continue
+                if hit:
+                    fut.set_result(msg)
+
+    def _notify(self, frame: Frame) -> None:
+        for fn in list(self._listeners):
+            try:
+                fn(frame)
+            except Exception:
+                self.stats.listener_errors += 1
+                log.exception("MAVLink listener %r failed on %s", fn, frame.msg.get_type())
+
+    def _connection_lost(self, exc: Exception | None) -> None:
+        log.warning("MAVLink link %s lost: %s", self.endpoint, exc or "closed by peer")
+
+    # ---- protocols -------------------------------------------------------------------------------------------
+
+    async def command_long(
+        self,
+        target_system: int,
+        target_component: int,
+        command: int,
+        params: Sequence[float] = (),
+        timeout_s: float = 1.0,
+        retries: int = 3,
+        progress_timeout_s: float = 5.0,
+        statustext_grace_s: float = 0.05,
+    ) -> CommandResult:
+        """COMMAND_LONG with MAVLink's command protocol: up to `retries` re-sends with `confirmation` 1, 2, ...
+        when no COMMAND_ACK arrives within `timeout_s` (s); after MAV_RESULT_IN_PROGRESS no re-send, wait for
+        the final ACK (each progress ACK renews `progress_timeout_s`). Never raises for a missing ACK: the
+        result says so (`result is None`). `params`: up to 7 floats, the rest are 0."""
+        if len(params) > 7:
+            raise ValueError(f"COMMAND_LONG {command}: {len(params)} params given, at most 7")
+        p = [float(v) for v in params] + [0.0] * (7 - len(params))
+        texts: list[str] = []
+        acks: asyncio.Queue[Message] = asyncio.Queue()
+        me = (self.config.source_system, self.config.source_component)
+
+        def watch(frame: Frame) -> None:
+            m = frame.msg
+            if frame.direction != "rx" or m.get_srcSystem() != target_system:
+                return
+            mtype = m.get_type()
+            if mtype == "STATUSTEXT" and (not acked or m.severity <= mavlink.MAV_SEVERITY_WARNING):
+                texts.append(str(m.text))
+            elif (
+                mtype == "COMMAND_ACK"
+                and m.command == command
+                and m.target_system in (0, me[0])
+                and m.target_component in (0, me[1])
+            ):
+                acks.put_nowait(m)
+
+        acked = False  # after the ACK only warnings and worse count (refusal reasons, not chatter)
+        self.add_listener(watch)
+        attempts, progress = 0, None
+        try:
+            for confirmation in range(retries + 1):
+                self.send(self.mav.command_long_encode(target_system, target_component, command, confirmation, *p))
+                attempts += 1
+                ack = await _next(acks, timeout_s)
+                in_progress = False
+                while ack is not None and ack.result == mavlink.MAV_RESULT_IN_PROGRESS:
+                    in_progress, progress = True, int(ack.progress)
+                    ack = await _next(acks, progress_timeout_s)
+                if ack is not None:
+                    acked = True
+                    if ack.result != mavlink.MAV_RESULT_ACCEPTED and statustext_grace_s > 0.0:
+                        await asyncio.sleep(statustext_grace_s)  # the reasons may follow the ACK
+                    return CommandResult(
+                        command, int(ack.result), tuple(texts), attempts, progress, int(ack.result_param2)
+                    )
+                if in_progress:
+                    break  # the command is running: re-sending would start it again
+        finally:
+            self.remove_listener(watch)
+        log.warning(
+            "command %d to %d/%d: no COMMAND_ACK after %d attempts", command, target_system, target_component, attempts
+        )
+        return CommandResult(command, None, tuple(texts), attempts, progress)
+
+    async def param_read(
+        self,
+        name: str,
+        target: Target = (1, 1),
+        timeout_s: float = 1.0,
+        retries: int = 3,
+        bytewise: bool = False,
+    ) -> float | None:
+        """PARAM_REQUEST_READ by name -> the PARAM_VALUE's value, or None without an answer after the retries.
+        bytewise: the autopilot encodes integer parameters bytewise (PX4); decode them."""
+        pid = _check_param_name(name)
+        for _ in range(retries + 1):
+            fut = self.wait_for(_param_value_of(name, target[0]), timeout_s)
+            self.send(self.mav.param_request_read_encode(target[0], target[1], pid, -1))
+            msg = await fut
+            if msg is not None:
+                return _decode_param(msg, bytewise)
+        return None
+
+    async def param_set(
+        self,
+        name: str,
+        value: float,
+        param_type: int,
+        target: Target = (1, 1),
+        timeout_s: float = 1.0,
+        retries: int = 3,
+        bytewise: bool = False,
+    ) -> float | None:
+        """PARAM_SET -> the value the autopilot reports back in PARAM_VALUE (it may differ: clamped, or
+        unchanged when refused), or None without an answer after the retries. param_type: MAV_PARAM_TYPE."""
+        pid = _check_param_name(name)
+        if not math.isfinite(value):
+            raise ValueError(f"param_set {name}: value {value!r} is not finite")
+        wire = _int_bits_as_float(value) if bytewise and param_type != _MAV_PARAM_TYPE_REAL32 else float(value)
+        for _ in range(retries + 1):
+            fut = self.wait_for(_param_value_of(name, target[0]), timeout_s)
+            self.send(self.mav.param_set_encode(target[0], target[1], pid, wire, param_type))
+            msg = await fut
+            if msg is not None:
+                return _decode_param(msg, bytewise)
+        return None
+
+
+def _check_param_name(name: str) -> bytes:
+    if not isinstance(name, str) or not name or len(name) > _PARAM_ID_MAX_CHARS:
+        raise ValueError(f"parameter name {name!r} must be 1..{_PARAM_ID_MAX_CHARS} characters")
+    return name.encode("ascii")
+
+
+def _param_value_of(name: str, system: int) -> Callable[[Message], bool]:
+    def pred(m: Message) -> bool:
+        return m.get_type() == "PARAM_VALUE" and m.get_srcSystem() == system and _param_id(m) == name
+
+    return pred
+
+
+def _decode_param(msg: Message, bytewise: bool) -> float:
+    if bytewise and msg.param_type != _MAV_PARAM_TYPE_REAL32:
+        return _float_bits_as_int(msg.param_value)
+    return float(msg.param_value)
+
+
+async def _next(queue: asyncio.Queue[Message], timeout_s: float) -> Message | None:
+    try:
+        async with asyncio.timeout(timeout_s):
+            return await queue.get()
+    except TimeoutError:
+        return None
+
+
+class _UdpProtocol(asyncio.DatagramProtocol):
+    def __init__(self, link: MavlinkLink) -> None:
+        self._link = link
+
+    def datagram_received(self, data: bytes, addr: tuple[Any, ...]) -> None:
+        self._link._on_datagram(data, addr)
+
+    def error_received(self, exc: Exception) -> None:
+        # e.g. ECONNREFUSED on udpout while the peer is not up yet: keep going
+        log.debug("MAVLink UDP %s: %s", self._link.endpoint, exc)
+
+
+class _StreamProtocol(asyncio.Protocol):
+    def __init__(self, link: MavlinkLink) -> None:
+        self._link = link
+
+    def data_received(self, data: bytes) -> None:
+        self._link._on_bytes(data)
+
+    def connection_lost(self, exc: Exception | None) -> None:
+        self._link._connection_lost(exc)
+
+
+@contextlib.asynccontextmanager
+async def open_link(config: LinkConfig) -> AsyncIterator[MavlinkLink]:
+    """Open the link, start its heartbeat; both end with the block."""
+    async with MavlinkLink(config) as link:
+        yield link

@@ -1,0 +1,341 @@
+"""Typed telemetry, decoded once at the edge from the frames the link receives.
+
+Values stay in MAVLink's frames (NED world, FRD body, quaternions body -> NED, SI units); converting to the
+mission frame is the controller's job (`companion.control.frames`). Every sample is held as
+`Stamped(value, t_mono_s, t_vehicle_s)`: the receive time on the companion's monotonic clock and the
+sender's own time stamp (time_boot_ms / time_usec, s; None when the message has none).
+
+Two ages per sample (`age_s`): wall age (now - receive time) and vehicle-time age (the newest autopilot
+time seen in any message minus the sample's stamp). In a lockstep simulation only the second is
+deterministic; on the vehicle both matter. A message with any non-finite value in the fields decoded here
+is not stored: `rejected_non_finite[kind]` counts it and `last_rejected(kind)` says when and which field,
+so the safety supervisor can act.
+
+Pure: no asyncio, no clock (times come from the frames and the caller).
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+import math
+from collections.abc import Callable
+from typing import Any, Generic, TypeVar
+
+from companion.mavlink.link import Frame
+
+Vec3 = tuple[float, float, float]
+T = TypeVar("T")
+
+ATTITUDE = "attitude"
+ATTITUDE_QUATERNION = "attitude_quaternion"
+LOCAL_POSITION = "local_position"
+SERVO_OUTPUT = "servo_output"
+VEHICLE_STATUS = "vehicle_status"
+LOAD_CELL = "load_cell"
+GROUND_TRUTH = "ground_truth"
+STATUSTEXT = "statustext"
+KINDS = (ATTITUDE, ATTITUDE_QUATERNION, LOCAL_POSITION, SERVO_OUTPUT, VEHICLE_STATUS, LOAD_CELL, GROUND_TRUTH)
+
+MAV_MODE_FLAG_SAFETY_ARMED = 128
+_SERVO_TIME_WRAP_S = 2.0**32 * 1e-6  # SERVO_OUTPUT_RAW.time_usec is uint32: wraps every 71.6 min
+STATUSTEXT_HISTORY = 200
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class Attitude:
+    """ATTITUDE: Euler angles of FRD body in NED (rad; roll + right wing down, pitch + nose up, yaw + clockwise
+    seen from above, from north) and body rates (rad/s, FRD)."""
+
+    roll_rad: float
+    pitch_rad: float
+    yaw_rad: float
+    rollspeed_rad_s: float
+    pitchspeed_rad_s: float
+    yawspeed_rad_s: float
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class AttitudeQuaternion:
+    """ATTITUDE_QUATERNION: q_wxyz rotates FRD body vectors into NED; rates_frd_rad_s body rates (rad/s)."""
+
+    q_wxyz: tuple[float, float, float, float]
+    rates_frd_rad_s: Vec3
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class LocalPosition:
+    """LOCAL_POSITION_NED: position (m) and velocity (m/s) in NED from the EKF origin (down positive)."""
+
+    pos_ned_m: Vec3
+    vel_ned_m_s: Vec3
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class ServoOutput:
+    """SERVO_OUTPUT_RAW: servo1..servo16 pulse widths (us; 0 = no pulse). port: the output bank."""
+
+    pwm_us: tuple[int, ...]
+    port: int = 0
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class VehicleStatus:
+    """The autopilot's HEARTBEAT (component 1 of the vehicle system; other heartbeats are ignored)."""
+
+    autopilot: int  # MAV_AUTOPILOT: 3 ArduPilot, 12 PX4
+    vehicle_type: int  # MAV_TYPE
+    base_mode: int
+    custom_mode: int
+    system_status: int  # MAV_STATE
+    armed: bool  # base_mode & MAV_MODE_FLAG_SAFETY_ARMED
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class LoadCell:
+    """NAMED_VALUE_FLOAT "TIPF" from the load-cell board: axial force at the tip (N, positive = pushing)."""
+
+    force_n: float
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class GroundTruth:
+    """The truth rig (component 25): merged from DEBUG_VECT "CFORCE" (force the tip exerts on the target, NED,
+    N) and NAMED_VALUE_FLOAT "CPEN" (penetration, m), "CFN" (normal force, N), "CSLIP" (1 = sliding), which
+    arrive as separate messages. A part not received yet is None. For logging and scoring only: the
+    companion must not fly on it."""
+
+    force_ned_n: Vec3 | None
+    penetration_m: float | None
+    normal_force_n: float | None
+    slipping: bool | None
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class StatusText:
+    severity: int  # MAV_SEVERITY: 0 emergency .. 7 debug
+    text: str
+    t_mono_s: float
+    source: tuple[int, int]  # (system, component)
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class Stamped(Generic[T]):
+    value: T
+    t_mono_s: float  # companion monotonic receive time, s
+    t_vehicle_s: float | None  # sender's stamp (time since its boot), s; None when the message has none
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class Age:
+    wall_s: float  # now - receive time
+    vehicle_s: float | None  # newest vehicle time - sample stamp; None when either is unknown
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class Rejection:
+    """A message dropped for a non-finite value: when it came and which field."""
+
+    t_mono_s: float
+    t_vehicle_s: float | None
+    field: str
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class TelemetrySources:
+    """Which MAVLink components the telemetry comes from."""
+
+    vehicle_system: int = 1
+    autopilot_component: int = 1
+    load_cell_component: int = 158
+    ground_truth_component: int = 25
+
+    def __post_init__(self) -> None:
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            if isinstance(v, bool) or not isinstance(v, int) or not 1 <= v <= 255:
+                raise ValueError(f"TelemetrySources.{f.name} = {v!r} must be an integer in [1, 255]")
+
+
+def _first_non_finite(names: tuple[str, ...], values: tuple[float, ...]) -> str | None:
+    for name, v in zip(names, values, strict=True):
+        if not math.isfinite(v):
+            return name
+    return None
+
+
+class Telemetry:
+    """The latest sample of each kind, with ages, non-finite rejection and the STATUSTEXT history."""
+
+    def __init__(self, sources: TelemetrySources | None = None) -> None:
+        self.sources = sources if sources is not None else TelemetrySources()
+        self._latest: dict[str, Stamped[Any]] = {}
+        self._rejected: dict[str, Rejection] = {}
+        self.rejected_non_finite: collections.Counter[str] = collections.Counter()
+        self.statustexts: collections.deque[StatusText] = collections.deque(maxlen=STATUSTEXT_HISTORY)
+        self.vehicle_time_s: float | None = None  # newest autopilot time stamp seen, s
+        self._truth = GroundTruth(None, None, None, None)  # merged from the rig's separate messages
+        s = self.sources
+        self._autopilot: dict[str, Callable[[Any, float], str | None]] = {
+            "ATTITUDE": self._attitude,
+            "ATTITUDE_QUATERNION": self._attitude_quaternion,
+            "LOCAL_POSITION_NED": self._local_position,
+            "SERVO_OUTPUT_RAW": self._servo_output,
+            "HEARTBEAT": self._heartbeat,
+        }
+        self._components = {s.load_cell_component: self._load_cell, s.ground_truth_component: self._ground_truth}
+
+    # ---- queries ---------------------------------------------------------------------------------------------
+
+    def latest(self, kind: str) -> Stamped[Any] | None:
+        """The newest accepted sample of `kind` (one of KINDS), or None before the first."""
+        self._check_kind(kind)
+        return self._latest.get(kind)
+
+    def last_rejected(self, kind: str) -> Rejection | None:
+        self._check_kind(kind)
+        return self._rejected.get(kind)
+
+    def age_s(self, kind: str, now_mono_s: float) -> Age | None:
+        """Ages of the newest sample of `kind` (None before the first)."""
+        sample = self.latest(kind)
+        if sample is None:
+            return None
+        vehicle = None
+        if sample.t_vehicle_s is not None and self.vehicle_time_s is not None:
+            vehicle = max(self.vehicle_time_s - sample.t_vehicle_s, 0.0)
+        return Age(now_mono_s - sample.t_mono_s, vehicle)
+
+    def is_fresh(self, kind: str, now_mono_s: float, max_age_s: float) -> bool:
+        """A sample exists and both its ages (the vehicle-time one when known) are within `max_age_s` (s)."""
+        age = self.age_s(kind, now_mono_s)
+        if age is None:
+            return False
+        return age.wall_s <= max_age_s and (age.vehicle_s is None or age.vehicle_s <= max_age_s)
+
+    @staticmethod
+    def _check_kind(kind: str) -> None:
+        if kind not in KINDS:
+            raise ValueError(f"telemetry kind {kind!r} unknown; kinds: {', '.join(KINDS)}")
+
+    # ---- update ----------------------------------------------------------------------------------------------
+
+    def update(self, frame: Frame) -> str | None:
+        """Decode one received frame; returns the kind it updated ("statustext" for a STATUSTEXT), or None
+        (sent frames, other messages, other systems, rejected samples)."""
+        if frame.direction != "rx":
+            return None
+        msg = frame.msg
+        s = self.sources
+        if msg.get_srcSystem() != s.vehicle_system:
+            return None
+        mtype = msg.get_type()
+        component = msg.get_srcComponent()
+        if mtype == "STATUSTEXT":
+            self.statustexts.append(
+                StatusText(int(msg.severity), str(msg.text), frame.t_mono_s, (s.vehicle_system, component))
+            )
+            return STATUSTEXT
+        if component == s.autopilot_component:
+            handler = self._autopilot.get(mtype)
+            return None if handler is None else handler(msg, frame.t_mono_s)
+        handler2 = self._components.get(component)
+        return None if handler2 is None else handler2(msg, frame.t_mono_s)
+
+    def _note_vehicle_time(self, t_s: float) -> None:
+        if self.vehicle_time_s is None or t_s > self.vehicle_time_s:
+            self.vehicle_time_s = t_s
+
+    def _store(self, kind: str, value: Any, t_mono_s: float, t_vehicle_s: float | None) -> str:
+        self._latest[kind] = Stamped(value, t_mono_s, t_vehicle_s)
+        return kind
+
+    def _reject(self, kind: str, field: str, t_mono_s: float, t_vehicle_s: float | None) -> None:
+        self.rejected_non_finite[kind] += 1
+        self._rejected[kind] = Rejection(t_mono_s, t_vehicle_s, field)
+
+    def _attitude(self, m: Any, t: float) -> str | None:
+        tv = m.time_boot_ms * 1e-3
+        self._note_vehicle_time(tv)
+        names = ("roll", "pitch", "yaw", "rollspeed", "pitchspeed", "yawspeed")
+        values = (m.roll, m.pitch, m.yaw, m.rollspeed, m.pitchspeed, m.yawspeed)
+        bad = _first_non_finite(names, values)
+        if bad is not None:
+            self._reject(ATTITUDE, bad, t, tv)
+            return None
+        return self._store(ATTITUDE, Attitude(*(float(v) for v in values)), t, tv)
+
+    def _attitude_quaternion(self, m: Any, t: float) -> str | None:
+        tv = m.time_boot_ms * 1e-3
+        self._note_vehicle_time(tv)
+        names = ("q1", "q2", "q3", "q4", "rollspeed", "pitchspeed", "yawspeed")
+        values = (m.q1, m.q2, m.q3, m.q4, m.rollspeed, m.pitchspeed, m.yawspeed)
+        bad = _first_non_finite(names, values)
+        if bad is not None:
+            self._reject(ATTITUDE_QUATERNION, bad, t, tv)
+            return None
+        v = tuple(float(x) for x in values)
+        return self._store(ATTITUDE_QUATERNION, AttitudeQuaternion((v[0], v[1], v[2], v[3]), (v[4], v[5], v[6])), t, tv)
+
+    def _local_position(self, m: Any, t: float) -> str | None:
+        tv = m.time_boot_ms * 1e-3
+        self._note_vehicle_time(tv)
+        names = ("x", "y", "z", "vx", "vy", "vz")
+        values = (m.x, m.y, m.z, m.vx, m.vy, m.vz)
+        bad = _first_non_finite(names, values)
+        if bad is not None:
+            self._reject(LOCAL_POSITION, bad, t, tv)
+            return None
+        v = tuple(float(x) for x in values)
+        return self._store(LOCAL_POSITION, LocalPosition((v[0], v[1], v[2]), (v[3], v[4], v[5])), t, tv)
+
+    def _servo_output(self, m: Any, t: float) -> str | None:
+        tv = m.time_usec * 1e-6
+        if self.vehicle_time_s is not None and self.vehicle_time_s - tv > 0.5 * _SERVO_TIME_WRAP_S:
+            tv += round((self.vehicle_time_s - tv) / _SERVO_TIME_WRAP_S) * _SERVO_TIME_WRAP_S  # unwrap uint32 us
+        self._note_vehicle_time(tv)
+        pwm = tuple(int(getattr(m, f"servo{i}_raw")) for i in range(1, 17))
+        return self._store(SERVO_OUTPUT, ServoOutput(pwm, int(m.port)), t, tv)
+
+    def _heartbeat(self, m: Any, t: float) -> str:
+        status = VehicleStatus(
+            int(m.autopilot),
+            int(m.type),
+            int(m.base_mode),
+            int(m.custom_mode),
+            int(m.system_status),
+            bool(m.base_mode & MAV_MODE_FLAG_SAFETY_ARMED),
+        )
+        return self._store(VEHICLE_STATUS, status, t, None)
+
+    def _load_cell(self, m: Any, t: float) -> str | None:
+        if m.get_type() != "NAMED_VALUE_FLOAT" or str(m.name) != "TIPF":
+            return None
+        tv = m.time_boot_ms * 1e-3
+        if not math.isfinite(m.value):
+            self._reject(LOAD_CELL, "TIPF", t, tv)
+            return None
+        return self._store(LOAD_CELL, LoadCell(float(m.value)), t, tv)
+
+    def _ground_truth(self, m: Any, t: float) -> str | None:
+        mtype = m.get_type()
+        if mtype not in ("DEBUG_VECT", "NAMED_VALUE_FLOAT"):
+            return None  # e.g. the rig's HEARTBEAT
+        name = str(m.name)
+        if mtype == "DEBUG_VECT" and name == "CFORCE":
+            tv = m.time_usec * 1e-6
+            bad = _first_non_finite(("CFORCE.x", "CFORCE.y", "CFORCE.z"), (m.x, m.y, m.z))
+            value: Any = (float(m.x), float(m.y), float(m.z))
+            part = "force_ned_n"
+        elif mtype == "NAMED_VALUE_FLOAT" and name in ("CPEN", "CFN", "CSLIP"):
+            tv = m.time_boot_ms * 1e-3
+            bad = None if math.isfinite(m.value) else name
+            part = {"CPEN": "penetration_m", "CFN": "normal_force_n", "CSLIP": "slipping"}[name]
+            value = float(m.value) if name != "CSLIP" else m.value >= 0.5
+        else:
+            return None
+        if bad is not None:
+            self._reject(GROUND_TRUTH, bad, t, tv)
+            return None
+        self._truth = dataclasses.replace(self._truth, **{part: value})
+        return self._store(GROUND_TRUTH, self._truth, t, tv)

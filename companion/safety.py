@@ -1,0 +1,240 @@
+"""The safety supervisor: one pure check per control cycle, latching the first abort cause.
+
+Every limit fires when the value reaches it (>=), so a limit of 20 N aborts at 20.0 N. NaN in any
+numeric input is a fault (NON_FINITE_TELEMETRY), never "fine". Debounced checks (contact loss, loop
+overruns in a row) use the times and counts given; time is an input (`SafetyInputs.t_s`, the control
+cycle's timestamp).
+
+Which checks apply when:
+- always: operator abort, link lost, non-finite inputs, force limit on the load cell, tilt limit, position
+  error (when tracked), loop overruns in a row;
+- contact phases only (`in_contact_phase`): force limit on the estimate. The estimate balances thrust,
+  weight and contact force in quasi-static contact (SPEC section 3); in free flight (a climb, a gust) it
+  reads the vehicle's acceleration as force and would abort for nothing;
+- airborne only: telemetry stale (before take-off the companion waits for the link instead), autopilot
+  left the attitude mode, disarmed in flight;
+- hold only: contact lost.
+When several fire in one cycle the first in `_PRIORITY` is reported: causes that make other measurements
+untrustworthy come first.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+import math
+
+from companion.control.params import param, validate
+
+_TIME_EPS_S = 1e-9  # float round-off on sums of control periods
+
+
+class AbortCause(enum.Enum):
+    FORCE_LIMIT = "force_limit"
+    TILT_LIMIT = "tilt_limit"
+    POSITION_ERROR = "position_error"
+    TELEMETRY_STALE = "telemetry_stale"
+    NON_FINITE_TELEMETRY = "non_finite_telemetry"
+    CONTACT_LOST = "contact_lost"
+    LOOP_OVERRUNS = "loop_overruns"
+    OPERATOR = "operator"
+    LINK_LOST = "link_lost"
+    AUTOPILOT_MODE = "autopilot_mode"  # the autopilot left the attitude mode (e.g. its own failsafe)
+    DISARMED_IN_FLIGHT = "disarmed_in_flight"
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class SafetyLimits:
+    force_max_n: float = param(20.0, unit="N", min=0.0, max=500.0, doc="contact force (estimate or load cell) limit")
+    tilt_max_deg: float = param(45.0, unit="deg", min=1.0, max=89.0, doc="tilt of the body z axis from vertical")
+    position_error_max_m: float = param(0.5, unit="m", min=0.01, max=50.0, doc="controller position error norm")
+    telemetry_stale_s: float = param(
+        0.3, unit="s", min=0.01, max=10.0, doc="attitude / position age limit, on vehicle time and on wall time"
+    )
+    contact_loss_s: float = param(0.2, unit="s", min=0.0, max=10.0, doc="force below the threshold this long in hold")
+    contact_loss_force_n: float = param(2.0, unit="N", min=0.0, max=100.0, doc="below this the contact counts lost")
+    overruns_in_row_max: int = param(5, unit="cycles", min=1, max=10000, doc="deadline overruns in a row")
+
+    def __post_init__(self) -> None:
+        validate(self)
+        v = self.overruns_in_row_max
+        if isinstance(v, bool) or not float(v).is_integer():
+            raise ValueError(f"SafetyLimits.overruns_in_row_max = {v!r} must be an integer")
+        if self.contact_loss_force_n >= self.force_max_n:
+            raise ValueError(
+                f"SafetyLimits.contact_loss_force_n = {self.contact_loss_force_n!r} must be below force_max_n = "
+                f"{self.force_max_n!r}"
+            )
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class SafetyInputs:
+    """One control cycle's view of the vehicle for the supervisor.
+
+    Ages are how long ago the latest sample was produced (vehicle time: from its time_boot stamp against
+    the vehicle clock; wall time: since it was received). `math.inf` = never received.
+    """
+
+    t_s: float  # this control cycle's time (s)
+    in_contact_phase: bool  # ramp, hold (and release, if the app wants the estimate checked there)
+    in_hold: bool
+    airborne: bool
+    force_estimate_n: float | None  # contact-force estimate (N, pushing on the surface > 0); None = not estimated
+    load_cell_force_n: float | None  # tip load cell (N); None = no load cell / no sample
+    tilt_rad: float  # angle of the body z axis from vertical (>= 0)
+    position_error_m: float | None  # controller's position error norm; None where not tracked
+    attitude_age_vehicle_s: float
+    attitude_age_wall_s: float
+    position_age_vehicle_s: float
+    position_age_wall_s: float
+    non_finite: bool  # a telemetry message was rejected as non-finite since the last cycle
+    overrun: bool  # this cycle overran its deadline
+    operator_abort: str | None  # reason given by the operator (signal, MAVLink command), None = none
+    attitude_mode: bool  # the autopilot is in the attitude-setpoint mode (GUIDED_NOGPS / OFFBOARD)
+    armed: bool
+    link_lost: bool = False  # the transport failed (serial port gone, socket error): added beyond the brief
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class SafetyVerdict:
+    cause: AbortCause
+    message: str  # names the value and the limit
+    t_s: float
+
+
+_PRIORITY: tuple[AbortCause, ...] = (
+    AbortCause.OPERATOR,
+    AbortCause.LINK_LOST,
+    AbortCause.NON_FINITE_TELEMETRY,
+    AbortCause.TELEMETRY_STALE,
+    AbortCause.DISARMED_IN_FLIGHT,
+    AbortCause.AUTOPILOT_MODE,
+    AbortCause.FORCE_LIMIT,
+    AbortCause.TILT_LIMIT,
+    AbortCause.POSITION_ERROR,
+    AbortCause.CONTACT_LOST,
+    AbortCause.LOOP_OVERRUNS,
+)
+
+_AGE_FIELDS = ("attitude_age_vehicle_s", "attitude_age_wall_s", "position_age_vehicle_s", "position_age_wall_s")
+
+
+def _nan_fields(inputs: SafetyInputs) -> list[str]:
+    names = []
+    for name in ("t_s", "force_estimate_n", "load_cell_force_n", "tilt_rad", "position_error_m", *_AGE_FIELDS):
+        v = getattr(inputs, name)
+        if v is not None and math.isnan(v):
+            names.append(name)
+    return names
+
+
+class SafetySupervisor:
+    """`step()` once per control cycle; returns None while everything is within limits, else the verdict.
+
+    The first verdict is latched: every later step returns the same `SafetyVerdict` object and
+    `tripped_now` is True only on the step that produced it (the caller logs one event).
+    """
+
+    __slots__ = ("_below_since_s", "_overruns_in_row", "_verdict", "limits", "tripped_now")
+
+    def __init__(self, limits: SafetyLimits) -> None:
+        self.limits = limits
+        self._verdict: SafetyVerdict | None = None
+        self._below_since_s: float | None = None
+        self._overruns_in_row = 0
+        self.tripped_now = False
+
+    @property
+    def verdict(self) -> SafetyVerdict | None:
+        return self._verdict
+
+    @property
+    def overruns_in_row(self) -> int:
+        return self._overruns_in_row
+
+    def reset(self) -> None:
+        """Clear the latch and the debounce state (a new mission)."""
+        self._verdict = None
+        self._below_since_s = None
+        self._overruns_in_row = 0
+        self.tripped_now = False
+
+    def step(self, inputs: SafetyInputs) -> SafetyVerdict | None:
+        self.tripped_now = False
+        if self._verdict is not None:
+            return self._verdict
+        found = self._check(inputs)
+        if not found:
+            return None
+        cause = min(found, key=_PRIORITY.index)
+        t = inputs.t_s
+        self._verdict = SafetyVerdict(cause, found[cause], t if math.isfinite(t) else math.nan)
+        self.tripped_now = True
+        return self._verdict
+
+    def _check(self, i: SafetyInputs) -> dict[AbortCause, str]:
+        lim = self.limits
+        found: dict[AbortCause, str] = {}
+        if i.operator_abort is not None:
+            found[AbortCause.OPERATOR] = f"operator abort: {i.operator_abort}"
+        if i.link_lost:
+            found[AbortCause.LINK_LOST] = "link to the flight controller lost"
+        nan_names = _nan_fields(i)
+        if nan_names:
+            found[AbortCause.NON_FINITE_TELEMETRY] = f"non-finite input: {', '.join(nan_names)} is NaN"
+        elif i.non_finite:
+            found[AbortCause.NON_FINITE_TELEMETRY] = "a telemetry message with non-finite values was rejected"
+
+        # Debounce state is updated every cycle, whatever else fires.
+        self._overruns_in_row = self._overruns_in_row + 1 if i.overrun else 0
+        if self._overruns_in_row >= lim.overruns_in_row_max:
+            found[AbortCause.LOOP_OVERRUNS] = (
+                f"{self._overruns_in_row} loop overruns in a row (limit {lim.overruns_in_row_max})"
+            )
+        estimate = i.force_estimate_n if i.in_contact_phase else None
+        forces = [f for f in (estimate, i.load_cell_force_n) if f is not None and not math.isnan(f)]
+        force = max(forces) if forces else None
+        self._update_contact(i, force, found)
+        if nan_names:
+            return found  # the remaining checks would compare NaN: the fault is already reported
+
+        if force is not None and force >= lim.force_max_n:
+            src = "load cell" if i.load_cell_force_n is not None and force == i.load_cell_force_n else "estimate"
+            found[AbortCause.FORCE_LIMIT] = (
+                f"contact force {force:.2f} N ({src}) reached the limit {lim.force_max_n:g} N"
+            )
+        tilt_deg = math.degrees(abs(i.tilt_rad))
+        if tilt_deg >= lim.tilt_max_deg:
+            found[AbortCause.TILT_LIMIT] = f"tilt {tilt_deg:.1f} deg reached the limit {lim.tilt_max_deg:g} deg"
+        if i.position_error_m is not None and i.position_error_m >= lim.position_error_max_m:
+            found[AbortCause.POSITION_ERROR] = (
+                f"position error {i.position_error_m:.3f} m reached the limit {lim.position_error_max_m:g} m"
+            )
+        if i.airborne:
+            stale = [(name, getattr(i, name)) for name in _AGE_FIELDS if getattr(i, name) >= lim.telemetry_stale_s]
+            if stale:
+                what = ", ".join(f"{name} {age:.3f} s" for name, age in stale)
+                found[AbortCause.TELEMETRY_STALE] = f"telemetry stale: {what} (limit {lim.telemetry_stale_s:g} s)"
+            if not i.armed:
+                found[AbortCause.DISARMED_IN_FLIGHT] = "the autopilot reports disarmed while airborne"
+            elif not i.attitude_mode:
+                found[AbortCause.AUTOPILOT_MODE] = "the autopilot left the attitude-setpoint mode"
+        return found
+
+    def _update_contact(self, i: SafetyInputs, force: float | None, found: dict[AbortCause, str]) -> None:
+        lim = self.limits
+        if not i.in_hold or math.isnan(i.t_s):
+            self._below_since_s = None
+            return
+        if force is not None and force >= lim.contact_loss_force_n:
+            self._below_since_s = None
+            return
+        if self._below_since_s is None:
+            self._below_since_s = i.t_s
+        below_s = i.t_s - self._below_since_s
+        if below_s >= lim.contact_loss_s - _TIME_EPS_S:
+            shown = "no force measurement" if force is None else f"force {force:.2f} N"
+            found[AbortCause.CONTACT_LOST] = (
+                f"contact lost in hold: {shown} below {lim.contact_loss_force_n:g} N for {below_s:.3f} s "
+                f"(limit {lim.contact_loss_s:g} s)"
+            )

@@ -1,0 +1,146 @@
+"""deploy/: the installer parses and dry-runs without side effects; the systemd unit has what the Pi needs."""
+
+import configparser
+import os
+import shutil
+import subprocess
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+DEPLOY = ROOT / "deploy"
+INSTALL = DEPLOY / "install.sh"
+UNIT = DEPLOY / "uam-companion.service"
+
+
+def run_install(*args: str, user: list[str] | None = None) -> subprocess.CompletedProcess:
+    cmd = [*(user or []), "bash", str(INSTALL), *args]
+    return subprocess.run(cmd, capture_output=True, text=True, timeout=60, check=False)
+
+
+def tree(path: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(path)): p.read_bytes() for p in sorted(path.rglob("*")) if p.is_file()}
+
+
+def test_install_sh_syntax():
+    out = subprocess.run(["bash", "-n", str(INSTALL)], capture_output=True, text=True, check=False)
+    assert out.returncode == 0, out.stderr
+    text = INSTALL.read_text()
+    assert text.startswith("#!/usr/bin/env bash\n")
+    assert "set -euo pipefail" in text
+    assert os.access(INSTALL, os.X_OK)
+
+
+def test_dry_run_prints_every_step_and_changes_nothing():
+    out = run_install("--dry-run")
+    assert out.returncode == 0, out.stderr
+    text = out.stdout
+    for step in range(1, 8):
+        assert f"==> {step}/7" in text
+    assert "dry run" in text
+    assert "python3 -m venv /opt/uam/venv" in text or "venv exists" in text
+    assert f"/opt/uam/venv/bin/pip install --upgrade {ROOT}" in text
+    assert "useradd --system" in text or "user uam exists" in text
+    assert "install -m 0644 " + str(UNIT) + " /etc/systemd/system/uam-companion.service" in text
+    assert "systemctl enable uam-companion.service" in text
+    assert "companion.yaml" in text
+
+
+def test_dry_run_under_prefix_reports_uart_steps_and_leaves_files_alone(tmp_path):
+    boot = tmp_path / "boot" / "firmware"
+    boot.mkdir(parents=True)
+    (boot / "config.txt").write_text("[pi4]\narm_boost=1\n[all]\nenable_uart=1\n")
+    (boot / "cmdline.txt").write_text("console=serial0,115200 console=tty1 root=PARTUUID=x rootwait\n")
+    before = tree(tmp_path)
+    out = run_install("--dry-run", "--with-pca9685", f"--prefix={tmp_path}")
+    assert out.returncode == 0, out.stderr
+    text = out.stdout
+    assert tree(tmp_path) == before  # a dry run writes nothing
+    assert "has enable_uart=1" in text
+    assert f"append dtoverlay=disable-bt to {boot / 'config.txt'}" in text
+    assert "append enable_uart=1" not in text  # idempotent: already there
+    assert "login console on the UART" in text and "raspi-config" in text
+    assert "reboot" in text
+    assert f"{tmp_path}/opt/uam/venv/bin/pip install --upgrade smbus2" in text
+    assert "skipped under --prefix" in text
+    assert "  + systemctl" not in text  # no systemd action on this machine while staging
+
+
+def test_refuses_non_root_without_dry_run(tmp_path):
+    if os.geteuid() != 0:
+        out = run_install(f"--prefix={tmp_path}")
+    else:
+        setpriv = shutil.which("setpriv")
+        if setpriv is None:
+            pytest.skip("running as root and no setpriv to drop privileges")
+        out = run_install(f"--prefix={tmp_path}", user=[setpriv, "--reuid=65534", "--regid=65534", "--clear-groups"])
+    assert out.returncode == 1
+    assert "must run as root" in out.stderr and "--dry-run" in out.stderr
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_unknown_option_is_rejected():
+    out = run_install("--dry-run", "--frobnicate")
+    assert out.returncode == 2 and "unknown option" in out.stderr
+
+
+def read_unit() -> configparser.ConfigParser:
+    parser = configparser.ConfigParser(strict=False, interpolation=None)
+    parser.optionxform = str  # systemd keys are case-sensitive
+    parser.read_string(UNIT.read_text())
+    return parser
+
+
+def test_unit_parses_with_expected_keys():
+    unit = read_unit()
+    assert set(unit.sections()) == {"Unit", "Service", "Install"}
+    svc, head = unit["Service"], unit["Unit"]
+    exec_start = svc["ExecStart"].split()
+    assert exec_start[:4] == ["/opt/uam/venv/bin/uam", "fly", "--config", "/etc/uam/companion.yaml"]
+    assert svc["Restart"] == "on-failure"
+    assert 1 <= float(svc["RestartSec"]) <= 30
+    assert int(head["StartLimitBurst"]) >= 3 and float(head["StartLimitIntervalSec"]) >= 60
+    assert "network-online.target" in head["After"] and "network-online.target" in head["Wants"]
+    assert "dev-ttyAMA0.device" in head["After"] and "dev-ttyAMA0.device" in head["Wants"]
+    assert svc["User"] == "uam"
+    assert set(svc["SupplementaryGroups"].split()) == {"dialout", "i2c", "gpio"}
+    assert svc["KillSignal"] == "SIGINT"
+    assert float(svc["TimeoutStopSec"]) >= 15
+    assert svc["CPUSchedulingPolicy"] in {"fifo", "rr"} and 1 <= int(svc["CPUSchedulingPriority"]) < 50
+    assert svc["StandardOutput"] == "journal" and svc["StandardError"] == "journal"
+    assert "WatchdogSec" not in svc  # the app does not notify systemd
+    assert unit["Install"]["WantedBy"] == "multi-user.target"
+
+
+def test_unit_verifies_with_systemd_analyze_if_present():
+    analyze = shutil.which("systemd-analyze")
+    if analyze is None:
+        pytest.skip("systemd-analyze not installed")
+    out = subprocess.run([analyze, "verify", str(UNIT)], capture_output=True, text=True, timeout=60, check=False)
+    problems = [
+        line
+        for line in (out.stdout + out.stderr).splitlines()
+        if "uam-companion.service" in line and "/opt/uam/venv/bin/uam" not in line  # not installed here
+    ]
+    assert problems == []
+
+
+def test_readme_covers_install_logs_update_wiring_and_fc_params():
+    text = (DEPLOY / "README.md").read_text()
+    for needle in (
+        "install.sh",
+        "journalctl -u uam-companion.service",
+        "## Update",
+        "921600",
+        "SERIAL2_PROTOCOL",
+        "SERIAL2_BAUD` | 921",
+        "GUID_OPTIONS` | 8",
+        "GUID_TIMEOUT",
+        "SERVO9_FUNCTION",
+        "COM_OF_LOSS_T",
+        "companion.yaml",
+        "enable_uart=1",
+        "dtoverlay=disable-bt",
+    ):
+        assert needle in text, needle

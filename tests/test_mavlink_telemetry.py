@@ -1,0 +1,344 @@
+"""Typed telemetry: decoding, non-finite rejection, ages on both clocks (pure, from pymavlink-built frames), and the
+load cell and ground truth decoded from the real SITL."""
+
+import asyncio
+import contextlib
+import dataclasses
+import math
+import socket
+import time
+from pathlib import Path
+
+import pytest
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+from companion.mavlink.link import Frame, LinkConfig, MavlinkLink, open_link
+from companion.mavlink.telemetry import (
+    ATTITUDE,
+    ATTITUDE_QUATERNION,
+    GROUND_TRUTH,
+    LOAD_CELL,
+    LOCAL_POSITION,
+    SERVO_OUTPUT,
+    STATUSTEXT,
+    VEHICLE_STATUS,
+    Attitude,
+    GroundTruth,
+    Telemetry,
+)
+from sitl.loopback import free_udp_port, sitl_process
+
+# ---- the lockstep driver (as in test_mavlink_link.py) ------------------------------------------------------
+
+
+class Driver:
+    """A lockstep pilot on a link: one level zero-thrust SET_ATTITUDE_TARGET per autopilot ATTITUDE, and one per
+    20 ms of wall time without one, so simulation time moves fast and never stalls."""
+
+    def __init__(self, link: MavlinkLink) -> None:
+        self.link = link
+        self.sent = 0
+        self.first_ms: int | None = None  # vehicle time of the first ATTITUDE answered
+        self.last_ms = 0
+        self._last_tx = 0.0
+
+    def send(self) -> None:
+        msg = self.link.mav.set_attitude_target_encode(self.last_ms, 1, 1, 7, [1.0, 0.0, 0.0, 0.0], 0, 0, 0, 0.0)
+        self.link.send(msg)
+        self.sent += 1
+        self._last_tx = time.monotonic()
+
+    def on_frame(self, frame: Frame) -> None:
+        m = frame.msg
+        if frame.direction == "rx" and m.get_type() == "ATTITUDE" and m.get_srcComponent() == 1:
+            self.last_ms = m.time_boot_ms
+            if self.first_ms is None:
+                self.first_ms = m.time_boot_ms
+            self.send()
+
+    def streamed_s(self) -> float:
+        """Vehicle seconds of continuous setpoints so far."""
+        return 0.0 if self.first_ms is None else (self.last_ms - self.first_ms) / 1000.0
+
+    async def run(self) -> None:
+        while True:
+            await asyncio.sleep(0.02)
+            if time.monotonic() - self._last_tx >= 0.02:
+                self.send()
+
+
+@contextlib.asynccontextmanager
+async def driving(link: MavlinkLink):
+    d = Driver(link)
+    link.add_listener(d.on_frame)
+    task = asyncio.create_task(d.run())
+    try:
+        yield d
+    finally:
+        task.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await task
+        link.remove_listener(d.on_frame)
+
+
+async def until_vehicle_ms(link: MavlinkLink, ms: int, timeout_s: float = 20.0):
+    """The first autopilot message stamped at or after `ms` of vehicle time."""
+    return await link.wait_for(lambda m: m.get_srcComponent() == 1 and getattr(m, "time_boot_ms", -1) >= ms, timeout_s)
+
+
+def run(coro):
+    return asyncio.run(asyncio.wait_for(coro, 60.0))
+
+
+NAN = float("nan")
+
+
+def rx(msg, t_mono_s: float, system: int = 1, component: int = 1) -> Frame:
+    """A received frame as the link delivers it (packed and decoded by pymavlink, so headers are real)."""
+    mav = mavlink.MAVLink(None, system, component)
+    raw = msg.pack(mav)
+    decoded = mavlink.MAVLink(None, 0, 0).parse_buffer(raw)
+    return Frame(decoded[0], raw, t_mono_s, "rx")
+
+
+def attitude(ms: int, roll=0.1, pitch=-0.2, yaw=1.5, p=0.01, q=-0.02, r=0.03):
+    return mavlink.MAVLink_attitude_message(ms, roll, pitch, yaw, p, q, r)
+
+
+def local_position(ms: int, x=1.0, y=-2.0, z=-3.0, vx=0.1, vy=0.2, vz=-0.3):
+    return mavlink.MAVLink_local_position_ned_message(ms, x, y, z, vx, vy, vz)
+
+
+def test_attitude_decoded_in_frd_with_vehicle_time():
+    tel = Telemetry()
+    assert tel.update(rx(attitude(1234), 10.0)) == ATTITUDE
+    s = tel.latest(ATTITUDE)
+    assert s.t_mono_s == 10.0 and s.t_vehicle_s == pytest.approx(1.234)
+    assert s.value == Attitude(
+        pytest.approx(0.1), pytest.approx(-0.2), pytest.approx(1.5), pytest.approx(0.01), pytest.approx(-0.02),
+        pytest.approx(0.03),
+    )  # fmt: skip
+    assert tel.vehicle_time_s == pytest.approx(1.234)
+
+
+def test_quaternion_position_servo_values_in_mavlink_frames():
+    tel = Telemetry()
+    q = mavlink.MAVLink_attitude_quaternion_message(500, 0.9, 0.1, -0.2, 0.3, 0.4, -0.5, 0.6, [0.0] * 4)
+    assert tel.update(rx(q, 1.0)) == ATTITUDE_QUATERNION
+    aq = tel.latest(ATTITUDE_QUATERNION).value
+    assert aq.q_wxyz == pytest.approx((0.9, 0.1, -0.2, 0.3)) and aq.rates_frd_rad_s == pytest.approx((0.4, -0.5, 0.6))
+    assert tel.update(rx(local_position(520), 1.1)) == LOCAL_POSITION
+    lp = tel.latest(LOCAL_POSITION).value
+    assert lp.pos_ned_m == pytest.approx((1.0, -2.0, -3.0)) and lp.vel_ned_m_s == pytest.approx((0.1, 0.2, -0.3))
+    pwm = list(range(1000, 1016))
+    servo = mavlink.MAVLink_servo_output_raw_message(530_000, 0, *pwm)
+    assert tel.update(rx(servo, 1.2)) == SERVO_OUTPUT
+    s = tel.latest(SERVO_OUTPUT)
+    assert s.value.pwm_us == tuple(pwm) and s.t_vehicle_s == pytest.approx(0.53)
+    assert tel.vehicle_time_s == pytest.approx(0.53)
+
+
+def test_servo_time_usec_wrap_is_unwrapped_against_vehicle_time():
+    tel = Telemetry()
+    tel.update(rx(attitude(4_300_000), 1.0))  # 4300 s of vehicle time: past the uint32 us wrap (4294.97 s)
+    wrapped_us = 4_300_000_000 - 2**32
+    tel.update(rx(mavlink.MAVLink_servo_output_raw_message(wrapped_us, 0, *([1500] * 16)), 1.0))
+    assert tel.latest(SERVO_OUTPUT).t_vehicle_s == pytest.approx(4300.0)
+
+
+@pytest.mark.parametrize(
+    ("kind", "msg", "field"),
+    [
+        (ATTITUDE, attitude(100, pitch=NAN), "pitch"),
+        (ATTITUDE, attitude(100, r=math.inf), "yawspeed"),
+        (ATTITUDE_QUATERNION, mavlink.MAVLink_attitude_quaternion_message(100, 1, 0, NAN, 0, 0, 0, 0, [0] * 4), "q3"),
+        (LOCAL_POSITION, local_position(100, vz=NAN), "vz"),
+    ],
+)
+def test_non_finite_sample_is_rejected_counted_and_the_old_one_kept(kind, msg, field):
+    tel = Telemetry()
+    good = {
+        ATTITUDE: attitude(50),
+        ATTITUDE_QUATERNION: mavlink.MAVLink_attitude_quaternion_message(50, 1, 0, 0, 0, 0, 0, 0, [0] * 4),
+        LOCAL_POSITION: local_position(50),
+    }[kind]
+    assert tel.update(rx(good, 1.0)) == kind
+    assert tel.update(rx(msg, 2.0)) is None
+    assert tel.rejected_non_finite[kind] == 1
+    rej = tel.last_rejected(kind)
+    assert rej.field == field and rej.t_mono_s == 2.0 and rej.t_vehicle_s == pytest.approx(0.1)
+    kept = tel.latest(kind)
+    assert kept.t_mono_s == 1.0 and all(math.isfinite(v) for v in _flat(kept.value))
+
+
+def _flat(value):
+    out = []
+    for v in dataclasses.astuple(value):
+        out.extend(v if isinstance(v, tuple) else [v])
+    return out
+
+
+def test_ages_on_both_clocks_and_freshness():
+    tel = Telemetry()
+    tel.update(rx(attitude(1000), 100.0))
+    age = tel.age_s(ATTITUDE, 100.05)
+    assert age.wall_s == pytest.approx(0.05) and age.vehicle_s == 0.0
+    assert tel.is_fresh(ATTITUDE, 100.05, 0.1)
+    # the vehicle clock moves on (another stream), the attitude stream stops: stale in vehicle time even though
+    # the wall clock barely moved (what a lockstep simulation shows)
+    tel.update(rx(local_position(1500), 100.06))
+    age = tel.age_s(ATTITUDE, 100.06)
+    assert age.vehicle_s == pytest.approx(0.5) and age.wall_s == pytest.approx(0.06)
+    assert not tel.is_fresh(ATTITUDE, 100.06, 0.1) and tel.is_fresh(LOCAL_POSITION, 100.06, 0.1)
+    # and stale on the wall clock alone (the link went quiet)
+    assert not tel.is_fresh(LOCAL_POSITION, 101.0, 0.1)
+    assert tel.age_s(LOCAL_POSITION, 101.0).wall_s == pytest.approx(0.94)
+    # never received: no age, never fresh
+    assert tel.age_s(SERVO_OUTPUT, 100.0) is None and not tel.is_fresh(SERVO_OUTPUT, 100.0, 10.0)
+    with pytest.raises(ValueError, match="unknown"):
+        tel.latest("attitudes")
+
+
+def test_heartbeat_only_from_the_autopilot_component():
+    tel = Telemetry()
+    gcs = mavlink.MAVLink_heartbeat_message(6, 8, 0, 0, 4, 3)
+    assert tel.update(rx(gcs, 1.0, system=255, component=190)) is None
+    truth_hb = mavlink.MAVLink_heartbeat_message(0, 8, 0, 0, 4, 3)
+    assert tel.update(rx(truth_hb, 1.0, component=25)) is None
+    assert tel.latest(VEHICLE_STATUS) is None
+    ap = mavlink.MAVLink_heartbeat_message(2, 3, 209, 20, 4, 3)
+    assert tel.update(rx(ap, 2.0)) == VEHICLE_STATUS
+    st = tel.latest(VEHICLE_STATUS)
+    assert (st.value.autopilot, st.value.vehicle_type, st.value.base_mode, st.value.custom_mode) == (3, 2, 209, 20)
+    assert st.value.armed and st.value.system_status == 4 and st.t_vehicle_s is None
+    tel.update(rx(mavlink.MAVLink_heartbeat_message(2, 3, 89, 20, 3, 3), 3.0))
+    assert not tel.latest(VEHICLE_STATUS).value.armed
+
+
+def nvf(ms: int, name: bytes, value: float):
+    return mavlink.MAVLink_named_value_float_message(ms, name, value)
+
+
+def test_ground_truth_merges_separate_messages_and_load_cell():
+    tel = Telemetry()
+    assert tel.update(rx(nvf(100, b"CFN", 9.5), 1.0, component=25)) == GROUND_TRUTH
+    assert tel.latest(GROUND_TRUTH).value == GroundTruth(None, None, 9.5, None)
+    tel.update(rx(mavlink.MAVLink_debug_vect_message(b"CFORCE", 110_000, 1.0, -2.0, 8.0), 1.01, component=25))
+    tel.update(rx(nvf(110, b"CPEN", 0.002), 1.01, component=25))
+    tel.update(rx(nvf(110, b"CSLIP", 1.0), 1.01, component=25))
+    gt = tel.latest(GROUND_TRUTH)
+    assert gt.value.force_ned_n == pytest.approx((1.0, -2.0, 8.0)) and gt.value.normal_force_n == pytest.approx(9.5)
+    assert gt.value.penetration_m == pytest.approx(0.002) and gt.value.slipping is True
+    assert gt.t_vehicle_s == pytest.approx(0.11)
+    assert tel.update(rx(nvf(120, b"CFN", NAN), 1.02, component=25)) is None
+    assert tel.rejected_non_finite[GROUND_TRUTH] == 1 and tel.last_rejected(GROUND_TRUTH).field == "CFN"
+    assert tel.latest(GROUND_TRUTH).value.normal_force_n == pytest.approx(9.5)
+    # load cell: TIPF from component 158 only
+    assert tel.update(rx(nvf(130, b"TIPF", 4.25), 1.03, component=158)) == LOAD_CELL
+    assert tel.update(rx(nvf(130, b"TIPF", 9.0), 1.03, component=25)) is None
+    assert tel.update(rx(nvf(130, b"OTHER", 1.0), 1.03, component=158)) is None
+    lc = tel.latest(LOAD_CELL)
+    assert lc.value.force_n == pytest.approx(4.25) and lc.t_vehicle_s == pytest.approx(0.13)
+    assert tel.update(rx(nvf(140, b"TIPF", math.inf), 1.04, component=158)) is None
+    assert tel.rejected_non_finite[LOAD_CELL] == 1
+    # the peripherals' stamps do not move the autopilot's clock
+    assert tel.vehicle_time_s is None
+
+
+def test_statustext_history_other_systems_and_sent_frames_ignored():
+    tel = Telemetry()
+    assert tel.update(rx(mavlink.MAVLink_statustext_message(2, b"Arm: Accels inconsistent", 0, 0), 5.0)) == STATUSTEXT
+    assert tel.update(rx(attitude(100), 5.0, system=2)) is None
+    f = rx(attitude(100), 5.0)
+    assert tel.update(Frame(f.msg, f.raw, 5.0, "tx")) is None
+    assert tel.latest(ATTITUDE) is None
+    (st,) = tel.statustexts
+    assert (st.severity, st.text, st.t_mono_s, st.source) == (2, "Arm: Accels inconsistent", 5.0, (1, 1))
+
+
+def test_load_cell_and_ground_truth_from_the_sitl():
+    port = free_udp_port()
+
+    async def main():
+        tel = Telemetry()
+        async with open_link(LinkConfig(f"udpout:127.0.0.1:{port}")) as link:
+            link.add_listener(tel.update)
+            async with driving(link):
+                assert (await link.command_long(1, 1, 511, (30, 10000))).accepted
+                assert await until_vehicle_ms(link, 1500) is not None
+                await asyncio.sleep(0)
+        gt, lc, att = tel.latest(GROUND_TRUTH), tel.latest(LOAD_CELL), tel.latest(ATTITUDE)
+        assert gt is not None and lc is not None and att is not None
+        v = gt.value
+        # resting on the ground, away from the target: no contact
+        assert v.force_ned_n == pytest.approx((0.0, 0.0, 0.0), abs=1e-9) and v.normal_force_n == 0.0
+        assert v.penetration_m == 0.0 and v.slipping is False
+        assert math.isfinite(lc.value.force_n) and abs(lc.value.force_n) < 2.0  # noise and bias only
+        # every component stamps simulation time: the truth and load cell are as recent as the autopilot
+        assert abs(gt.t_vehicle_s - tel.vehicle_time_s) <= 0.05 and abs(lc.t_vehicle_s - tel.vehicle_time_s) <= 0.1
+        assert tel.is_fresh(ATTITUDE, asyncio.get_running_loop().time(), 0.5)
+        assert sum(tel.rejected_non_finite.values()) == 0
+
+    with sitl_process(["--mavlink", f"udpin:127.0.0.1:{port}", "--load-cell", "--lockstep"], startup_s=1.0):
+        run(main())
+
+
+CAPTURE = Path(__file__).resolve().parents[1].parent / "shared" / "reference" / "ardupilot-guided-nogps.tlog"
+
+
+def capture_frames() -> list[bytes]:
+    """The raw frames of the reference tlog (8-byte big-endian us timestamp + frame, repeated)."""
+    if not CAPTURE.is_file():
+        pytest.fail(f"reference capture {CAPTURE} not present (it ships in shared/reference/ beside the repo)")
+    data = CAPTURE.read_bytes()
+    out, i = [], 0
+    while i < len(data):
+        i += 8
+        magic, length = data[i], data[i + 1]
+        if magic == 0xFD:
+            n = 10 + length + 2 + (13 if data[i + 2] & 1 else 0)
+        else:
+            n = 6 + length + 2
+        out.append(data[i : i + n])
+        i += n
+    return out
+
+
+def test_real_ardupilot_capture_decodes_through_the_link_and_telemetry():
+    frames = capture_frames()
+    ours = sum(1 for f in frames if f[0] == 0xFD and (f[5], f[6]) == (1, 191))
+    assert len(frames) == 18142 + 2419 and ours == 2419
+
+    async def main():
+        port = free_udp_port()
+        tel = Telemetry()
+        kinds: list[str | None] = []
+        modes: set[int] = set()
+        async with open_link(LinkConfig(f"udpin:127.0.0.1:{port}")) as link:
+            link.add_listener(lambda f: kinds.append(tel.update(f)))
+            link.add_listener(lambda f: f.msg.get_type() == "HEARTBEAT" and modes.add(f.msg.custom_mode))
+            sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            sock.connect(("127.0.0.1", port))
+            deadline = time.monotonic() + 30.0
+            for n, raw in enumerate(frames, start=1):
+                sock.send(raw)  # one frame per datagram
+                if n % 100 == 0 or n == len(frames):
+                    # let the receiver catch up: loopback UDP drops datagrams once the socket buffer is full
+                    while link.stats.rx_frames + link.stats.rx_echo < n and time.monotonic() < deadline:
+                        await asyncio.sleep(0.0005)
+            sock.close()
+        st = link.stats
+        assert st.rx_echo == ours  # the capture's client was 1/191, as we are
+        assert st.rx_frames == len(frames) - ours
+        assert st.rx_bad_crc == st.rx_bad_prefix == st.rx_truncated == st.rx_bad_other == st.rx_unknown_id == 0
+        assert sum(tel.rejected_non_finite.values()) == 0
+        assert kinds.count(ATTITUDE) == st.rx_by_type["ATTITUDE"] > 5000
+        assert kinds.count(LOCAL_POSITION) == st.rx_by_type["LOCAL_POSITION_NED"] > 1000
+        status = tel.latest(VEHICLE_STATUS).value
+        assert (status.autopilot, status.vehicle_type) == (3, 2)
+        assert {0, 20, 9} <= modes  # STABILIZE, GUIDED_NOGPS, LAND
+        texts = [s.text for s in tel.statustexts]
+        assert "Arm: Accels inconsistent" in texts and "Arming motors" in texts
+        assert tel.vehicle_time_s > 100.0  # ArduPilot's boot time at the end of the 106 s capture
+
+    run(main())

@@ -1,0 +1,218 @@
+"""The safety supervisor: thresholds, debounce timings, latching, NaN treated as a fault."""
+
+import dataclasses
+import math
+
+import pytest
+
+from companion.control.params import from_mapping
+from companion.safety import AbortCause, SafetyInputs, SafetyLimits, SafetySupervisor, SafetyVerdict
+
+LIMITS = SafetyLimits()
+
+
+def ok(**kw) -> SafetyInputs:
+    """A healthy cycle in hold at 10 N; override fields with keywords."""
+    base = SafetyInputs(
+        t_s=10.0,
+        in_contact_phase=True,
+        in_hold=True,
+        airborne=True,
+        force_estimate_n=10.0,
+        load_cell_force_n=None,
+        tilt_rad=math.radians(20.0),
+        position_error_m=0.05,
+        attitude_age_vehicle_s=0.01,
+        attitude_age_wall_s=0.01,
+        position_age_vehicle_s=0.02,
+        position_age_wall_s=0.02,
+        non_finite=False,
+        overrun=False,
+        operator_abort=None,
+        attitude_mode=True,
+        armed=True,
+    )
+    return dataclasses.replace(base, **kw)
+
+
+def step(**kw) -> SafetyVerdict | None:
+    return SafetySupervisor(LIMITS).step(ok(**kw))
+
+
+def test_defaults_are_the_briefs():
+    assert (LIMITS.force_max_n, LIMITS.tilt_max_deg, LIMITS.position_error_max_m) == (20.0, 45.0, 0.5)
+    assert (LIMITS.telemetry_stale_s, LIMITS.contact_loss_s, LIMITS.contact_loss_force_n) == (0.3, 0.2, 2.0)
+    assert LIMITS.overruns_in_row_max == 5
+
+
+def test_healthy_is_fine():
+    assert step() is None
+
+
+@pytest.mark.parametrize(
+    ("field", "below", "at", "cause"),
+    [
+        ("force_estimate_n", 19.999, 20.0, AbortCause.FORCE_LIMIT),
+        ("load_cell_force_n", 19.999, 20.0, AbortCause.FORCE_LIMIT),
+        ("tilt_rad", math.radians(44.999), math.radians(45.0), AbortCause.TILT_LIMIT),
+        ("tilt_rad", -math.radians(44.999), -math.radians(45.0), AbortCause.TILT_LIMIT),
+        ("position_error_m", 0.4999, 0.5, AbortCause.POSITION_ERROR),
+        ("attitude_age_vehicle_s", 0.2999, 0.3, AbortCause.TELEMETRY_STALE),
+        ("attitude_age_wall_s", 0.2999, 0.3, AbortCause.TELEMETRY_STALE),
+        ("position_age_vehicle_s", 0.2999, 0.3, AbortCause.TELEMETRY_STALE),
+        ("position_age_wall_s", 0.2999, 0.3, AbortCause.TELEMETRY_STALE),
+    ],
+)
+def test_each_threshold_fires_at_and_not_below(field, below, at, cause):
+    assert step(**{field: below}) is None
+    v = step(**{field: at})
+    assert v is not None and v.cause is cause
+    assert v.t_s == 10.0
+
+
+def test_messages_name_value_and_limit():
+    assert step(force_estimate_n=21.5).message == "contact force 21.50 N (estimate) reached the limit 20 N"
+    assert "load cell" in step(force_estimate_n=3.0, load_cell_force_n=25.0).message
+    assert step(tilt_rad=math.radians(50)).message == "tilt 50.0 deg reached the limit 45 deg"
+    assert "position_age_wall_s 0.400 s" in step(position_age_wall_s=0.4).message
+    assert "limit 0.3 s" in step(position_age_wall_s=0.4).message
+    assert step(operator_abort="SIGINT").message == "operator abort: SIGINT"
+
+
+def test_force_limit_uses_the_larger_of_estimate_and_load_cell():
+    assert step(force_estimate_n=21.0, load_cell_force_n=10.0).cause is AbortCause.FORCE_LIMIT
+    assert step(force_estimate_n=10.0, load_cell_force_n=21.0).cause is AbortCause.FORCE_LIMIT
+    assert step(force_estimate_n=None, load_cell_force_n=19.0) is None
+    # Outside the contact phases only the load cell counts: the estimate reads free-flight accelerations as force.
+    free = dict(in_contact_phase=False, in_hold=False)
+    assert step(**free, force_estimate_n=35.0) is None
+    assert step(**free, force_estimate_n=35.0, load_cell_force_n=20.0).cause is AbortCause.FORCE_LIMIT
+    assert step(**free, force_estimate_n=math.nan).cause is AbortCause.NON_FINITE_TELEMETRY  # NaN is still a fault
+
+
+def test_position_error_untracked_is_not_checked():
+    assert step(position_error_m=None) is None
+
+
+def test_stale_only_matters_airborne():
+    grounded = dict(airborne=False, in_hold=False, in_contact_phase=False, attitude_mode=False, armed=False)
+    assert step(attitude_age_wall_s=math.inf, **grounded) is None
+    assert step(attitude_age_wall_s=math.inf).cause is AbortCause.TELEMETRY_STALE
+
+
+@pytest.mark.parametrize(
+    ("kw", "cause"),
+    [
+        (dict(operator_abort="SIGTERM"), AbortCause.OPERATOR),
+        (dict(link_lost=True), AbortCause.LINK_LOST),
+        (dict(non_finite=True), AbortCause.NON_FINITE_TELEMETRY),
+        (dict(attitude_mode=False), AbortCause.AUTOPILOT_MODE),
+        (dict(armed=False), AbortCause.DISARMED_IN_FLIGHT),
+        (dict(armed=False, attitude_mode=False), AbortCause.DISARMED_IN_FLIGHT),
+    ],
+)
+def test_flag_causes(kw, cause):
+    assert step(**kw).cause is cause
+
+
+def test_mode_and_arming_not_checked_on_the_ground():
+    assert step(airborne=False, in_hold=False, armed=False, attitude_mode=False) is None
+
+
+def test_priority_when_several_fire():
+    v = step(operator_abort="button", force_estimate_n=30.0, tilt_rad=1.2)
+    assert v.cause is AbortCause.OPERATOR
+    assert step(force_estimate_n=30.0, tilt_rad=1.2).cause is AbortCause.FORCE_LIMIT
+
+
+@pytest.mark.parametrize(
+    "field",
+    [
+        "t_s",
+        "force_estimate_n",
+        "load_cell_force_n",
+        "tilt_rad",
+        "position_error_m",
+        "attitude_age_vehicle_s",
+        "attitude_age_wall_s",
+        "position_age_vehicle_s",
+        "position_age_wall_s",
+    ],
+)
+def test_nan_is_a_fault_never_fine(field):
+    for airborne in (True, False):
+        v = step(**{field: math.nan}, airborne=airborne, in_hold=airborne)
+        assert v is not None and v.cause is AbortCause.NON_FINITE_TELEMETRY
+        assert field in v.message
+
+
+def test_contact_loss_debounce_exact():
+    sup = SafetySupervisor(LIMITS)
+    assert sup.step(ok(t_s=0.0)) is None
+    # Force drops below 2 N at t = 1.0; 0.2 s later (not before) the contact counts lost.
+    t = 1.0
+    for _ in range(20):  # 1.00 .. 1.19 s
+        assert sup.step(ok(t_s=t, force_estimate_n=1.0)) is None
+        t += 0.01
+    v = sup.step(ok(t_s=t, force_estimate_n=1.0))
+    assert v is not None and v.cause is AbortCause.CONTACT_LOST
+    assert t == pytest.approx(1.2)
+    assert "for 0.200 s" in v.message
+
+
+def test_contact_loss_timer_resets_on_recovery_and_outside_hold():
+    sup = SafetySupervisor(LIMITS)
+    assert sup.step(ok(t_s=0.0, force_estimate_n=1.9)) is None
+    assert sup.step(ok(t_s=0.15, force_estimate_n=2.0)) is None  # exactly at 2 N counts as contact
+    assert sup.step(ok(t_s=0.19, force_estimate_n=1.0)) is None  # timer restarts here
+    assert sup.step(ok(t_s=0.35, force_estimate_n=1.0)) is None
+    assert sup.step(ok(t_s=0.38, force_estimate_n=1.0, in_hold=False)) is None  # ramp: not checked, reset
+    assert sup.step(ok(t_s=0.40, force_estimate_n=1.0)) is None
+    assert sup.step(ok(t_s=0.59, force_estimate_n=1.0)) is None
+    assert sup.step(ok(t_s=0.60, force_estimate_n=1.0)).cause is AbortCause.CONTACT_LOST
+
+
+def test_contact_loss_uses_load_cell_and_missing_force_counts_as_lost():
+    sup = SafetySupervisor(LIMITS)
+    assert sup.step(ok(t_s=0.0, force_estimate_n=0.5, load_cell_force_n=9.0)) is None
+    assert sup.step(ok(t_s=0.5, force_estimate_n=0.5, load_cell_force_n=9.0)) is None
+    assert sup.step(ok(t_s=0.6, force_estimate_n=None)) is None
+    v = sup.step(ok(t_s=0.8, force_estimate_n=None))
+    assert v.cause is AbortCause.CONTACT_LOST and "no force measurement" in v.message
+
+
+def test_overruns_in_a_row():
+    sup = SafetySupervisor(LIMITS)
+    for k in range(4):
+        assert sup.step(ok(t_s=k * 0.01, overrun=True)) is None
+    assert sup.step(ok(t_s=0.04, overrun=False)) is None  # the run is broken: count restarts
+    assert sup.overruns_in_row == 0
+    for k in range(4):
+        assert sup.step(ok(t_s=0.05 + k * 0.01, overrun=True)) is None
+    v = sup.step(ok(t_s=0.09, overrun=True))
+    assert v.cause is AbortCause.LOOP_OVERRUNS and "5 loop overruns" in v.message
+
+
+def test_latches_first_abort_without_new_events():
+    sup = SafetySupervisor(LIMITS)
+    assert sup.step(ok(t_s=1.0)) is None and not sup.tripped_now
+    first = sup.step(ok(t_s=1.01, tilt_rad=1.0))
+    assert first.cause is AbortCause.TILT_LIMIT and sup.tripped_now
+    later = sup.step(ok(t_s=1.02, force_estimate_n=50.0))
+    assert later is first and not sup.tripped_now
+    assert sup.step(ok(t_s=1.03)) is first  # healthy again: still latched
+    assert sup.verdict is first
+    sup.reset()
+    assert sup.step(ok(t_s=2.0)) is None and sup.verdict is None
+
+
+def test_limits_validated():
+    with pytest.raises(ValueError, match="force_max_n"):
+        SafetyLimits(force_max_n=-1.0)
+    with pytest.raises(ValueError, match="overruns_in_row_max"):
+        SafetyLimits(overruns_in_row_max=2.5)
+    with pytest.raises(ValueError, match="contact_loss_force_n"):
+        SafetyLimits(force_max_n=5.0, contact_loss_force_n=6.0)
+    with pytest.raises(ValueError, match="unknown key"):
+        from_mapping(SafetyLimits, {"force_max": 20})
+    assert from_mapping(SafetyLimits, {"tilt_max_deg": 30}).tilt_max_deg == 30
