@@ -33,6 +33,20 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sitl_app.add_arguments(s)
     s.set_defaults(func=sitl_app.main)
+    from companion import fly
+
+    f = sub.add_parser("fly", help="the onboard companion: fly the contact mission", description=fly.DESCRIPTION)
+    fly.add_arguments(f)
+    f.set_defaults(func=fly.main)
+    from companion import rehearse
+
+    r = sub.add_parser(
+        "rehearse",
+        help="fly the whole contact mission against the SITL, scored on ground truth",
+        description=rehearse.DESCRIPTION,
+    )
+    rehearse.add_arguments(r)
+    r.set_defaults(func=rehearse.main)
     b = sub.add_parser("bench", help="benchmarks that print figures", description=bench.DESCRIPTION)
     bench.add_arguments(b)
     return parser

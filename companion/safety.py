@@ -49,7 +49,14 @@ class SafetyLimits:
     tilt_max_deg: float = param(45.0, unit="deg", min=1.0, max=89.0, doc="tilt of the body z axis from vertical")
     position_error_max_m: float = param(0.5, unit="m", min=0.01, max=50.0, doc="controller position error norm")
     telemetry_stale_s: float = param(
-        0.3, unit="s", min=0.01, max=10.0, doc="attitude / position age limit, on vehicle time and on wall time"
+        0.3, unit="s", min=0.01, max=10.0, doc="attitude / position age limit on vehicle time"
+    )
+    telemetry_stale_wall_s: float = param(
+        0.3,
+        unit="s",
+        min=0.01,
+        max=60.0,
+        doc="attitude / position age limit on wall time (a lockstep simulation may pause: set it longer there)",
     )
     contact_loss_s: float = param(0.2, unit="s", min=0.0, max=10.0, doc="force below the threshold this long in hold")
     contact_loss_force_n: float = param(2.0, unit="N", min=0.0, max=100.0, doc="below this the contact counts lost")
@@ -211,10 +218,17 @@ class SafetySupervisor:
                 f"position error {i.position_error_m:.3f} m reached the limit {lim.position_error_max_m:g} m"
             )
         if i.airborne:
-            stale = [(name, getattr(i, name)) for name in _AGE_FIELDS if getattr(i, name) >= lim.telemetry_stale_s]
+            stale = [
+                (name, getattr(i, name))
+                for name in _AGE_FIELDS
+                if getattr(i, name) >= (lim.telemetry_stale_wall_s if "wall" in name else lim.telemetry_stale_s)
+            ]
             if stale:
                 what = ", ".join(f"{name} {age:.3f} s" for name, age in stale)
-                found[AbortCause.TELEMETRY_STALE] = f"telemetry stale: {what} (limit {lim.telemetry_stale_s:g} s)"
+                found[AbortCause.TELEMETRY_STALE] = (
+                    f"telemetry stale: {what} (limits: vehicle time {lim.telemetry_stale_s:g} s, "
+                    f"wall time {lim.telemetry_stale_wall_s:g} s)"
+                )
             if not i.armed:
                 found[AbortCause.DISARMED_IN_FLIGHT] = "the autopilot reports disarmed while airborne"
             elif not i.attitude_mode:

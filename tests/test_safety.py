@@ -75,7 +75,7 @@ def test_messages_name_value_and_limit():
     assert "load cell" in step(force_estimate_n=3.0, load_cell_force_n=25.0).message
     assert step(tilt_rad=math.radians(50)).message == "tilt 50.0 deg reached the limit 45 deg"
     assert "position_age_wall_s 0.400 s" in step(position_age_wall_s=0.4).message
-    assert "limit 0.3 s" in step(position_age_wall_s=0.4).message
+    assert "wall time 0.3 s" in step(position_age_wall_s=0.4).message
     assert step(operator_abort="SIGINT").message == "operator abort: SIGINT"
 
 

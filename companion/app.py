@@ -1,0 +1,684 @@
+"""`uam fly`: the onboard companion, wired together (CONVENTIONS.md: a thin shell around a pure core).
+
+    link (asyncio transport + pymavlink codec) -> Telemetry (typed, stamped) -> control cycle:
+        mission (pure state machine) -> flight controller (pure) -> thrust model -> SET_ATTITUDE_TARGET
+        safety supervisor (pure) on every cycle; arm servo through its backend
+    FlightLog (MCAP, its own thread) listens at both edges of the link and takes every cycle's record.
+
+The loop runs on each ATTITUDE sample (or on a timer with `control.trigger: fixed`); when no sample arrives
+within two periods it runs anyway on what it has, so a stalled stream is seen as stale telemetry, not as a
+frozen loop. Autopilot procedures (streams, preflight, mode, arming, landing) run as their own task and never
+block the loop. SIGINT/SIGTERM (or COMMAND_LONG MAV_CMD_DO_PAUSE_CONTINUE with param1 = 0, or MAV_CMD_USER_1,
+addressed to the companion) is an operator abort: release, back off, hover, land; a second signal ends the
+program at once (the flight controller's own setpoint timeout then takes over).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import dataclasses
+import logging
+import math
+import signal
+import time
+from pathlib import Path
+from typing import Any
+
+from companion import __version__
+from companion.config import CompanionConfig
+from companion.control import frames
+from companion.control.flight import FlightController, FlightOutput, FlightReference
+from companion.control.force_estimate import contact_force_from_thrust, thrust_vector
+from companion.control.loops import VehicleState
+from companion.control.thrust_model import HoverCalibration, HoverCalibrationRefused, HoverCalibrator, ThrustModel
+from companion.log.topics import (
+    CONTROL_CYCLE,
+    ESTIMATOR_CONTACT_FORCE,
+    MISSION_PHASE,
+    PLANNER_SETPOINT,
+    SAFETY_EVENT,
+    SERVO_COMMAND,
+    TELEMETRY_STATE,
+    TIMING_CYCLE,
+    TRUTH_CONTACT,
+    LogLevel,
+)
+from companion.log.writer import FlightLog, config_metadata
+from companion.mavlink import telemetry as tm
+from companion.mavlink.autopilot import AutopilotError, detect_flavour, make_autopilot, wait_for_autopilot
+from companion.mavlink.link import Frame, MavlinkLink, open_link
+from companion.mission import CONTACT_PHASES, FLYING_PHASES, Action, Geometry, Mission, MissionInputs, Phase
+from companion.safety import SafetyInputs, SafetySupervisor, SafetyVerdict
+from companion.servo import ArmServo, make_backend
+
+log = logging.getLogger(__name__)
+
+MAV_CMD_DO_SET_SERVO = 183
+MAV_CMD_DO_PAUSE_CONTINUE = 193
+MAV_CMD_USER_1 = 31010
+MSG_ATTITUDE, MSG_LOCAL_POSITION_NED, MSG_SYS_STATUS, MSG_SERVO_OUTPUT_RAW = 30, 32, 1, 36
+MAV_RESULT_ACCEPTED = 0
+
+EXIT_DONE = 0  # mission flown to the end
+EXIT_ABORTED = 3  # the mission was aborted (safety or operator) but ended in a safe state
+EXIT_FAILED = 4  # refused before flying (preflight, arming) or ended without a safe state
+
+
+@dataclasses.dataclass
+class CycleStats:
+    """Timing figures of the run (for the summary and `uam bench companion`)."""
+
+    cycles: int = 0
+    overruns: int = 0
+    overruns_in_row: int = 0
+    deadline_cycles: int = 0  # cycles run on the deadline (no new attitude sample)
+    compute_s: list[float] = dataclasses.field(default_factory=list)
+    latency_s: list[float] = dataclasses.field(default_factory=list)
+
+
+class CompanionApp:
+    """One flight. `await run()` returns an exit status (EXIT_*)."""
+
+    def __init__(self, config: CompanionConfig, config_text: str, config_name: str, log_path: Path) -> None:
+        self.config = config
+        self.config_text, self.config_name = config_text, config_name
+        self.log_path = log_path
+        c = config
+        self.normal = c.target.normal_m
+        self.azimuth = c.target.azimuth_rad
+        self.origin_ned = c.target.point_ned_m
+        self.geometry = Geometry(self.normal, c.vehicle.arm_length_m, c.vehicle.arm_base_offset_m, c.vehicle.weight_n)
+        self.mission = Mission(c.mission, self.geometry)
+        self.controller = FlightController(c.flight_params(), c.control.method, c.control.position_gains, c.control.rbf)  # type: ignore[arg-type]
+        self.thrust_model = ThrustModel.for_mass(c.thrust_model, c.vehicle.mass_kg)
+        self.calibrator = HoverCalibrator(self.thrust_model, c.hover_calibration)
+        self.calibration: HoverCalibration | None = None
+        self.supervisor = SafetySupervisor(c.safety)
+        self.servo = ArmServo(c.servo)
+        self.telemetry = tm.Telemetry(
+            tm.TelemetrySources(load_cell_component=c.load_cell.component, ground_truth_component=25)
+        )
+        self.stats = CycleStats()
+        self.flavour: str | None = None
+        self.autopilot: Any = None
+        self.preflight_ok: bool | None = None
+        self.failure: str | None = None
+        self.operator_abort: str | None = None
+        self.verdict: SafetyVerdict | None = None
+        self._attitude_event = asyncio.Event()
+        self._actions: asyncio.Queue[Action] = asyncio.Queue()
+        self._stop = asyncio.Event()
+        self._signals = 0
+        self._last_cycle_t: float | None = None
+        self._thrust_applied_n: float | None = None
+        self._last_output: FlightOutput | None = None
+        self._setpoints_since: float | None = None  # monotonic time the setpoint stream started
+        self._rejected_seen = 0
+        self._last_phase: Phase | None = None
+        self.phases: list[tuple[float, str, str]] = []  # (vehicle time, phase, why)
+        self._link: MavlinkLink | None = None
+        self._flog: FlightLog | None = None
+        self._boot_ms = 0
+
+    # ---- entry -------------------------------------------------------------------------------------------
+
+    async def run(self) -> int:
+        meta = {"config": config_metadata(self.config_text, self.config_name)}
+        self.log_path.parent.mkdir(parents=True, exist_ok=True)
+        async with FlightLog(self.log_path, meta, self.config.log.writer.flush_interval_s) as flog:
+            self._flog = flog
+            flog.event(LogLevel.INFO, "uam fly", f"uam {__version__} starting; log {self.log_path}")
+            async with open_link(self.config.link) as link:
+                self._link = link
+                link.add_listener(self._on_frame)
+                self._install_signals()
+                try:
+                    async with asyncio.TaskGroup() as tg:
+                        tg.create_task(self._control_loop())
+                        tg.create_task(self._procedures())
+                finally:
+                    self._remove_signals()
+            code = self._exit_code()
+            flog.event(LogLevel.INFO, "uam fly", f"finished: phase {self.mission.phase.value}, exit {code}")
+        return code
+
+    def _exit_code(self) -> int:
+        if self.mission.phase == Phase.FAILED:
+            return EXIT_FAILED
+        if self.mission.abort_cause is not None:
+            return EXIT_ABORTED if self.mission.phase == Phase.DONE else EXIT_FAILED
+        return EXIT_DONE if self.mission.phase == Phase.DONE else EXIT_FAILED
+
+    def _install_signals(self) -> None:
+        loop = asyncio.get_running_loop()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            with contextlib.suppress(NotImplementedError, RuntimeError):
+                loop.add_signal_handler(sig, self._on_signal, sig)
+
+    def _remove_signals(self) -> None:
+        loop = asyncio.get_running_loop()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            with contextlib.suppress(NotImplementedError, RuntimeError):
+                loop.remove_signal_handler(sig)
+
+    def _on_signal(self, sig: int) -> None:
+        self._signals += 1
+        name = signal.Signals(sig).name
+        if self._signals == 1 and self.mission.phase in FLYING_PHASES:
+            self.operator_abort = f"operator: {name}"
+            log.warning("%s: aborting (a second signal exits at once)", name)
+        else:
+            log.warning("%s: exiting", name)
+            self._stop.set()
+
+    # ---- receive edge -------------------------------------------------------------------------------------
+
+    def _on_frame(self, frame: Frame) -> None:
+        flog = self._flog
+        if flog is not None:
+            flog.mavlink(frame.direction, frame.msg, frame.raw, frame.t_mono_s)  # type: ignore[arg-type]
+        if frame.direction != "rx":
+            return
+        kind = self.telemetry.update(frame)
+        if kind == tm.ATTITUDE:
+            self._attitude_event.set()
+        msg = frame.msg
+        if msg.get_type() == "COMMAND_LONG":
+            self._operator_command(msg)
+
+    def _operator_command(self, msg: Any) -> None:
+        lc = self.config.link
+        if msg.target_system != lc.source_system or msg.target_component != lc.source_component:
+            return
+        abort = (msg.command == MAV_CMD_DO_PAUSE_CONTINUE and msg.param1 == 0.0) or msg.command == MAV_CMD_USER_1
+        if abort:
+            self.operator_abort = (
+                f"operator: MAVLink command {msg.command} from {msg.get_srcSystem()}/{msg.get_srcComponent()}"
+            )
+        if self._link is not None:
+            result = MAV_RESULT_ACCEPTED if abort else 3  # 3 = UNSUPPORTED
+            self._link.send(
+                self._link.mav.command_ack_encode(
+                    msg.command, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent()
+                )
+            )
+
+    # ---- autopilot procedures ------------------------------------------------------------------------------
+
+    async def _procedures(self) -> None:
+        link, c = self._link, self.config
+        assert link is not None
+        try:
+            status = await wait_for_autopilot(link, self.telemetry, c.autopilot.link_timeout_s)
+            if status is None:
+                self.failure = f"no autopilot HEARTBEAT within {c.autopilot.link_timeout_s:g} s"
+                return
+            detected = detect_flavour(status)
+            self.flavour = detected if c.autopilot.flavor == "auto" else c.autopilot.flavor
+            if self.flavour != detected:
+                log.warning(
+                    "autopilot announces %s, config says %s: flying as %s", detected, self.flavour, self.flavour
+                )
+            self.autopilot = make_autopilot(self.flavour)
+            self._event(LogLevel.INFO, f"autopilot: {self.flavour} (HEARTBEAT autopilot {status.autopilot})")
+            refused = await self.autopilot.request_streams(
+                link,
+                {
+                    MSG_ATTITUDE: c.autopilot.attitude_rate_hz,
+                    MSG_LOCAL_POSITION_NED: c.autopilot.position_rate_hz,
+                    MSG_SYS_STATUS: c.autopilot.status_rate_hz,
+                    MSG_SERVO_OUTPUT_RAW: c.autopilot.status_rate_hz,
+                },
+            )
+            if MSG_ATTITUDE in refused or MSG_LOCAL_POSITION_NED in refused:
+                self.failure = f"the autopilot refused the attitude/position streams: {sorted(refused)}"
+                return
+            await self.autopilot.preflight(link, self.telemetry)
+            self.preflight_ok = True
+            self._event(LogLevel.INFO, "preflight checks passed")
+        except AutopilotError as exc:
+            self.failure = f"preflight: {exc}"
+            return
+        while not self._stop.is_set():
+            get = asyncio.ensure_future(self._actions.get())
+            stop = asyncio.ensure_future(self._stop.wait())
+            done, pending = await asyncio.wait({get, stop}, return_when=asyncio.FIRST_COMPLETED)
+            for p in pending:
+                p.cancel()
+            if get not in done:
+                return
+            action = get.result()
+            try:
+                if action == Action.ARM:
+                    await self._wait_setpoints_flowing()
+                    await self.autopilot.enter_attitude_mode(link, self.telemetry, self._setpoints_flowing_s)
+                    await self.autopilot.arm(link, self.telemetry)
+                    self._event(LogLevel.INFO, "armed in the attitude mode")
+                elif action == Action.LAND:
+                    result = await self.autopilot.land(link)
+                    if not result.accepted:
+                        self._event(LogLevel.ERROR, f"land refused: {result.describe()}")
+            except AutopilotError as exc:
+                self.failure = f"{action.value}: {exc}"
+
+    def _setpoints_flowing_s(self) -> float:
+        if self._setpoints_since is None:
+            return 0.0
+        return asyncio.get_running_loop().time() - self._setpoints_since
+
+    async def _wait_setpoints_flowing(self) -> None:
+        """PX4 needs a setpoint stream for at least a second before OFFBOARD (the loop streams from the start)."""
+        need = 1.2 if self.flavour == "px4" else 0.0
+        while self._setpoints_flowing_s() < need and not self._stop.is_set():
+            await asyncio.sleep(0.05)
+
+    # ---- control loop --------------------------------------------------------------------------------------
+
+    async def _control_loop(self) -> None:
+        c = self.config.control
+        period = c.period_s
+        loop = asyncio.get_running_loop()
+        next_fixed = loop.time() + period
+        while not self._stop.is_set():
+            if c.trigger == "attitude":
+                try:
+                    await asyncio.wait_for(self._attitude_event.wait(), timeout=2.0 * period)
+                    fresh = True
+                except TimeoutError:
+                    fresh = False
+                self._attitude_event.clear()
+            else:
+                await asyncio.sleep(max(0.0, next_fixed - loop.time()))
+                next_fixed = max(next_fixed + period, loop.time())
+                fresh = True
+            t0 = time.perf_counter()
+            done = self._cycle(fresh)
+            self._note_timing(time.perf_counter() - t0, period, fresh)
+            if done:
+                self._stop.set()
+            # let the log thread and the procedures run between cycles
+            await asyncio.sleep(0)
+
+    def _note_timing(self, cycle_s: float, period_s: float, fresh: bool) -> None:
+        """cycle_s: the whole cycle including logging hand-over (the overrun test); the control computation
+        alone (receive-to-send) is in stats.compute_s."""
+        st = self.stats
+        st.cycles += 1
+        if not fresh:
+            st.deadline_cycles += 1
+        if cycle_s > period_s:
+            st.overruns += 1
+            st.overruns_in_row += 1
+        else:
+            st.overruns_in_row = 0
+
+    def _vehicle_state(self) -> tuple[VehicleState | None, float | None, Any, Any]:
+        """Mission-frame state from the latest attitude and position, or None when either is missing."""
+        att = self.telemetry.latest(tm.ATTITUDE)
+        pos = self.telemetry.latest(tm.LOCAL_POSITION)
+        if att is None or pos is None:
+            return None, None if att is None else att.t_vehicle_s, att, pos
+        a, p = att.value, pos.value
+        euler = frames.frd_euler_to_mission((a.roll_rad, a.pitch_rad, a.yaw_rad), self.azimuth)
+        rates = frames.euler_rates_from_body_rates(
+            euler, frames.frd_rates_to_mission((a.rollspeed_rad_s, a.pitchspeed_rad_s, a.yawspeed_rad_s))
+        )
+        o = self.origin_ned
+        rel = (p.pos_ned_m[0] - o[0], p.pos_ned_m[1] - o[1], p.pos_ned_m[2] - o[2])
+        state = VehicleState(
+            frames.ned_to_mission(rel, self.azimuth), frames.ned_to_mission(p.vel_ned_m_s, self.azimuth), euler, rates
+        )
+        return state, att.t_vehicle_s, att, pos
+
+    def _cycle(self, fresh: bool) -> bool:
+        """One control cycle; True when the flight is over."""
+        t_compute0 = time.perf_counter()
+        link, flog, c = self._link, self._flog, self.config
+        assert link is not None and flog is not None
+        now = asyncio.get_running_loop().time()
+        state, t_vehicle, att, pos = self._vehicle_state()
+        tel = self.telemetry
+        t_s = t_vehicle if t_vehicle is not None else (tel.vehicle_time_s or 0.0)
+        dt = c.control.period_s if self._last_cycle_t is None else t_s - self._last_cycle_t
+        if not dt > 0.0:
+            dt = c.control.period_s  # the same sample again (deadline cycle): hold the nominal period
+        self._last_cycle_t = t_s
+        status_s = tel.latest(tm.VEHICLE_STATUS)
+        status = status_s.value if status_s is not None else None
+        armed = bool(status is not None and status.armed)
+        attitude_mode = bool(
+            status is not None and self.autopilot is not None and self.autopilot.is_attitude_mode(status)
+        )
+        if state is not None and not state.is_finite():
+            state = None
+
+        # force estimate: quasi-static balance from the measured attitude and the thrust actually produced
+        # (the command through the motors' first-order lag)
+        est = None
+        if state is not None and self._thrust_applied_n is not None:
+            tv = thrust_vector(state.euler_rad, self._thrust_applied_n)
+            est = contact_force_from_thrust(tv, self.normal, c.vehicle.mass_kg, c.vehicle.gravity_m_s2).normal_force_n
+        load_cell = None
+        if c.load_cell.enabled:
+            lc = tel.latest(tm.LOAD_CELL)
+            age = tel.age_s(tm.LOAD_CELL, now)
+            if (
+                lc is not None
+                and age is not None
+                and age.wall_s <= max(c.load_cell.max_age_s, 0.5)
+                and (age.vehicle_s is None or age.vehicle_s <= c.load_cell.max_age_s)
+            ):
+                load_cell = float(lc.value.force_n)
+        fused = load_cell if load_cell is not None else est
+
+        # safety, on what the previous cycle commanded and what this one sees
+        att_age = tel.age_s(tm.ATTITUDE, now)
+        pos_age = tel.age_s(tm.LOCAL_POSITION, now)
+        rejected = sum(tel.rejected_non_finite.values())
+        non_finite = rejected > self._rejected_seen or (state is None and att is not None and pos is not None)
+        self._rejected_seen = rejected
+        phase = self.mission.phase
+        tilt = (
+            0.0
+            if state is None
+            else math.acos(max(-1.0, min(1.0, math.cos(state.euler_rad[0]) * math.cos(state.euler_rad[1]))))
+        )
+        pos_err = None
+        out_prev = self._last_output
+        if out_prev is not None and phase in FLYING_PHASES and phase != Phase.ABORT:
+            pos_err = (
+                math.sqrt(sum(e * e for e in out_prev.position_error_m)) / c.control.contact_error_gain
+                if phase in CONTACT_PHASES
+                else math.sqrt(sum(e * e for e in out_prev.position_error_m))
+            )
+        verdict = self.supervisor.step(
+            SafetyInputs(
+                t_s=t_s,
+                in_contact_phase=phase in (Phase.RAMP, Phase.HOLD),
+                in_hold=phase == Phase.HOLD,
+                airborne=phase in FLYING_PHASES,
+                force_estimate_n=est,
+                load_cell_force_n=load_cell,
+                tilt_rad=tilt,
+                position_error_m=pos_err,
+                attitude_age_vehicle_s=_age(att_age, "vehicle"),
+                attitude_age_wall_s=_age(att_age, "wall"),
+                position_age_vehicle_s=_age(pos_age, "vehicle"),
+                position_age_wall_s=_age(pos_age, "wall"),
+                non_finite=non_finite,
+                overrun=self.stats.overruns_in_row > 0,
+                operator_abort=self.operator_abort,
+                attitude_mode=attitude_mode,
+                armed=armed,
+            )
+        )
+        if verdict is not None and self.supervisor.tripped_now:
+            self.verdict = verdict
+            flog.write(
+                SAFETY_EVENT,
+                {"t_vehicle_s": t_s, "cause": verdict.cause.value, "message": verdict.message, "phase": phase.value},
+            )
+            self._event(LogLevel.ERROR, f"safety: {verdict.cause.value}: {verdict.message}")
+
+        # mission
+        calibrated = self.calibration is not None
+        inp = MissionInputs(
+            t_s=t_s,
+            link_up=status is not None,
+            preflight_ok=self.preflight_ok,
+            armed=armed,
+            attitude_mode=attitude_mode,
+            pos_m=None if state is None else state.pos_m,
+            vel_m_s=None if state is None else state.vel_m_s,
+            force_n=fused,
+            hover_calibrated=calibrated,
+            abort=None if verdict is None else f"{verdict.cause.value}: {verdict.message}",
+            failure=self.failure,
+        )
+        mo = self.mission.step(inp)
+        if mo.phase != self._last_phase:
+            why = mo.message or ""
+            self.phases.append((t_s, mo.phase.value, why))
+            flog.write(
+                MISSION_PHASE,
+                {
+                    "t_vehicle_s": t_s,
+                    "phase": mo.phase.value,
+                    "from": None if self._last_phase is None else self._last_phase.value,
+                    "why": why,
+                },
+            )
+            self._event(
+                LogLevel.WARNING if mo.phase in (Phase.ABORT, Phase.FAILED) else LogLevel.INFO,
+                f"phase {mo.phase.value}: {why}",
+            )
+            self._last_phase = mo.phase
+        if mo.action is not None:
+            self._actions.put_nowait(mo.action)
+
+        # control
+        out = None
+        if mo.reference is not None and state is not None:
+            out = self.controller.step(state, mo.reference, dt, fused if mo.reference.in_contact else None)
+            self._last_output = out
+            thrust_n = out.thrust_n
+            q = frames.mission_attitude_to_frd_quat(out.euler_rad, self.azimuth)
+            rates = frames.mission_rates_to_frd(out.body_rates_ff_rad_s) if c.control.attitude_feedforward else None
+        elif mo.phase in FLYING_PHASES and mo.phase != Phase.LAND:
+            # no valid state in flight: level at the current yaw with the thrust that holds the weight; the
+            # supervisor has (or is about to have) called the abort; the autopilot's own timeout is the last line
+            thrust_n = c.vehicle.weight_n
+            yaw = 0.0 if att is None or not math.isfinite(att.value.yaw_rad) else att.value.yaw_rad
+            q = frames.quat_from_euler((0.0, 0.0, yaw))
+            rates = None
+        else:
+            # Not flying it: level at the current yaw; zero thrust when this companion takes off itself, the
+            # weight when an operator flies and may switch to the attitude mode at any moment.
+            thrust_n = 0.0 if c.mission.takeoff else c.vehicle.weight_n
+            yaw = 0.0 if att is None or not math.isfinite(att.value.yaw_rad) else att.value.yaw_rad
+            q = frames.quat_from_euler((0.0, 0.0, yaw))
+            rates = None
+        tau = c.vehicle.motor_time_constant_s
+        if self._thrust_applied_n is None or tau <= 0.0:
+            self._thrust_applied_n = thrust_n if armed else 0.0
+        else:
+            target = thrust_n if armed else 0.0
+            self._thrust_applied_n += (target - self._thrust_applied_n) * min(1.0, dt / tau)
+        cos_tilt = math.cos(tilt)
+        model = self.calibration.model if self.calibration is not None else self.thrust_model
+        throttle_raw = model.throttle(thrust_n) if thrust_n > 0.0 else 0.0
+        throttle = (
+            model.throttle_for_autopilot(thrust_n, cos_tilt, angle_boost=self.flavour == "ardupilot")
+            if thrust_n > 0.0
+            else 0.0
+        )
+        if mo.phase == Phase.CALIBRATE and out is not None and state is not None and self.calibration is None:
+            res = self.calibrator.update(t_s, throttle_raw, thrust_n, state.vel_m_s[2], tilt)
+            if isinstance(res, HoverCalibration):
+                self.calibration = res
+                self._event(
+                    LogLevel.INFO,
+                    f"hover calibration: hover throttle {res.hover_throttle:.4f}, thrust scale {res.scale:.4f} ({res.samples} samples)",
+                )
+            elif isinstance(res, HoverCalibrationRefused):
+                self.failure = f"hover calibration refused: {res.reason}"
+
+        # send: one setpoint per cycle (the lockstep SITL advances one period per setpoint)
+        boot_ms = int(t_s * 1000.0)
+        throttle = min(1.0, max(0.0, throttle))
+        if self.autopilot is not None:
+            sp = self.autopilot.attitude_target(link, boot_ms, q, throttle, rates)
+        else:  # before the flavour is known: the same message, rates ignored
+            sp = link.mav.set_attitude_target_encode(boot_ms, 1, 1, 7, list(q), 0.0, 0.0, 0.0, throttle)
+        link.send(sp)
+        if self._setpoints_since is None:
+            self._setpoints_since = now
+        t_sent = asyncio.get_running_loop().time()
+        compute_s = time.perf_counter() - t_compute0
+        latency = (t_sent - att.t_mono_s) if (att is not None and fresh) else None
+        self.stats.compute_s.append(compute_s)
+        if latency is not None:
+            self.stats.latency_s.append(latency)
+
+        # servo
+        sc = self.servo.command(now, mo.arm_joint_rad)
+        if sc.send:
+            self._servo_backend().write(sc.pwm_us)
+            flog.write(
+                SERVO_COMMAND,
+                {
+                    "t_vehicle_s": t_s,
+                    "angle_rad": sc.angle_rad,
+                    "pwm_us": sc.pwm_us,
+                    "clamped": sc.clamped,
+                    "target_rad": mo.arm_joint_rad,
+                },
+            )
+
+        # log the cycle
+        truth = tel.latest(tm.GROUND_TRUTH)
+        tv_truth = truth.value if truth is not None else None
+        rec: dict[str, Any] = {
+            "t_vehicle_s": t_s,
+            "phase": mo.phase.value,
+            "fresh_sample": fresh,
+            "dt_s": dt,
+            "force_ref_n": mo.force_ref_n,
+            "force_estimate_n": est,
+            "load_cell_n": load_cell,
+            "force_used_n": fused,
+            "truth_normal_force_n": None if tv_truth is None else tv_truth.normal_force_n,
+            "truth_penetration_m": None if tv_truth is None else tv_truth.penetration_m,
+            "truth_slipping": None if tv_truth is None else tv_truth.slipping,
+            "tilt_rad": tilt,
+            "thrust_n": thrust_n,
+            "throttle": throttle,
+            "armed": armed,
+            "attitude_mode": attitude_mode,
+            "arm_target_rad": mo.arm_joint_rad,
+        }
+        if state is not None:
+            rec.update(pos_m=state.pos_m, vel_m_s=state.vel_m_s, euler_rad=state.euler_rad)
+        if out is not None:
+            rec.update(_output_record(out))
+        flog.write(CONTROL_CYCLE, rec)
+        if mo.reference is not None:
+            flog.write(PLANNER_SETPOINT, _reference_record(t_s, mo.reference))
+        flog.write(
+            ESTIMATOR_CONTACT_FORCE,
+            {
+                "t_vehicle_s": t_s,
+                "estimate_n": est,
+                "load_cell_n": load_cell,
+                "used_n": fused,
+                "thrust_applied_n": self._thrust_applied_n,
+            },
+        )
+        if tv_truth is not None:
+            flog.write(
+                TRUTH_CONTACT,
+                {
+                    "t_vehicle_s": t_s,
+                    "normal_force_n": tv_truth.normal_force_n,
+                    "penetration_m": tv_truth.penetration_m,
+                    "slipping": tv_truth.slipping,
+                    "force_ned_n": tv_truth.force_ned_n,
+                },
+            )
+        if pos is not None:
+            flog.write(
+                TELEMETRY_STATE,
+                {
+                    "t_vehicle_s": t_s,
+                    "pos_ned_m": pos.value.pos_ned_m,
+                    "vel_ned_m_s": pos.value.vel_ned_m_s,
+                    "attitude_frd_rad": None
+                    if att is None
+                    else (att.value.roll_rad, att.value.pitch_rad, att.value.yaw_rad),
+                    "armed": armed,
+                    "attitude_mode": attitude_mode,
+                },
+            )
+            if att is not None:
+                flog.frame_transform(
+                    pos.value.pos_ned_m,
+                    frames.quat_from_euler((att.value.roll_rad, att.value.pitch_rad, att.value.yaw_rad)),
+                )
+        flog.write(
+            TIMING_CYCLE,
+            {
+                "t_vehicle_s": t_s,
+                "period_s": dt,
+                "compute_s": compute_s,
+                "latency_s": latency,
+                "overruns": self.stats.overruns,
+            },
+        )
+        return mo.phase in (Phase.DONE, Phase.FAILED)
+
+    def _servo_backend(self) -> Any:
+        if not hasattr(self, "_backend"):
+            link = self._link
+            assert link is not None
+
+            def send_command(servo: int, pwm: int) -> None:
+                link.send(
+                    link.mav.command_long_encode(1, 1, MAV_CMD_DO_SET_SERVO, 0, float(servo), float(pwm), 0, 0, 0, 0, 0)
+                )
+
+            self._backend = make_backend(self.config.servo, send_command)
+        return self._backend
+
+    def _event(self, level: LogLevel, message: str) -> None:
+        log.log(
+            {LogLevel.ERROR: logging.ERROR, LogLevel.WARNING: logging.WARNING}.get(level, logging.INFO), "%s", message
+        )
+        if self._flog is not None:
+            self._flog.event(level, "companion", message)
+
+
+def _age(age: Any, which: str) -> float:
+    if age is None:
+        return math.inf
+    v = age.wall_s if which == "wall" else age.vehicle_s
+    return math.inf if v is None else float(v)
+
+
+def _output_record(o: FlightOutput) -> dict[str, Any]:
+    ch = {}
+    for axis, c in zip("xyz", o.channels, strict=True):
+        ch[axis] = {
+            "s": c.s,
+            "e": c.e,
+            "e_dot": c.e_dot,
+            "u": c.u,
+            "u_eq": c.u_eq,
+            "u_sw": c.u_sw,
+            "saturated": c.saturated,
+            "adapted": c.adapted,
+            "weight_norm": c.weight_norm,
+        }
+    return {
+        "thrust_vec_n": o.thrust_vec_n,
+        "attitude_target_rad": o.euler_rad,
+        "force_cmd_n": o.force_cmd_n,
+        "force_trim_n": o.force_trim_n,
+        "position_error_m": o.position_error_m,
+        "virtual_force_n": o.virtual_force_n,
+        "tilt_limited": o.tilt_limited,
+        "thrust_limited": o.thrust_limited,
+        "channels": ch,
+    }
+
+
+def _reference_record(t_s: float, r: FlightReference) -> dict[str, Any]:
+    return {
+        "t_vehicle_s": t_s,
+        "pos_m": r.pos_m,
+        "vel_m_s": r.vel_m_s,
+        "acc_m_s2": r.acc_m_s2,
+        "in_contact": r.in_contact,
+        "force_n": r.force_n,
+        "force_rate_n_s": r.force_rate_n_s,
+    }

@@ -1,0 +1,244 @@
+"""The flying contact-force controller: the outer loop the companion runs at 50-250 Hz (SPEC sections 3-4).
+
+On a real UAM the flight controller closes the attitude loop; the companion commands a desired thrust vector
+(attitude + collective thrust). This is SPEC section 3's general split, valid for floors, slopes and walls:
+
+    T_d = m g e3 - f_cmd n + m a_ref + u          (mission frame, N)
+
+- `u` = one NGFTSMC channel per mission axis (Eqs. 9-15, input gain G = m), with its equivalent part model-based
+  (plain NGFTSMC) or estimated by the adaptive RBF network (the paper's method). With the known model part moved
+  into the feed-forward above, the RBF network estimates what the model misses (wind, thrust-model error), and
+  the model-based equivalent part reduces to the surface-rate terms of Eq. 11.
+- In contact the direction along the surface normal n is force-controlled: the position error, the reference and
+  the channel output lose their normal components (the surface fixes the position along n), and
+  `f_cmd = f_d + trim`, where the trim integrates the force error seen by the estimator (thrust-and-attitude
+  estimate or the load cell), so a thrust-model error absorbed by the hover calibration (or, with a load cell, a
+  mass error) does not become a force error.
+- Attitude from the direction of T_d with the yaw held (ZYX, yaw 0 in the mission frame), tilt limited;
+  collective thrust |T_d| limited to the vehicle's range; arm joint delta = atan2(n_z, -n_x) - theta_plan so the
+  arm stays along -n (SPEC section 3, "Arm angle"), with theta_plan the pitch of the planned equilibrium
+  m g e3 - f_d n (smooth, free of the loop's noise).
+
+Time is an input; nothing here touches a clock, bus or file.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Literal
+
+from companion.control.frames import Vec3
+from companion.control.loops import VehicleState
+from companion.control.model import RbfParams, SlidingModeGains
+from companion.control.params import param, validate
+from companion.control.sliding_mode import ChannelOutput, SlidingModeChannel
+
+FlightMethod = Literal["rbfnn", "ngftsmc"]
+FLIGHT_METHODS: tuple[FlightMethod, ...] = ("rbfnn", "ngftsmc")
+MAX_DT_S = 0.1  # a longer gap is clamped: the loop must not integrate across an outage
+
+# Gains for a 100 Hz loop behind a flight controller whose attitude loop reaches 90 % in ~0.36 s (ArduPilot on
+# a 680 mm quad): the linear part e'' = -(a1 + a2) e' - a1 a2 e has natural frequency sqrt(2.4) = 1.55 rad/s and
+# damping 1.1, well below the attitude loop's bandwidth (~6 rad/s), and a1 dt, a2 dt << 1 at 50-250 Hz
+# (tests/test_flight_control.py checks the discrete loop's stability margin). beta1 is small and the singular
+# band is 1 cm so the bounded terminal term's gain on e' stays under 0.6 b1 band^-0.4 = 0.76 1/s.
+FLIGHT_POSITION_GAINS = SlidingModeGains(
+    alpha1=1.2, beta1=0.2, mu1=3, nu1=5, alpha2=2.0, beta2=0.5, mu2=3, nu2=5, singular_band=0.01
+)
+# RBF network for the position channels: Table 2's centres and width; a learning rate for flight (Table 2's 0.1
+# learns nothing within a flight: with G = m the estimate moves at xi |h|^2 s / m, about 5.6 N/s per m of s here)
+# and a bound on the estimate (|W| <= 3 N keeps |u_eq| <= 3 sqrt(5) = 6.7 N, a third of the weight).
+FLIGHT_RBF = RbfParams(learning_rate_xi=2.0, weight_bound=3.0)
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class FlightControlParams:
+    """Outer-loop settings of the flying controller (units in the names)."""
+
+    mass_kg: float = param(1.8, unit="kg", min=0.0, min_exclusive=True, doc="configured all-up mass, arm included")
+    gravity_m_s2: float = param(9.80665, unit="m/s^2", min=9.7, max=9.9, doc="local gravity")
+    arm_length_m: float = param(0.4, unit="m", min=0.0, min_exclusive=True, doc="joint to tip, l")
+    arm_base_offset_m: float = param(0.1, unit="m", min=0.0, doc="joint below the centre along -z_B, d")
+    thrust_min_n: float = param(0.0, unit="N", min=0.0, doc="smallest collective thrust commanded")
+    thrust_max_n: float = param(40.0, unit="N", min=0.0, min_exclusive=True, doc="largest collective thrust")
+    tilt_max_deg: float = param(40.0, unit="deg", min=5.0, max=70.0, doc="largest commanded tilt of the thrust")
+    force_trim_gain_1_s: float = param(
+        4.0, unit="1/s", min=0.0, max=20.0, doc="integral gain of the force trim on the force error (0 = off)"
+    )
+    force_trim_max_n: float = param(4.0, unit="N", min=0.0, doc="largest |force trim|")
+    contact_error_gain: float = param(
+        1.3, unit="-", min=0.1, max=5.0, doc="in contact, the tangent error and its rate are scaled by this"
+    )
+
+    def __post_init__(self) -> None:
+        validate(self)
+        if self.thrust_max_n <= self.thrust_min_n:
+            raise ValueError(
+                f"FlightControlParams.thrust_max_n = {self.thrust_max_n} must exceed thrust_min_n = {self.thrust_min_n}"
+            )
+
+    @property
+    def weight_n(self) -> float:
+        return self.mass_kg * self.gravity_m_s2
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class FlightReference:
+    """What the mission asks of the loop on one cycle, mission frame.
+
+    `normal` is the target's outward unit normal; with `in_contact` the loop is force-controlled along it and
+    `force_n` is the normal force to push with (>= 0); otherwise `force_n` must be 0 and all three axes track
+    the position reference. Yaw is held at 0 in the mission frame (facing the target)."""
+
+    pos_m: Vec3
+    vel_m_s: Vec3
+    acc_m_s2: Vec3
+    normal: Vec3
+    in_contact: bool = False
+    force_n: float = 0.0
+    force_rate_n_s: float = 0.0  # d(force_n)/dt, for the attitude feed-forward
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class FlightOutput:
+    """One cycle's command and the internals worth logging."""
+
+    thrust_vec_n: Vec3  # T_d, mission frame
+    thrust_n: float  # |T_d| after limits
+    euler_rad: Vec3  # desired (roll, pitch, yaw), mission frame, ZYX
+    body_rates_ff_rad_s: Vec3  # feed-forward body rates (FLU) of the planned equilibrium's pitch
+    arm_joint_rad: float  # desired joint angle, from +x_B downwards (from the planned pitch)
+    force_cmd_n: float  # f_d + trim (0 out of contact)
+    force_trim_n: float
+    position_error_m: Vec3  # the error the channels saw (tangent part only in contact)
+    channels: tuple[ChannelOutput, ChannelOutput, ChannelOutput]  # x, y, z
+    virtual_force_n: Vec3  # u (after removing the normal part in contact)
+    tilt_limited: bool
+    thrust_limited: bool
+
+
+def _dot(a: Vec3, b: Vec3) -> float:
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+def _tangent(v: Vec3, n: Vec3, in_contact: bool) -> Vec3:
+    """v without its component along n when in contact; v unchanged otherwise."""
+    if not in_contact:
+        return v
+    k = _dot(v, n)
+    return (v[0] - k * n[0], v[1] - k * n[1], v[2] - k * n[2])
+
+
+class FlightController:
+    """Thrust-vector outer loop with force control along the normal in contact (see the module docstring)."""
+
+    __slots__ = ("_trim_n", "channels", "method", "params")
+
+    def __init__(
+        self,
+        params: FlightControlParams,
+        method: FlightMethod = "rbfnn",
+        gains: SlidingModeGains = FLIGHT_POSITION_GAINS,
+        rbf: RbfParams = FLIGHT_RBF,
+    ) -> None:
+        if method not in FLIGHT_METHODS:
+            raise ValueError(f"controller method = {method!r}; allowed: {', '.join(FLIGHT_METHODS)}")
+        self.params, self.method = params, method
+        net = rbf if method == "rbfnn" else None
+        self.channels = (SlidingModeChannel(gains, net), SlidingModeChannel(gains, net), SlidingModeChannel(gains, net))
+        self._trim_n = 0.0
+
+    @property
+    def force_trim_n(self) -> float:
+        return self._trim_n
+
+    def reset_force_trim(self) -> None:
+        self._trim_n = 0.0
+
+    def step(
+        self, state: VehicleState, ref: FlightReference, dt_s: float, measured_force_n: float | None = None
+    ) -> FlightOutput:
+        """One control period. `measured_force_n` is the estimator's normal force (None = not available: the
+        trim holds). Raises ValueError, changing nothing, on a non-finite state or a bad dt."""
+        if not state.is_finite():
+            raise ValueError(f"vehicle state is not finite: {state}")
+        if not (math.isfinite(dt_s) and dt_s > 0.0):
+            raise ValueError(f"dt_s = {dt_s!r} must be a finite positive number of seconds")
+        if ref.force_n < 0.0 or not math.isfinite(ref.force_n) or (ref.force_n > 0.0 and not ref.in_contact):
+            raise ValueError(f"reference force_n = {ref.force_n!r} N: must be >= 0, and 0 out of contact")
+        if not math.isfinite(ref.force_rate_n_s):
+            raise ValueError(f"reference force_rate_n_s = {ref.force_rate_n_s!r} N/s must be finite")
+        dt_s = min(dt_s, MAX_DT_S)
+        p = self.params
+        m = p.mass_kg
+        n = ref.normal
+        contact = ref.in_contact
+        err = _tangent(
+            (state.pos_m[0] - ref.pos_m[0], state.pos_m[1] - ref.pos_m[1], state.pos_m[2] - ref.pos_m[2]), n, contact
+        )
+        err_rate = _tangent(
+            (state.vel_m_s[0] - ref.vel_m_s[0], state.vel_m_s[1] - ref.vel_m_s[1], state.vel_m_s[2] - ref.vel_m_s[2]),
+            n,
+            contact,
+        )
+        acc = _tangent(ref.acc_m_s2, n, contact)
+        if contact:
+            # Pinned by friction, the centre can move only by swinging about the tip with the attitude: the
+            # tangent loop then acts on a stiffer, kinematic plant, and a little more gain holds it better.
+            k = p.contact_error_gain
+            err = (err[0] * k, err[1] * k, err[2] * k)
+            err_rate = (err_rate[0] * k, err_rate[1] * k, err_rate[2] * k)
+        outs = tuple(ch.step(err[i], err_rate[i], 0.0, 0.0, m, dt_s) for i, ch in enumerate(self.channels))
+        u = _tangent((outs[0].u, outs[1].u, outs[2].u), n, contact)
+        if contact:
+            if measured_force_n is not None and math.isfinite(measured_force_n):
+                trim = self._trim_n + p.force_trim_gain_1_s * (ref.force_n - measured_force_n) * dt_s
+                self._trim_n = max(-p.force_trim_max_n, min(p.force_trim_max_n, trim))
+            f_cmd = max(0.0, ref.force_n + self._trim_n)
+        else:
+            f_cmd = 0.0
+        w = p.weight_n
+        tx = m * acc[0] + u[0] - f_cmd * n[0]
+        ty = m * acc[1] + u[1] - f_cmd * n[1]
+        tz = w + m * acc[2] + u[2] - f_cmd * n[2]
+        # Tilt limit: keep the vertical part (weight support first), shorten the horizontal part.
+        tilt_limited = False
+        tan_max = math.tan(math.radians(p.tilt_max_deg))
+        horiz = math.hypot(tx, ty)
+        tz = max(tz, 0.1 * w)  # never command thrust pointing down or sideways only
+        if horiz > tz * tan_max:
+            k = tz * tan_max / horiz
+            tx, ty = tx * k, ty * k
+            tilt_limited = True
+        mag = math.sqrt(tx * tx + ty * ty + tz * tz)
+        thrust = min(max(mag, p.thrust_min_n), p.thrust_max_n)
+        thrust_limited = thrust != mag
+        bx, by, bz = tx / mag, ty / mag, tz / mag
+        # R e3 = (c phi s theta, -s phi, c phi c theta) at yaw 0 (mission frame, ZYX)
+        roll = math.asin(max(-1.0, min(1.0, -by)))
+        pitch = math.atan2(bx, bz)
+        # The arm follows the pitch of the PLANNED equilibrium (m g e3 - f n), not the commanded pitch: with the
+        # tip pinned on the target, every twitch of the joint drags the tip through the stick spring (1 us of
+        # servo PWM is ~1.6 mm at the tip), and the commanded pitch carries the loop's sensor noise.
+        plan_x, plan_z = -ref.force_n * n[0], w - ref.force_n * n[2]
+        arm = math.atan2(n[2], -n[0]) - math.atan2(plan_x, plan_z)
+        # d theta_plan / dt = (d theta_plan / d f) f' with theta_plan = atan2(-f n_x, w - f n_z): lets the
+        # autopilot's attitude loop move with the force ramp instead of lagging it (ArduPilot's input shaping
+        # takes SET_ATTITUDE_TARGET's body rates as feed-forward). Body y (FLU) is the pitch axis at yaw 0, roll 0.
+        den = plan_x * plan_x + plan_z * plan_z
+        pitch_rate_ff = -n[0] * w / den * ref.force_rate_n_s if den > 0.0 else 0.0
+        return FlightOutput(
+            thrust_vec_n=(tx, ty, tz),
+            thrust_n=thrust,
+            euler_rad=(roll, pitch, 0.0),
+            body_rates_ff_rad_s=(0.0, pitch_rate_ff, 0.0),
+            arm_joint_rad=arm,
+            force_cmd_n=f_cmd,
+            force_trim_n=self._trim_n,
+            position_error_m=err,
+            channels=outs,  # type: ignore[arg-type]
+            virtual_force_n=u,
+            tilt_limited=tilt_limited,
+            thrust_limited=thrust_limited,
+        )

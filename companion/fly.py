@@ -1,0 +1,54 @@
+"""`uam fly --config FILE`: run the companion on the vehicle (or against `uam sitl`)."""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import datetime
+import logging
+import sys
+from pathlib import Path
+
+from companion.config import ConfigError, load_config
+
+DESCRIPTION = (
+    "Run the onboard companion: connect to the flight controller over MAVLink, fly the contact mission "
+    "(approach, form and hold the force, release, retract) and log everything to MCAP. The config is validated "
+    "before anything is sent. Exit status: 0 mission done, 2 bad config, 3 aborted (safe), 4 failed."
+)
+EXIT_CONFIG = 2
+log = logging.getLogger(__name__)
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", type=Path, required=True, help="companion YAML config (example: deploy/companion.yaml)")
+    p.add_argument(
+        "--log", type=Path, default=None, help="MCAP file to write (default: <log.dir>/<UTC time>/flight.mcap)"
+    )
+    p.add_argument("--check", action="store_true", help="validate the config, print it and exit")
+
+
+def default_log_path(log_dir: str) -> Path:
+    stamp = datetime.datetime.now(datetime.UTC).strftime("%Y%m%dT%H%M%S.%fZ")
+    return Path(log_dir) / stamp / "flight.mcap"
+
+
+def main(args: argparse.Namespace) -> int:
+    try:
+        config, text = load_config(args.config)
+    except ConfigError as exc:
+        print(f"uam fly: {exc}", file=sys.stderr)
+        return EXIT_CONFIG
+    if args.check:
+        print(f"{args.config}: valid")
+        return 0
+    from companion.app import CompanionApp
+
+    path = args.log if args.log is not None else default_log_path(config.log.dir)
+    if path.exists():
+        print(f"uam fly: log file {path} exists; a flight log is never overwritten", file=sys.stderr)
+        return EXIT_CONFIG
+    app = CompanionApp(config, text, str(args.config), path)
+    code = asyncio.run(app.run())
+    log.info("log: %s", path)
+    return code

@@ -1,0 +1,514 @@
+"""The contact task as a pure state machine (CONVENTIONS.md: PX4's Takeoff state machine is the model).
+
+    WAIT_LINK -> PREFLIGHT -> ARM (rehearsal: arm + attitude mode) -> TAKEOFF -> CALIBRATE -> GOTO_STANDOFF
+    -> APPROACH -> CONTACT -> RAMP -> HOLD -> RELEASE -> RETRACT -> HOVER -> LAND -> DONE
+    any airborne phase -> ABORT (release the force, stow the arm, back off along the normal, hover)
+    any phase before take-off -> FAILED (nothing flown)
+
+Without `takeoff` (an operator flies the vehicle up and engages), ARM waits for the vehicle to be armed, airborne
+and in the attitude mode instead of asking for it. `Mission.step` is handed the time (vehicle time, s) and the
+measurements, and returns the phase, the loop's reference and at most one action for the app to carry out
+(arm, land); it touches no clock, bus or file. Positions are in the mission frame (SPEC section 1): origin at
+the contact point, x towards the target, z up; `normal` is the target's outward unit normal.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+import math
+
+from companion.control.flight import FlightReference
+from companion.control.frames import Vec3
+from companion.control.params import param, validate
+
+
+class Phase(enum.Enum):
+    WAIT_LINK = "wait_link"
+    PREFLIGHT = "preflight"
+    ARM = "arm"
+    TAKEOFF = "takeoff"
+    CALIBRATE = "calibrate"
+    GOTO_STANDOFF = "goto_standoff"
+    APPROACH = "approach"
+    CONTACT = "contact"
+    RAMP = "ramp"
+    HOLD = "hold"
+    RELEASE = "release"
+    RETRACT = "retract"
+    HOVER = "hover"
+    LAND = "land"
+    DONE = "done"
+    ABORT = "abort"
+    FAILED = "failed"
+
+
+# Phases in which the loop is force-controlled along the normal.
+CONTACT_PHASES = frozenset({Phase.CONTACT, Phase.RAMP, Phase.HOLD, Phase.RELEASE})
+# Phases in which the companion flies the vehicle (sends attitude targets it means).
+FLYING_PHASES = frozenset(
+    {
+        Phase.TAKEOFF,
+        Phase.CALIBRATE,
+        Phase.GOTO_STANDOFF,
+        Phase.APPROACH,
+        Phase.RETRACT,
+        Phase.HOVER,
+        Phase.ABORT,
+        *CONTACT_PHASES,
+    }
+)
+
+
+class Action(enum.Enum):
+    ARM = "arm"  # enter the autopilot's attitude mode and arm
+    LAND = "land"  # hand the vehicle to the autopilot's land mode
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class MissionParams:
+    """The contact task (units in the names)."""
+
+    force_n: float = param(10.0, unit="N", min=0.0, min_exclusive=True, max=60.0, doc="force to form and hold")
+    ramp_s: float = param(5.0, unit="s", min=0.1, max=120.0, doc="ramp from the preload up to force_n")
+    hold_s: float = param(5.0, unit="s", min=0.0, max=600.0, doc="hold at force_n")
+    release_s: float = param(2.0, unit="s", min=0.1, max=120.0, doc="ramp back down to the preload")
+    preload_n: float = param(1.0, unit="N", min=0.2, max=5.0, doc="force held between contact and ramp")
+    contact_force_n: float = param(0.8, unit="N", min=0.1, max=5.0, doc="estimated force that means contact")
+    contact_confirm_s: float = param(0.05, unit="s", min=0.0, max=1.0, doc="contact held this long = detected")
+    contact_settle_s: float = param(1.0, unit="s", min=0.0, max=10.0, doc="preload held before the ramp")
+    standoff_m: float = param(0.3, unit="m", min=0.05, max=3.0, doc="tip distance from the surface at standoff")
+    approach_speed_m_s: float = param(0.1, unit="m/s", min=0.01, max=0.5, doc="speed along -n towards contact")
+    approach_overshoot_m: float = param(
+        0.1,
+        unit="m",
+        min=0.0,
+        max=0.5,
+        doc="the approach reference goes this far past the surface; no contact "
+        "by then means the target is not where configured (abort)",
+    )
+    transit_speed_m_s: float = param(0.6, unit="m/s", min=0.05, max=3.0, doc="peak speed of take-off and transits")
+    arrive_tolerance_m: float = param(0.08, unit="m", min=0.01, max=1.0, doc="position error that counts as there")
+    arrive_speed_m_s: float = param(0.1, unit="m/s", min=0.01, max=1.0, doc="speed that counts as stopped")
+    settle_s: float = param(1.0, unit="s", min=0.0, max=30.0, doc="held at a waypoint before moving on")
+    arrive_timeout_s: float = param(15.0, unit="s", min=1.0, max=300.0, doc="past the reference's end: abort")
+    calibrate_timeout_s: float = param(10.0, unit="s", min=1.0, max=120.0, doc="no hover calibration by then")
+    hover_after_s: float = param(2.0, unit="s", min=0.0, max=600.0, doc="hover at standoff after retracting")
+    takeoff: bool = True  # the companion arms and takes off (rehearsal); False: an operator does
+    land_after: bool = True  # land at the end (else hover until stopped)
+    takeoff_height_m: float = param(
+        0.0, unit="m", min=-5.0, max=20.0, doc="climb to the standoff height plus this before the transit"
+    )
+    stow_joint_rad: float = param(
+        0.0, unit="rad", min=-math.pi / 2.0, max=math.pi / 2.0, doc="joint angle for take-off, landing and aborts"
+    )
+    abort_backoff_m: float = param(0.5, unit="m", min=0.0, max=5.0, doc="abort: back off this far along n")
+    abort_release_s: float = param(0.5, unit="s", min=0.05, max=5.0, doc="abort: force to 0 over this")
+    link_timeout_s: float = param(30.0, unit="s", min=1.0, max=600.0, doc="no autopilot heartbeat by then: fail")
+
+    def __post_init__(self) -> None:
+        validate(self)
+        for name in ("takeoff", "land_after"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"MissionParams.{name} = {getattr(self, name)!r} must be true or false")
+        if self.preload_n >= self.force_n:
+            raise ValueError(f"MissionParams.preload_n = {self.preload_n} N must be below force_n = {self.force_n} N")
+        if self.contact_force_n > self.preload_n:
+            raise ValueError(
+                f"MissionParams.contact_force_n = {self.contact_force_n} N must not exceed preload_n = "
+                f"{self.preload_n} N"
+            )
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class Geometry:
+    """Where the target is and the arm that reaches it, mission frame."""
+
+    normal: Vec3  # outward unit normal of the target
+    arm_length_m: float
+    arm_base_offset_m: float
+    weight_n: float  # configured m g
+
+    def thrust_axis(self, force_n: float) -> Vec3:
+        """Unit direction of the equilibrium thrust m g e3 - f n (SPEC section 3)."""
+        n = self.normal
+        tx, ty, tz = -force_n * n[0], -force_n * n[1], self.weight_n - force_n * n[2]
+        r = math.sqrt(tx * tx + ty * ty + tz * tz)
+        return (tx / r, ty / r, tz / r)
+
+    def pitch(self, force_n: float) -> float:
+        """Pitch of the equilibrium pushing `force_n` (positive tilts the thrust towards +x)."""
+        b = self.thrust_axis(force_n)
+        return math.atan2(b[0], b[2])
+
+    def arm_joint_rad(self, force_n: float) -> float:
+        """Joint angle that puts the arm along -n at the equilibrium pitch for `force_n` (SPEC section 3)."""
+        n = self.normal
+        return math.atan2(n[2], -n[0]) - self.pitch(force_n)
+
+    def tip_offset(self, joint_rad: float, pitch_rad: float) -> Vec3:
+        """Tip minus centre, mission frame, for a joint angle and a pitch (roll and yaw 0): the tip sits at
+        (l cos delta, 0, -d - l sin delta) in body axes, rotated by the pitch about y."""
+        arm_l, d = self.arm_length_m, self.arm_base_offset_m
+        bx, bz = arm_l * math.cos(joint_rad), -d - arm_l * math.sin(joint_rad)
+        c, s = math.cos(pitch_rad), math.sin(pitch_rad)
+        # R_y(theta) with theta > 0 tilting +z_B towards +x: x' = c x + s z, z' = -s x + c z
+        return (c * bx + s * bz, 0.0, -s * bx + c * bz)
+
+    def centre_for_tip(self, tip_m: Vec3, joint_rad: float, force_n: float) -> Vec3:
+        """Vehicle centre with the tip at `tip_m`, the joint at `joint_rad` and the pitch of `force_n`."""
+        o = self.tip_offset(joint_rad, self.pitch(force_n))
+        return (tip_m[0] - o[0], tip_m[1] - o[1], tip_m[2] - o[2])
+
+    def tip_for_centre(self, centre_m: Vec3, joint_rad: float, force_n: float) -> Vec3:
+        o = self.tip_offset(joint_rad, self.pitch(force_n))
+        return (centre_m[0] + o[0], centre_m[1] + o[1], centre_m[2] + o[2])
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class MissionInputs:
+    t_s: float  # vehicle time
+    link_up: bool
+    preflight_ok: bool | None  # None = still checking
+    armed: bool
+    attitude_mode: bool
+    pos_m: Vec3 | None  # None = no valid position
+    vel_m_s: Vec3 | None
+    force_n: float | None  # fused normal-force estimate (None = none)
+    hover_calibrated: bool
+    abort: str | None = None  # the supervisor's (or operator's) cause, if any
+    failure: str | None = None  # a refused step (preflight, arming) the app ran into
+    airborne: bool = True  # the autopilot's landed state (operator flow: wait for airborne)
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class MissionOutput:
+    phase: Phase
+    reference: FlightReference | None  # None: no closed-loop control this cycle (idle setpoints)
+    arm_joint_rad: float  # joint angle to command (stowed, or the contact pose)
+    action: Action | None
+    force_ref_n: float  # the profile's force (0 out of contact)
+    message: str | None  # why the phase changed, on the cycle it changed
+
+
+def _quintic(x: float) -> tuple[float, float, float]:
+    """Smoothstep 10x^3 - 15x^4 + 6x^5 and its first two derivatives (in x), clamped to [0, 1]."""
+    if x <= 0.0:
+        return (0.0, 0.0, 0.0)
+    if x >= 1.0:
+        return (1.0, 0.0, 0.0)
+    x2 = x * x
+    return (x2 * x * (10.0 - 15.0 * x + 6.0 * x2), 30.0 * x2 * (1.0 - x) ** 2, 60.0 * x * (1.0 - 3.0 * x + 2.0 * x2))
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class Segment:
+    """A straight line from `start_m` to `end_m` with a quintic time law peaking at `peak_speed_m_s`."""
+
+    t0_s: float
+    start_m: Vec3
+    end_m: Vec3
+    duration_s: float
+
+    @staticmethod
+    def between(t0_s: float, start_m: Vec3, end_m: Vec3, peak_speed_m_s: float) -> Segment:
+        dist = math.dist(start_m, end_m)
+        # the quintic's peak speed is 1.875 times the mean
+        return Segment(t0_s, start_m, end_m, max(1.875 * dist / peak_speed_m_s, 0.2))
+
+    @property
+    def end_s(self) -> float:
+        return self.t0_s + self.duration_s
+
+    def sample(self, t_s: float) -> tuple[Vec3, Vec3, Vec3]:
+        s, ds, dds = _quintic((t_s - self.t0_s) / self.duration_s)
+        d = self.duration_s
+        a, b = self.start_m, self.end_m
+        delta = (b[0] - a[0], b[1] - a[1], b[2] - a[2])
+        pos = (a[0] + s * delta[0], a[1] + s * delta[1], a[2] + s * delta[2])
+        vel = tuple(ds / d * c for c in delta)
+        acc = tuple(dds / (d * d) * c for c in delta)
+        return pos, vel, acc  # type: ignore[return-value]
+
+
+_ZERO: Vec3 = (0.0, 0.0, 0.0)
+
+
+class Mission:
+    """The contact task. One `step()` per control cycle."""
+
+    def __init__(self, params: MissionParams, geometry: Geometry) -> None:
+        self.params, self.geometry = params, geometry
+        # The joint is set once, before the approach, to the angle that puts the arm along -n at the target
+        # force's pitch (SPEC section 3), and it does not move while the tip is on the target: with the tip
+        # pinned by friction, every step of the servo (1 us of PWM is ~1.6 mm at the tip) would drag the tip
+        # through the contact's stick spring and shake the force.
+        self._pose = geometry.arm_joint_rad(params.force_n)
+        self._stow = params.stow_joint_rad
+        self.phase = Phase.WAIT_LINK
+        self.phase_since_s: float | None = None
+        self._segment: Segment | None = None
+        self._hold_m: Vec3 | None = None  # where the vehicle holds (operator flow: where it was engaged)
+        self._tip_m: Vec3 | None = None  # where the tip touched the target
+        self._contact_since_s: float | None = None
+        self._settled_since_s: float | None = None
+        self._force_at_phase_n = 0.0
+        self._force_ref_n = 0.0
+        self._action_sent = False
+        self.abort_cause: str | None = None
+        self.failure: str | None = None
+
+    # ---- helpers -------------------------------------------------------------------------------------
+
+    def _enter(self, phase: Phase, t_s: float) -> None:
+        self.phase, self.phase_since_s = phase, t_s
+        self._settled_since_s = None
+        self._action_sent = False
+
+    def _elapsed(self, t_s: float) -> float:
+        return 0.0 if self.phase_since_s is None else t_s - self.phase_since_s
+
+    def _free(self, pos: Vec3, vel: Vec3 = _ZERO, acc: Vec3 = _ZERO) -> FlightReference:
+        return FlightReference(pos, vel, acc, self.geometry.normal)
+
+    def _contact(self, force_n: float, force_rate_n_s: float = 0.0) -> FlightReference:
+        # The tip stays where it touched and the joint stays at the contact pose; the centre swings about the
+        # tip with the pitch the force needs, so the tangent loop does not fight that pitch (friction would
+        # hold the tip and the loop wind up).
+        assert self._tip_m is not None  # set on entering CONTACT; an internal invariant, not input validation
+        pos = self.geometry.centre_for_tip(self._tip_m, self._pose, force_n)
+        return FlightReference(pos, _ZERO, _ZERO, self.geometry.normal, True, force_n, force_rate_n_s)
+
+    def _standoff(self) -> Vec3:
+        n, s = self.geometry.normal, self.params.standoff_m
+        return self.geometry.centre_for_tip((s * n[0], s * n[1], s * n[2]), self._pose, 0.0)
+
+    def _arrived(self, inp: MissionInputs, target: Vec3) -> bool:
+        """True once the vehicle has been within tolerance and slow for `settle_s`."""
+        p = self.params
+        pos, vel = inp.pos_m, inp.vel_m_s
+        if pos is None or vel is None:
+            self._settled_since_s = None
+            return False
+        close = math.dist(pos, target) <= p.arrive_tolerance_m and math.hypot(*vel) <= p.arrive_speed_m_s
+        if not close:
+            self._settled_since_s = None
+            return False
+        if self._settled_since_s is None:
+            self._settled_since_s = inp.t_s
+        return inp.t_s - self._settled_since_s >= p.settle_s
+
+    def _move(self, inp: MissionInputs, end_m: Vec3, speed_m_s: float) -> None:
+        start = inp.pos_m if inp.pos_m is not None else end_m
+        self._segment = Segment.between(inp.t_s, start, end_m, speed_m_s)
+
+    def _follow(self, t_s: float) -> FlightReference:
+        assert self._segment is not None  # every phase that follows a segment sets one on entry
+        return self._free(*self._segment.sample(t_s))
+
+    def _overdue(self, t_s: float) -> bool:
+        return self._segment is not None and t_s > self._segment.end_s + self.params.arrive_timeout_s
+
+    def _out(self, ref: FlightReference | None, arm: float, action: Action | None, msg: str | None) -> MissionOutput:
+        return MissionOutput(self.phase, ref, arm, action, self._force_ref_n, msg)
+
+    def _start_abort(self, inp: MissionInputs, cause: str) -> MissionOutput:
+        self.abort_cause = cause
+        before = self.phase
+        if before in (Phase.WAIT_LINK, Phase.PREFLIGHT, Phase.ARM) or not inp.armed:
+            self.failure = cause
+            self._enter(Phase.FAILED, inp.t_s)
+            return self._out(None, self._stow, None, f"failed in {before.value}: {cause}")
+        self._force_at_phase_n = self._force_ref_n if before in CONTACT_PHASES else 0.0
+        self._enter(Phase.ABORT, inp.t_s)
+        n, b = self.geometry.normal, self.params.abort_backoff_m
+        start = inp.pos_m if inp.pos_m is not None else self._standoff()
+        self._move(inp, (start[0] + b * n[0], start[1] + b * n[1], start[2] + b * n[2]), self.params.approach_speed_m_s)
+        return self._abort_output(inp, f"abort in {before.value}: {cause}")
+
+    def _abort_output(self, inp: MissionInputs, msg: str | None) -> MissionOutput:
+        # Force released over abort_release_s while already backing off: the reference leaves the surface and
+        # the loop returns to position control along n (no force pushed once out of contact). Then hover for
+        # hover_after_s and land (when land_after), or hover until stopped.
+        p = self.params
+        seg = self._segment
+        if (
+            p.land_after
+            and inp.armed
+            and seg is not None
+            and inp.t_s >= max(seg.end_s, self.phase_since_s or 0.0) + p.abort_release_s + p.hover_after_s
+        ):
+            self._force_ref_n = 0.0
+            self._enter(Phase.LAND, inp.t_s)
+            return self._out(None, self._stow, Action.LAND, f"abort ({self.abort_cause}): landing")
+        frac = 1.0 - _quintic(self._elapsed(inp.t_s) / p.abort_release_s)[0]
+        self._force_ref_n = self._force_at_phase_n * frac
+        if inp.pos_m is None:
+            return self._out(None, self._pose if self._force_ref_n > 0.0 else self._stow, None, msg)
+        if self._force_ref_n > 0.0 and self._tip_m is not None:
+            return self._out(self._contact(self._force_ref_n), self._pose, None, msg)
+        self._force_ref_n = 0.0
+        return self._out(self._follow(inp.t_s), self._stow, None, msg)
+
+    # ---- the transition function ---------------------------------------------------------------------
+
+    def step(self, inp: MissionInputs) -> MissionOutput:
+        p = self.params
+        t = inp.t_s
+        if self.phase_since_s is None:
+            self.phase_since_s = t
+        if self.phase in (Phase.DONE, Phase.FAILED):
+            return self._out(None, self._stow, None, None)
+        if self.phase == Phase.ABORT:
+            return self._abort_output(inp, None)
+        if self.abort_cause is None:  # once aborted (now landing), later causes change nothing
+            if inp.abort is not None:
+                return self._start_abort(inp, inp.abort)
+            if inp.failure is not None:
+                return self._start_abort(inp, inp.failure)
+        ph = self.phase
+
+        if ph == Phase.WAIT_LINK:
+            if inp.link_up:
+                self._enter(Phase.PREFLIGHT, t)
+                return self._out(None, self._stow, None, "autopilot heartbeat received")
+            if self._elapsed(t) > p.link_timeout_s:
+                return self._start_abort(inp, f"no autopilot heartbeat within {p.link_timeout_s:g} s")
+            return self._out(None, self._stow, None, None)
+
+        if ph == Phase.PREFLIGHT:
+            if inp.preflight_ok and inp.pos_m is not None:
+                self._enter(Phase.ARM, t)
+                return self._out(None, self._stow, None, "preflight checks passed")
+            return self._out(None, self._stow, None, None)
+
+        if ph == Phase.ARM:
+            ready = inp.armed and inp.attitude_mode and inp.pos_m is not None
+            if p.takeoff and ready:
+                self._enter(Phase.TAKEOFF, t)
+                assert inp.pos_m is not None
+                so = self._standoff()
+                top = (inp.pos_m[0], inp.pos_m[1], so[2] + p.takeoff_height_m)
+                self._move(inp, top, p.transit_speed_m_s)
+                return self._out(self._follow(t), self._stow, None, "armed in attitude mode: taking off")
+            if not p.takeoff and ready and inp.airborne:
+                self._enter(Phase.CALIBRATE, t)
+                assert inp.pos_m is not None
+                self._hold_m = inp.pos_m
+                self._segment = Segment(t, inp.pos_m, inp.pos_m, 0.2)
+                return self._out(self._follow(t), self._stow, None, "engaged by the operator: calibrating")
+            action = None
+            if p.takeoff and not self._action_sent:
+                action, self._action_sent = Action.ARM, True
+            return self._out(None, self._stow, action, None)
+
+        if ph == Phase.LAND:
+            if not inp.armed:
+                self._enter(Phase.DONE, t)
+                return self._out(None, self._stow, None, "landed and disarmed")
+            return self._out(None, self._stow, None, None)
+
+        if not inp.armed:
+            return self._start_abort(inp, f"disarmed in flight ({ph.value})")
+        if not inp.attitude_mode:
+            return self._start_abort(inp, f"the autopilot left the attitude mode ({ph.value})")
+        if inp.pos_m is None:
+            return self._start_abort(inp, f"no valid position ({ph.value})")
+
+        if ph == Phase.TAKEOFF:
+            assert self._segment is not None
+            if self._arrived(inp, self._segment.end_m):
+                self._enter(Phase.CALIBRATE, t)
+                return self._out(self._follow(t), self._stow, None, "at take-off height: calibrating hover")
+            if self._overdue(t):
+                return self._start_abort(inp, "take-off height not reached")
+            return self._out(self._follow(t), self._stow, None, None)
+
+        if ph == Phase.CALIBRATE:
+            if inp.hover_calibrated:
+                self._enter(Phase.GOTO_STANDOFF, t)
+                self._move(inp, self._standoff(), p.transit_speed_m_s)
+                return self._out(self._follow(t), self._pose, None, "hover calibrated: to the standoff point")
+            if self._elapsed(t) > p.calibrate_timeout_s:
+                return self._start_abort(inp, f"hover calibration not done within {p.calibrate_timeout_s:g} s")
+            return self._out(self._follow(t), self._stow, None, None)
+
+        if ph == Phase.GOTO_STANDOFF:
+            if self._arrived(inp, self._standoff()):
+                self._enter(Phase.APPROACH, t)
+                n, o = self.geometry.normal, p.standoff_m + p.approach_overshoot_m
+                so = self._standoff()
+                self._move(inp, (so[0] - o * n[0], so[1] - o * n[1], so[2] - o * n[2]), p.approach_speed_m_s)
+                return self._out(self._follow(t), self._pose, None, "at standoff: approaching along -n")
+            if self._overdue(t):
+                return self._start_abort(inp, "standoff point not reached")
+            return self._out(self._follow(t), self._pose, None, None)
+
+        if ph == Phase.APPROACH:
+            f = inp.force_n
+            if f is not None and f >= p.contact_force_n:
+                if self._contact_since_s is None:
+                    self._contact_since_s = t
+                if t - self._contact_since_s >= p.contact_confirm_s:
+                    self._enter(Phase.CONTACT, t)
+                    self._tip_m = self.geometry.tip_for_centre(inp.pos_m, self._pose, f)
+                    self._force_ref_n = p.preload_n
+                    return self._out(self._contact(p.preload_n), self._pose, None, f"contact detected at {f:.2f} N")
+            else:
+                self._contact_since_s = None
+            assert self._segment is not None
+            if t > self._segment.end_s + 1.0:
+                return self._start_abort(inp, "no contact by the end of the approach: is the target where configured?")
+            return self._out(self._follow(t), self._pose, None, None)
+
+        if ph == Phase.CONTACT:
+            self._force_ref_n = p.preload_n
+            if self._elapsed(t) >= p.contact_settle_s:
+                self._enter(Phase.RAMP, t)
+                return self._out(self._contact(p.preload_n), self._pose, None, "preload settled: ramping")
+            return self._out(self._contact(p.preload_n), self._pose, None, None)
+
+        if ph == Phase.RAMP:
+            s, ds, _ = _quintic(self._elapsed(t) / p.ramp_s)
+            self._force_ref_n = p.preload_n + (p.force_n - p.preload_n) * s
+            rate = (p.force_n - p.preload_n) * ds / p.ramp_s
+            if self._elapsed(t) >= p.ramp_s:
+                self._enter(Phase.HOLD, t)
+                self._force_ref_n = p.force_n
+                return self._out(self._contact(p.force_n), self._pose, None, f"holding {p.force_n:g} N")
+            return self._out(self._contact(self._force_ref_n, rate), self._pose, None, None)
+
+        if ph == Phase.HOLD:
+            self._force_ref_n = p.force_n
+            if self._elapsed(t) >= p.hold_s:
+                self._enter(Phase.RELEASE, t)
+                return self._out(self._contact(p.force_n), self._pose, None, "hold done: releasing")
+            return self._out(self._contact(p.force_n), self._pose, None, None)
+
+        if ph == Phase.RELEASE:
+            s, ds, _ = _quintic(self._elapsed(t) / p.release_s)
+            self._force_ref_n = p.force_n - (p.force_n - p.preload_n) * s
+            rate = -(p.force_n - p.preload_n) * ds / p.release_s
+            if self._elapsed(t) >= p.release_s:
+                self._enter(Phase.RETRACT, t)
+                self._force_ref_n = 0.0
+                self._move(inp, self._standoff(), p.approach_speed_m_s * 2.0)
+                return self._out(self._follow(t), self._pose, None, "released: retracting to standoff")
+            return self._out(self._contact(self._force_ref_n, rate), self._pose, None, None)
+
+        if ph == Phase.RETRACT:
+            if self._arrived(inp, self._standoff()):
+                self._enter(Phase.HOVER, t)
+                return self._out(self._follow(t), self._stow, None, "at standoff")
+            if self._overdue(t):
+                return self._start_abort(inp, "standoff point not reached after release")
+            return self._out(self._follow(t), self._pose, None, None)
+
+        if ph == Phase.HOVER:
+            if p.land_after and self._elapsed(t) >= p.hover_after_s:
+                self._enter(Phase.LAND, t)
+                self._action_sent = True
+                return self._out(None, self._stow, Action.LAND, "landing")
+            return self._out(self._follow(t), self._stow, None, None)
+
+        raise AssertionError(f"unhandled phase {ph}")  # every Phase is handled above

@@ -1,0 +1,447 @@
+"""`uam rehearse`: fly the whole contact mission against `uam sitl`, end to end over MAVLink on loopback.
+
+Three parts, as on the vehicle: the SITL (its own process: physics, target, wind and fan, ArduPilot or PX4
+emulation), the companion (`uam fly`, its own process, the same code as on the Raspberry Pi) and a ground station
+(MAVSDK in this process, on a second SITL endpoint, watching armed state, mode and attitude as an operator would).
+Writes `runs/<UTC time>/` (flight.mcap, sitl.yaml, companion.yaml, companion.log, sitl.log, summary.json) and
+prints a summary scored against the SITL's ground truth (component 25), which the companion logs but never flies on.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import datetime
+import json
+import math
+import os
+import signal
+import statistics
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+DESCRIPTION = (
+    "Rehearse a contact flight: start `uam sitl` (x680, ArduPilot, 30 deg slope, friction, fan gusts) and the "
+    "companion (`uam fly`) as separate processes on loopback UDP with a MAVSDK ground station watching, fly "
+    "take-off, approach, contact, ramp to the force, hold, release, retract and landing, and score the force "
+    "against the simulator's ground truth. Exit status 0 when the flight met its limits, 1 when not."
+)
+
+HOLD_LIMIT_N = 0.5  # issue 4: in the hold phase the true force stays within 0.5 N of the target
+CONTACT_PHASES = ("contact", "ramp", "hold", "release")
+SCORED_PHASES = ("ramp", "hold", "release")
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--slope-deg", type=float, default=30.0, help="target inclination: 0 floor .. 90 wall (default 30)")
+    p.add_argument("--force-n", type=float, default=10.0, help="force to form and hold (default 10 N)")
+    p.add_argument("--ramp-s", type=float, default=5.0, help="ramp duration (default 5 s, the paper's flight)")
+    p.add_argument("--hold-s", type=float, default=5.0, help="hold duration (default 5 s)")
+    p.add_argument("--wind-m-s", type=float, default=0.0, help="mean wind from the east, m/s (default 0)")
+    p.add_argument("--gust-m-s", type=float, default=0.0, help="largest random gust, m/s (default 0; the fan is on)")
+    p.add_argument(
+        "--friction", type=float, default=0.5, help="Coulomb friction coefficient of the tip (default 0.5; 0 = none)"
+    )
+    p.add_argument("--no-fan", action="store_true", help="switch the pulsing fan beside the target off")
+    p.add_argument("--mass-error", type=float, default=0.0, help="real mass = configured * (1 + this), e.g. 0.2")
+    p.add_argument("--thrust-error", type=float, default=0.0, help="real thrust = modelled * (1 + this), e.g. -0.15")
+    p.add_argument("--load-cell", action="store_true", help="fit the tip load cell and let the companion use it")
+    p.add_argument("--flavor", choices=("ardupilot", "px4"), default="ardupilot", help="autopilot (default ardupilot)")
+    p.add_argument("--controller", choices=("rbfnn", "ngftsmc"), default="rbfnn", help="position loop (default rbfnn)")
+    p.add_argument("--rate-hz", type=float, default=100.0, help="control rate, 50-250 Hz (default 100)")
+    p.add_argument("--seed", type=int, default=1, help="random seed of the simulation (default 1)")
+    clock = p.add_mutually_exclusive_group()
+    clock.add_argument("--lockstep", action="store_true", help="one control period per setpoint (the default)")
+    clock.add_argument("--speedup", type=float, default=None, help="paced at N times real time instead")
+    clock.add_argument("--realtime", action="store_true", help="paced at real time (--speedup 1)")
+    p.add_argument("--out", type=Path, default=None, help="run folder (default runs/<UTC time>)")
+    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    p.add_argument("--timeout-s", type=float, default=240.0, help="wall-time limit of the flight (default 240 s)")
+    p.add_argument("--no-gcs", action="store_true", help="no MAVSDK ground station")
+    p.add_argument("--sitl-extra", type=str, default=None, help=argparse.SUPPRESS)  # tests: YAML merged into sitl.yaml
+    p.add_argument("--companion-extra", type=str, default=None, help=argparse.SUPPRESS)  # tests: merged into companion
+
+
+def _free_udp_port() -> int:
+    from sitl.loopback import free_udp_port
+
+    return free_udp_port()
+
+
+def _merge(base: dict[str, Any], extra: dict[str, Any]) -> dict[str, Any]:
+    out = dict(base)
+    for k, v in extra.items():
+        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def target_point_ned(slope_deg: float) -> list[float]:
+    """The contact point, 3 m north of home. Up to 1 m high, lower for shallow slopes so that the (infinite)
+    plane meets the ground between home and the point: home stays outside the target."""
+    height = min(1.0, 1.5 * math.tan(math.radians(slope_deg)))
+    return [3.0, 0.0, -round(height, 6)]
+
+
+def build_configs(
+    args: argparse.Namespace, companion_port: int, gcs_port: int
+) -> tuple[dict[str, Any], dict[str, Any]]:
+    lockstep = args.speedup is None and not args.realtime
+    speedup = 1.0 if args.realtime else (args.speedup if args.speedup is not None else 1.0)
+    point = target_point_ned(args.slope_deg)
+    servo_map = {"angle_at_min_rad": -math.pi / 2.0, "angle_at_max_rad": math.pi / 2.0}
+    gcs = f"udpout:127.0.0.1:{gcs_port}" if args.flavor == "ardupilot" else f"udpin:127.0.0.1:{gcs_port}"
+    sitl: dict[str, Any] = {
+        "vehicle": "x680",
+        "flavor": args.flavor,
+        "seed": args.seed,
+        "mavlink": [f"udpin:127.0.0.1:{companion_port}", gcs],
+        "clock": {"lockstep": lockstep, "speedup": speedup},
+        "scenario": {
+            "target": {"point_ned_m": point, "inclination_deg": args.slope_deg, "mu": args.friction},
+            "fan": {"enabled": not args.no_fan},
+            "wind": {"mean_ned_m_s": [0.0, -args.wind_m_s, 0.0], "gust_max_m_s": args.gust_m_s},
+            "load_cell_fitted": bool(args.load_cell),
+            "mass_error_fraction": args.mass_error,
+            "thrust_error_fraction": args.thrust_error,
+        },
+        "autopilot": {"arming_settle_s": 0.0, "arm_servo": servo_map},
+    }
+    if args.flavor == "ardupilot":
+        # what an operator sets once on the real vehicle (deploy/README.md)
+        sitl["autopilot"]["param_values"] = {"GUID_OPTIONS": 8}
+    companion: dict[str, Any] = {
+        "link": {"endpoint": f"udpout:127.0.0.1:{companion_port}"},
+        "autopilot": {"flavor": args.flavor, "attitude_rate_hz": args.rate_hz},
+        "vehicle": {"mass_kg": 1.8},
+        "target": {"point_ned_m": point, "inclination_deg": args.slope_deg},
+        "control": {"method": args.controller, "rate_hz": args.rate_hz},
+        "mission": {"force_n": args.force_n, "ramp_s": args.ramp_s, "hold_s": args.hold_s, "takeoff": True},
+        "servo": {**servo_map, "angle_min_rad": -1.5, "angle_max_rad": 1.5},
+        "load_cell": {"enabled": bool(args.load_cell)},
+        # in lockstep the simulation may pause while a process waits for the CPU: wall-time ages say nothing
+        "safety": {"telemetry_stale_wall_s": 5.0 if lockstep else 0.3},
+    }
+    if args.sitl_extra:
+        sitl = _merge(sitl, yaml.safe_load(args.sitl_extra))
+    if args.companion_extra:
+        companion = _merge(companion, yaml.safe_load(args.companion_extra))
+    return sitl, companion
+
+
+@contextlib.contextmanager
+def _process(cmd: list[str], log_path: Path) -> Iterator[subprocess.Popen[bytes]]:
+    with open(log_path, "wb") as out:
+        proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+        try:
+            yield proc
+        finally:
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGTERM)
+                try:
+                    proc.wait(timeout=10)
+                except subprocess.TimeoutExpired:
+                    proc.kill()
+                    proc.wait()
+
+
+class GroundStation:
+    """MAVSDK (its C++ core in-process) as the operator's ground station: armed state, flight mode, attitude."""
+
+    def __init__(self, url: str) -> None:
+        self.url = url
+        self.connected = False
+        self.armed_seen: set[bool] = set()
+        self.modes: list[str] = []
+        self.attitude_samples = 0
+        self.max_tilt_deg = 0.0
+        self.error: str | None = None
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="mavsdk-gcs", daemon=True)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=15.0)
+
+    def _run(self) -> None:
+        try:
+            asyncio.run(self._watch())
+        except Exception as exc:  # the ground station is an observer: report, never break the flight
+            self.error = f"{type(exc).__name__}: {exc}"
+
+    async def _watch(self) -> None:
+        from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
+        from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
+
+        async with Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION)) as mavsdk:
+            await mavsdk.add_any_connection(self.url)
+            system = await mavsdk.first_autopilot(timeout_s=20.0)
+            if system is None:
+                self.error = f"MAVSDK found no autopilot on {self.url}"
+                return
+            self.connected = True
+            tel = TelemetryAsync(system)
+            with contextlib.suppress(Exception):
+                await tel.set_rate_attitude_euler(10.0)
+
+            async def armed() -> None:
+                async for a in tel.subscribe_armed():
+                    self.armed_seen.add(bool(a))
+
+            async def mode() -> None:
+                async for m in tel.subscribe_flight_mode():
+                    name = str(m).split(".")[-1]
+                    if not self.modes or self.modes[-1] != name:
+                        self.modes.append(name)
+
+            async def attitude() -> None:
+                async for e in tel.subscribe_attitude_euler():
+                    self.attitude_samples += 1
+                    tilt = math.degrees(
+                        math.acos(
+                            max(
+                                -1.0, min(1.0, math.cos(math.radians(e.roll_deg)) * math.cos(math.radians(e.pitch_deg)))
+                            )
+                        )
+                    )
+                    self.max_tilt_deg = max(self.max_tilt_deg, tilt)
+
+            tasks = [asyncio.ensure_future(f()) for f in (armed, mode, attitude)]
+            while not self._stop.is_set():
+                await asyncio.sleep(0.1)
+            for t in tasks:
+                t.cancel()
+            await asyncio.gather(*tasks, return_exceptions=True)
+
+    def report(self) -> dict[str, Any]:
+        return {
+            "connected": self.connected,
+            "armed_seen": sorted(self.armed_seen),
+            "modes": self.modes,
+            "attitude_samples": self.attitude_samples,
+            "max_tilt_deg": round(self.max_tilt_deg, 2),
+            "error": self.error,
+        }
+
+
+def _percentile(values: list[float], q: float) -> float | None:
+    if not values:
+        return None
+    s = sorted(values)
+    k = min(len(s) - 1, max(0, math.ceil(q / 100.0 * len(s)) - 1))
+    return s[k]
+
+
+def summarize(log_path: Path, args: argparse.Namespace, exit_code: int | None) -> dict[str, Any]:
+    """Score a flight log against the ground truth it carries (SITL component 25, logged by the companion)."""
+    from companion.log.reader import read_log_report
+    from companion.log.topics import CONTROL_CYCLE, MAVLINK_RX, MISSION_PHASE, SAFETY_EVENT, SERVO_COMMAND, TIMING_CYCLE
+
+    records, truncated = read_log_report(
+        log_path, topics=[CONTROL_CYCLE, MISSION_PHASE, SAFETY_EVENT, TIMING_CYCLE, SERVO_COMMAND, MAVLINK_RX]
+    )
+    errors: dict[str, list[float]] = {p: [] for p in SCORED_PHASES}
+    contact_lost_at: float | None = None
+    phases: list[dict[str, Any]] = []
+    aborts: list[dict[str, Any]] = []
+    tilt_max = 0.0
+    compute: list[float] = []
+    latency: list[float] = []
+    cycles_flying = 0
+    t_first = t_last = None
+    servo_cmds: list[tuple[float, int]] = []
+    servo_errors: list[float] = []
+    overruns = 0
+    for r in records:
+        p = r.payload
+        if r.topic == CONTROL_CYCLE:
+            ph = p["phase"]
+            truth = p.get("truth_normal_force_n")
+            if ph in errors and truth is not None:
+                errors[ph].append(float(truth) - float(p["force_ref_n"]))
+            if ph in CONTACT_PHASES and ph != "contact" and truth is not None and float(truth) <= 0.0:
+                contact_lost_at = p["t_vehicle_s"] if contact_lost_at is None else contact_lost_at
+            if ph not in ("wait_link", "preflight", "arm", "done", "failed"):
+                cycles_flying += 1
+                tilt_max = max(tilt_max, float(p.get("tilt_rad") or 0.0))
+                t_first = p["t_vehicle_s"] if t_first is None else t_first
+                t_last = p["t_vehicle_s"]
+        elif r.topic == MISSION_PHASE:
+            phases.append({"t_s": round(p["t_vehicle_s"], 3), "phase": p["phase"], "why": p.get("why", "")})
+        elif r.topic == SAFETY_EVENT:
+            aborts.append({"t_s": round(p["t_vehicle_s"], 3), "cause": p["cause"], "message": p["message"]})
+        elif r.topic == TIMING_CYCLE:
+            if p.get("compute_s") is not None:
+                compute.append(float(p["compute_s"]))
+            if p.get("latency_s") is not None:
+                latency.append(float(p["latency_s"]))
+            overruns = max(overruns, int(p.get("overruns") or 0))
+        elif r.topic == SERVO_COMMAND:
+            servo_cmds.append((r.log_time_ns * 1e-9, int(p["pwm_us"])))
+        elif r.topic == MAVLINK_RX and p["type"] == "SERVO_OUTPUT_RAW" and servo_cmds:
+            t_rx = r.log_time_ns * 1e-9
+            done = [pwm for t, pwm in servo_cmds if t <= t_rx - 0.05]
+            if done:
+                servo_errors.append(abs(float(p["fields"]["servo9_raw"]) - done[-1]))
+    phase_stats = {}
+    for ph, errs in errors.items():
+        if errs:
+            phase_stats[ph] = {
+                "samples": len(errs),
+                "force_error_max_n": round(max(abs(e) for e in errs), 4),
+                "force_error_rms_n": round(math.sqrt(sum(e * e for e in errs) / len(errs)), 4),
+                "force_error_mean_n": round(statistics.fmean(errs), 4),
+            }
+    last_phase = phases[-1]["phase"] if phases else None
+    hold = phase_stats.get("hold")
+    failures = []
+    if exit_code != 0:
+        failures.append(f"the companion exited with status {exit_code}")
+    if last_phase != "done":
+        failures.append(f"the mission ended in phase {last_phase}")
+    if hold is None:
+        failures.append("no hold phase was flown")
+    elif hold["force_error_max_n"] > HOLD_LIMIT_N:
+        failures.append(f"hold force error {hold['force_error_max_n']:.3f} N above the {HOLD_LIMIT_N} N limit")
+    if contact_lost_at is not None:
+        failures.append(f"contact lost at t = {contact_lost_at:.2f} s")
+    if aborts:
+        failures.append(f"aborted: {aborts[0]['cause']}")
+    span = (t_last - t_first) if (t_first is not None and t_last is not None) else 0.0
+    warnings = []
+    if not args.load_cell:
+        msg = (
+            "no load cell: the force is inferred from thrust and attitude, so it is only as right as the configured "
+            "mass (a mass error cannot be told from a thrust error; SPEC section 5)"
+        )
+        if args.mass_error:
+            msg += f"; this run's real mass differs by {args.mass_error:+.0%}"
+        warnings.append(msg)
+    return {
+        "passed": not failures,
+        "failures": failures,
+        "warnings": warnings,
+        "log": str(log_path),
+        "log_truncated": truncated,
+        "contact_lost": contact_lost_at is not None,
+        "contact_lost_at_s": contact_lost_at,
+        "phases": phase_stats,
+        "phase_log": phases,
+        "aborts": aborts,
+        "max_tilt_deg": round(math.degrees(tilt_max), 2),
+        "servo_tracking_max_us": round(max(servo_errors), 1) if servo_errors else None,
+        "loop_rate_hz": round(cycles_flying / span, 2) if span > 0 else None,
+        "overruns": overruns,
+        "compute_p50_ms": None if not compute else round(1e3 * _percentile(compute, 50), 3),
+        "compute_p99_ms": None if not compute else round(1e3 * _percentile(compute, 99), 3),
+        "latency_p50_ms": None if not latency else round(1e3 * _percentile(latency, 50), 3),
+        "latency_p99_ms": None if not latency else round(1e3 * _percentile(latency, 99), 3),
+        "flight_time_s": round(span, 2),
+        "exit_code": exit_code,
+    }
+
+
+def _progress(log_file: Path, seen: int, tty: bool) -> int:
+    """Print the companion's phase lines that appeared since `seen` bytes."""
+    try:
+        data = log_file.read_bytes()
+    except OSError:
+        return seen
+    for line in data[seen:].decode(errors="replace").splitlines():
+        if " phase " in line or "safety:" in line or "ERROR" in line:
+            text = line.split("companion.app: ", 1)[-1]
+            print(f"  {text}", file=sys.stderr if not tty else sys.stdout, flush=True)
+    return len(data)
+
+
+def run(args: argparse.Namespace) -> dict[str, Any]:
+    stamp = datetime.datetime.now(datetime.UTC).strftime("%Y%m%dT%H%M%SZ")
+    out = args.out if args.out is not None else Path("runs") / stamp
+    out.mkdir(parents=True, exist_ok=True)
+    log_path = out / "flight.mcap"
+    if log_path.exists():
+        raise SystemExit(f"uam rehearse: {log_path} exists; choose another --out")
+    companion_port, gcs_port = _free_udp_port(), _free_udp_port()
+    sitl_cfg, comp_cfg = build_configs(args, companion_port, gcs_port)
+    (out / "sitl.yaml").write_text(yaml.safe_dump(sitl_cfg, sort_keys=False))
+    (out / "companion.yaml").write_text(yaml.safe_dump(comp_cfg, sort_keys=False))
+    py = sys.executable
+    tty = sys.stdout.isatty() and not args.json
+    wall0 = time.monotonic()
+    gcs = None
+    code: int | None = None
+    with _process([py, "-m", "companion.cli", "sitl", "--config", str(out / "sitl.yaml")], out / "sitl.log") as sitl:
+        if not args.no_gcs:
+            url = f"udpin://127.0.0.1:{gcs_port}" if args.flavor == "ardupilot" else f"udpout://127.0.0.1:{gcs_port}"
+            gcs = GroundStation(url)
+            gcs.start()
+        cmd = [py, "-m", "companion.cli", "fly", "--config", str(out / "companion.yaml"), "--log", str(log_path)]
+        with _process(cmd, out / "companion.log") as comp:
+            seen = 0
+            deadline = wall0 + args.timeout_s
+            while comp.poll() is None and time.monotonic() < deadline:
+                if sitl.poll() is not None:
+                    break
+                time.sleep(0.2)
+                if not args.json:
+                    seen = _progress(out / "companion.log", seen, tty)
+            if not args.json:
+                _progress(out / "companion.log", seen, tty)
+            code = comp.poll()
+        if gcs is not None:
+            gcs.stop()
+    summary = summarize(log_path, args, code)
+    summary["wall_time_s"] = round(time.monotonic() - wall0, 2)
+    summary["run_dir"] = str(out)
+    summary["ground_station"] = gcs.report() if gcs is not None else None
+    if code is None:
+        summary["passed"] = False
+        summary["failures"].insert(0, f"the flight did not finish within {args.timeout_s:g} s of wall time")
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    return summary
+
+
+def _print(summary: dict[str, Any]) -> None:
+    print(f"rehearsal {'PASSED' if summary['passed'] else 'FAILED'}  ({summary['run_dir']})")
+    for ph, st in summary["phases"].items():
+        print(
+            f"  {ph:8s} force error vs truth: max {st['force_error_max_n']:.3f} N  rms {st['force_error_rms_n']:.3f} N"
+            f"  mean {st['force_error_mean_n']:+.3f} N  ({st['samples']} samples)"
+        )
+    print(f"  contact {'LOST at %.2f s' % summary['contact_lost_at_s'] if summary['contact_lost'] else 'kept'}")
+    print(f"  max tilt {summary['max_tilt_deg']:.1f} deg, servo tracking max {summary['servo_tracking_max_us']} us")
+    print(
+        f"  loop {summary['loop_rate_hz']} Hz, overruns {summary['overruns']}, compute p50/p99 "
+        f"{summary['compute_p50_ms']}/{summary['compute_p99_ms']} ms, latency p50/p99 "
+        f"{summary['latency_p50_ms']}/{summary['latency_p99_ms']} ms"
+    )
+    print(f"  aborts: {summary['aborts'] or 'none'}")
+    g = summary.get("ground_station")
+    if g:
+        print(
+            f"  ground station (MAVSDK): modes {g['modes']}, armed seen {g['armed_seen']}, {g['attitude_samples']} attitude samples{' ERROR ' + g['error'] if g['error'] else ''}"
+        )
+    for w in summary["warnings"]:
+        print(f"  warning: {w}")
+    for f in summary["failures"]:
+        print(f"  failed: {f}")
+    print(f"  flight {summary['flight_time_s']} s simulated in {summary['wall_time_s']} s; log {summary['log']}")
+
+
+def main(args: argparse.Namespace) -> int:
+    summary = run(args)
+    if args.json:
+        print(json.dumps(summary, indent=2))
+    else:
+        _print(summary)
+    return 0 if summary["passed"] else 1
