@@ -59,6 +59,9 @@ MAV_CMD_DO_PAUSE_CONTINUE = 193
 MAV_CMD_USER_1 = 31010
 MSG_ATTITUDE, MSG_LOCAL_POSITION_NED, MSG_SYS_STATUS, MSG_SERVO_OUTPUT_RAW = 30, 32, 1, 36
 MAV_RESULT_ACCEPTED = 0
+TRACKED_PHASES = frozenset(
+    {Phase.APPROACH, Phase.CONTACT, Phase.RAMP, Phase.HOLD, Phase.RELEASE, Phase.RETRACT, Phase.HOVER}
+)
 
 EXIT_DONE = 0  # mission flown to the end
 EXIT_ABORTED = 3  # the mission was aborted (safety or operator) but ended in a safe state
@@ -120,6 +123,10 @@ class CompanionApp:
         self._link: MavlinkLink | None = None
         self._flog: FlightLog | None = None
         self._boot_ms = 0
+        self._tare_samples: list[float] = []
+        self._tare_n: float | None = None
+        self._cell_ratio = 1.0
+        self.servo_angle_rad: float | None = None  # last joint angle commanded
 
     # ---- entry -------------------------------------------------------------------------------------------
 
@@ -370,7 +377,15 @@ class CompanionApp:
                 and (age.vehicle_s is None or age.vehicle_s <= c.load_cell.max_age_s)
             ):
                 load_cell = float(lc.value.force_n)
-        fused = load_cell if load_cell is not None else est
+        if load_cell is not None and state is not None:
+            # the cell measures along the arm; the joint is held at the hold pose, so until the pitch reaches
+            # the hold pitch the arm is off -n by alpha: normal force ~ axial / cos(alpha) (friction neglected)
+            theta = state.euler_rad[1]
+            delta = self.servo_angle_rad if self.servo_angle_rad is not None else 0.0
+            arm = (math.cos(theta + delta), 0.0, -math.sin(theta + delta))
+            cos_alpha = -(arm[0] * self.normal[0] + arm[1] * self.normal[1] + arm[2] * self.normal[2])
+            load_cell = load_cell / cos_alpha if cos_alpha > 0.5 else None
+        fused = self._fuse(t_s, dt, est, load_cell)
 
         # safety, on what the previous cycle commanded and what this one sees
         att_age = tel.age_s(tm.ATTITUDE, now)
@@ -386,12 +401,9 @@ class CompanionApp:
         )
         pos_err = None
         out_prev = self._last_output
-        if out_prev is not None and phase in FLYING_PHASES and phase != Phase.ABORT:
-            pos_err = (
-                math.sqrt(sum(e * e for e in out_prev.position_error_m)) / c.control.contact_error_gain
-                if phase in CONTACT_PHASES
-                else math.sqrt(sum(e * e for e in out_prev.position_error_m))
-            )
+        # tracking is judged where it matters, near the target (take-off, transits and the return may lag)
+        if out_prev is not None and phase in TRACKED_PHASES:
+            pos_err = math.sqrt(sum(e * e for e in out_prev.position_error_m))
         verdict = self.supervisor.step(
             SafetyInputs(
                 t_s=t_s,
@@ -499,7 +511,8 @@ class CompanionApp:
                 self.calibration = res
                 self._event(
                     LogLevel.INFO,
-                    f"hover calibration: hover throttle {res.hover_throttle:.4f}, thrust scale {res.scale:.4f} ({res.samples} samples)",
+                    f"hover calibration: hover throttle {res.hover_throttle:.4f}, "
+                    f"thrust scale {res.scale:.4f} ({res.samples} samples)",
                 )
             elif isinstance(res, HoverCalibrationRefused):
                 self.failure = f"hover calibration refused: {res.reason}"
@@ -523,6 +536,7 @@ class CompanionApp:
 
         # servo
         sc = self.servo.command(now, mo.arm_joint_rad)
+        self.servo_angle_rad = sc.angle_rad
         if sc.send:
             self._servo_backend().write(sc.pwm_us)
             flog.write(
@@ -616,6 +630,34 @@ class CompanionApp:
             },
         )
         return mo.phase in (Phase.DONE, Phase.FAILED)
+
+    def _fuse(self, t_s: float, dt: float, est: float | None, load_cell: float | None) -> float | None:
+        """Contact force to fly on. Without a load cell: the thrust-and-attitude estimate. With one: tared off
+        contact (mean reading at standoff), then a complementary filter: the estimate for what is fast (it sees
+        the thrust as it is commanded, without the attitude loop's lag a direct load-cell loop would carry),
+        the cell for what is slow (the estimate's scale error from a mass error, SPEC section 5)."""
+        if load_cell is None:
+            return est
+        lcc = self.config.load_cell
+        phase = self.mission.phase
+        if phase in (Phase.GOTO_STANDOFF, Phase.APPROACH) and self._tare_n is None:
+            # off contact at standoff: the cell should read 0 (the arm's own weight is part of the tare)
+            if self.mission.phase_since_s is not None and t_s - self.mission.phase_since_s >= 1.0:
+                self._tare_samples.append(load_cell)
+                if len(self._tare_samples) * dt >= lcc.tare_s > 0.0:
+                    self._tare_n = sum(self._tare_samples) / len(self._tare_samples)
+                    self._event(LogLevel.INFO, f"load cell tared: {self._tare_n:+.3f} N at standoff")
+        cell = load_cell - (self._tare_n or 0.0)
+        if est is None:
+            return cell
+        # A mass error (after the hover calibration has put it into the thrust scale) makes the estimate off by
+        # a factor, real = est * m_true / m_configured (SPEC section 5): so the correction is a ratio, learned
+        # while pushing hard enough for the ratio to mean something, and constant through the ramp.
+        if phase in CONTACT_PHASES and est >= max(2.0, 0.2 * self.config.mission.force_n) and cell > 0.0:
+            k = min(1.0, dt / lcc.fusion_time_constant_s)
+            ratio = min(2.0, max(0.5, cell / est))
+            self._cell_ratio += (ratio - self._cell_ratio) * k
+        return est * self._cell_ratio
 
     def _servo_backend(self) -> Any:
         if not hasattr(self, "_backend"):

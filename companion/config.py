@@ -152,6 +152,16 @@ class LoadCellConfig:
     component: int = param(158, unit="-", min=1, max=255, doc="component id of the load-cell board")
     name: str = "TIPF"  # NAMED_VALUE_FLOAT name of the axial tip force (N, positive = pushing)
     max_age_s: float = param(0.1, unit="s", min=0.005, max=5.0, doc="older readings are not used")
+    fusion_time_constant_s: float = param(
+        1.5,
+        unit="s",
+        min=0.05,
+        max=60.0,
+        doc="the load cell corrects the thrust-and-attitude estimate's bias over this time (complementary filter)",
+    )
+    tare_s: float = param(
+        1.0, unit="s", min=0.0, max=30.0, doc="readings averaged off contact (at standoff) to tare the cell; 0 = off"
+    )
 
     def __post_init__(self) -> None:
         if not isinstance(self.enabled, bool):

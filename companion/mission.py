@@ -1,8 +1,10 @@
 """The contact task as a pure state machine (CONVENTIONS.md: PX4's Takeoff state machine is the model).
 
     WAIT_LINK -> PREFLIGHT -> ARM (rehearsal: arm + attitude mode) -> TAKEOFF -> CALIBRATE -> GOTO_STANDOFF
-    -> APPROACH -> CONTACT -> RAMP -> HOLD -> RELEASE -> RETRACT -> HOVER -> LAND -> DONE
-    any airborne phase -> ABORT (release the force, stow the arm, back off along the normal, hover)
+    -> APPROACH -> CONTACT -> RAMP -> HOLD -> RELEASE -> RETRACT -> HOVER -> RETURN -> LAND -> DONE
+    any airborne phase -> ABORT (release the force, stow the arm, back off along the normal, hover) -> RETURN
+    -> LAND -> DONE (RETURN flies level, at the current height, back above the take-off point: the ground below
+    a slope or beside a wall is no place to land)
     any phase before take-off -> FAILED (nothing flown)
 
 Without `takeoff` (an operator flies the vehicle up and engages), ARM waits for the vehicle to be armed, airborne
@@ -37,6 +39,7 @@ class Phase(enum.Enum):
     RELEASE = "release"
     RETRACT = "retract"
     HOVER = "hover"
+    RETURN = "return"
     LAND = "land"
     DONE = "done"
     ABORT = "abort"
@@ -54,6 +57,7 @@ FLYING_PHASES = frozenset(
         Phase.APPROACH,
         Phase.RETRACT,
         Phase.HOVER,
+        Phase.RETURN,
         Phase.ABORT,
         *CONTACT_PHASES,
     }
@@ -104,6 +108,7 @@ class MissionParams:
     )
     abort_backoff_m: float = param(0.5, unit="m", min=0.0, max=5.0, doc="abort: back off this far along n")
     abort_release_s: float = param(0.5, unit="s", min=0.05, max=5.0, doc="abort: force to 0 over this")
+    land_timeout_s: float = param(30.0, unit="s", min=5.0, max=600.0, doc="not disarmed after landing by then: fail")
     link_timeout_s: float = param(30.0, unit="s", min=1.0, max=600.0, doc="no autopilot heartbeat by then: fail")
 
     def __post_init__(self) -> None:
@@ -250,6 +255,7 @@ class Mission:
         self._segment: Segment | None = None
         self._hold_m: Vec3 | None = None  # where the vehicle holds (operator flow: where it was engaged)
         self._tip_m: Vec3 | None = None  # where the tip touched the target
+        self._home_m: Vec3 | None = None  # where the flight started (taken off or engaged): landing goes there
         self._contact_since_s: float | None = None
         self._settled_since_s: float | None = None
         self._force_at_phase_n = 0.0
@@ -326,6 +332,13 @@ class Mission:
         self._move(inp, (start[0] + b * n[0], start[1] + b * n[1], start[2] + b * n[2]), self.params.approach_speed_m_s)
         return self._abort_output(inp, f"abort in {before.value}: {cause}")
 
+    def _start_return(self, inp: MissionInputs, msg: str) -> MissionOutput:
+        self._enter(Phase.RETURN, inp.t_s)
+        here = inp.pos_m if inp.pos_m is not None else self._standoff()
+        home = self._home_m if self._home_m is not None else here
+        self._move(inp, (home[0], home[1], here[2]), self.params.transit_speed_m_s)
+        return self._out(self._follow(inp.t_s), self._stow, None, msg)
+
     def _abort_output(self, inp: MissionInputs, msg: str | None) -> MissionOutput:
         # Force released over abort_release_s while already backing off: the reference leaves the surface and
         # the loop returns to position control along n (no force pushed once out of contact). Then hover for
@@ -339,8 +352,7 @@ class Mission:
             and inp.t_s >= max(seg.end_s, self.phase_since_s or 0.0) + p.abort_release_s + p.hover_after_s
         ):
             self._force_ref_n = 0.0
-            self._enter(Phase.LAND, inp.t_s)
-            return self._out(None, self._stow, Action.LAND, f"abort ({self.abort_cause}): landing")
+            return self._start_return(inp, f"abort ({self.abort_cause}): returning to land")
         frac = 1.0 - _quintic(self._elapsed(inp.t_s) / p.abort_release_s)[0]
         self._force_ref_n = self._force_at_phase_n * frac
         if inp.pos_m is None:
@@ -387,6 +399,7 @@ class Mission:
             if p.takeoff and ready:
                 self._enter(Phase.TAKEOFF, t)
                 assert inp.pos_m is not None
+                self._home_m = inp.pos_m
                 so = self._standoff()
                 top = (inp.pos_m[0], inp.pos_m[1], so[2] + p.takeoff_height_m)
                 self._move(inp, top, p.transit_speed_m_s)
@@ -394,7 +407,7 @@ class Mission:
             if not p.takeoff and ready and inp.airborne:
                 self._enter(Phase.CALIBRATE, t)
                 assert inp.pos_m is not None
-                self._hold_m = inp.pos_m
+                self._hold_m = self._home_m = inp.pos_m
                 self._segment = Segment(t, inp.pos_m, inp.pos_m, 0.2)
                 return self._out(self._follow(t), self._stow, None, "engaged by the operator: calibrating")
             action = None
@@ -406,6 +419,10 @@ class Mission:
             if not inp.armed:
                 self._enter(Phase.DONE, t)
                 return self._out(None, self._stow, None, "landed and disarmed")
+            if self._elapsed(t) > p.land_timeout_s:
+                self.failure = f"not landed and disarmed within {p.land_timeout_s:g} s"
+                self._enter(Phase.FAILED, t)
+                return self._out(None, self._stow, None, self.failure)
             return self._out(None, self._stow, None, None)
 
         if not inp.armed:
@@ -506,9 +523,14 @@ class Mission:
 
         if ph == Phase.HOVER:
             if p.land_after and self._elapsed(t) >= p.hover_after_s:
+                return self._start_return(inp, "returning to land")
+            return self._out(self._follow(t), self._stow, None, None)
+
+        if ph == Phase.RETURN:
+            assert self._segment is not None
+            if self._arrived(inp, self._segment.end_m) or self._overdue(t):
                 self._enter(Phase.LAND, t)
-                self._action_sent = True
-                return self._out(None, self._stow, Action.LAND, "landing")
+                return self._out(None, self._stow, Action.LAND, "above the take-off point: landing")
             return self._out(self._follow(t), self._stow, None, None)
 
         raise AssertionError(f"unhandled phase {ph}")  # every Phase is handled above

@@ -124,7 +124,7 @@ def build_configs(
         "target": {"point_ned_m": point, "inclination_deg": args.slope_deg},
         "control": {"method": args.controller, "rate_hz": args.rate_hz},
         "mission": {"force_n": args.force_n, "ramp_s": args.ramp_s, "hold_s": args.hold_s, "takeoff": True},
-        "servo": {**servo_map, "angle_min_rad": -1.5, "angle_max_rad": 1.5},
+        "servo": {**servo_map, "angle_min_rad": -math.pi / 2.0, "angle_max_rad": math.pi / 2.0},
         "load_cell": {"enabled": bool(args.load_cell)},
         # in lockstep the simulation may pause while a process waits for the CPU: wall-time ages say nothing
         "safety": {"telemetry_stale_wall_s": 5.0 if lockstep else 0.3},
@@ -200,7 +200,7 @@ class GroundStation:
 
             async def mode() -> None:
                 async for m in tel.subscribe_flight_mode():
-                    name = str(m).split(".")[-1]
+                    name = getattr(m, "name", str(m))
                     if not self.modes or self.modes[-1] != name:
                         self.modes.append(name)
 
@@ -418,7 +418,8 @@ def _print(summary: dict[str, Any]) -> None:
             f"  {ph:8s} force error vs truth: max {st['force_error_max_n']:.3f} N  rms {st['force_error_rms_n']:.3f} N"
             f"  mean {st['force_error_mean_n']:+.3f} N  ({st['samples']} samples)"
         )
-    print(f"  contact {'LOST at %.2f s' % summary['contact_lost_at_s'] if summary['contact_lost'] else 'kept'}")
+    lost = summary["contact_lost_at_s"]
+    print(f"  contact {'kept' if lost is None else f'LOST at {lost:.2f} s'}")
     print(f"  max tilt {summary['max_tilt_deg']:.1f} deg, servo tracking max {summary['servo_tracking_max_us']} us")
     print(
         f"  loop {summary['loop_rate_hz']} Hz, overruns {summary['overruns']}, compute p50/p99 "

@@ -183,6 +183,7 @@ class FlightController:
             contact,
         )
         acc = _tangent(ref.acc_m_s2, n, contact)
+        err_seen = err
         if contact:
             # Pinned by friction, the centre can move only by swinging about the tip with the attitude: the
             # tangent loop then acts on a stiffer, kinematic plant, and a little more gain holds it better.
@@ -236,7 +237,7 @@ class FlightController:
             arm_joint_rad=arm,
             force_cmd_n=f_cmd,
             force_trim_n=self._trim_n,
-            position_error_m=err,
+            position_error_m=err_seen,
             channels=outs,  # type: ignore[arg-type]
             virtual_force_n=u,
             tilt_limited=tilt_limited,
