@@ -105,21 +105,24 @@ def bench_control_main(args: argparse.Namespace) -> int:
 
 
 def bench_sitl(sim_seconds: float) -> dict[str, Any]:
-    from sitl.loopback import Client, Flight, free_udp_port, sitl_process
+    from sitl.loopback import Client, Flight, LockstepPilot, free_udp_port, read_log, sitl_process
 
     port = free_udp_port()
-    with sitl_process(["--mavlink", f"udpin:127.0.0.1:{port}", "--lockstep", "--arming-settle-s", "0"], 1.0):
+    args = ["--mavlink", f"udpin:127.0.0.1:{port}", "--lockstep", "--arming-settle-s", "0", "--json"]
+    with sitl_process(args, 1.0) as proc:
         client = Client(port)
         try:
             client.heartbeat()
-            pilot = Flight(client)
-            if pilot.wait("HEARTBEAT") is None:
+            setup = Flight(client)  # the handshake, with its acks and waits, is not timed
+            if setup.wait("HEARTBEAT") is None:
                 raise RuntimeError("uam sitl did not answer")
             for msg_id, interval_us in ((30, 10000), (32, 20000), (36, 100000)):
                 client.set_interval(msg_id, interval_us)
             client.command(176, 1, 20)  # GUIDED_NOGPS
             client.mav.param_set_send(1, 1, b"GUID_OPTIONS", 8.0, 6)
             client.command(400, 1)  # arm
+            # the timed loop: a lean client (every frame decoded by pymavlink, one setpoint per ATTITUDE)
+            pilot = LockstepPilot(client)
             pilot.thrust = 0.5
             t0_sim, t0_wall = pilot.sim_s(), time.monotonic()
             pilot.run(3.0)  # spool-up and climb
@@ -129,7 +132,11 @@ def bench_sitl(sim_seconds: float) -> dict[str, Any]:
             airborne = pilot.alt_m > 0.5
         finally:
             client.close()
-    return {
+    # the SITL's own summary (printed as JSON when it stops): its time spent stepping, without waits
+    text = read_log(proc)
+    i = text.rfind("\n{\n")
+    summary = json.loads(text[i + 1 :]) if i >= 0 else None
+    res: dict[str, Any] = {
         "sim_time_s": sim,
         "wall_time_s": wall,
         "real_time_factor": sim / wall,
@@ -139,6 +146,14 @@ def bench_sitl(sim_seconds: float) -> dict[str, Any]:
         "goal_real_time_factor": 20.0,
         "goal_met": sim / wall >= 20.0,
     }
+    if summary is not None and summary["physics_steps"] > 0:
+        # the in-process cost per physics step (flight controller, physics, encoding, sending), averaged over
+        # the SITL's whole run, and the share of the timed wall time it accounts for; the rest is messaging
+        # (the SITL's receive and decode, the client's decode and send, the wake-ups between them)
+        step_us = 1e6 * summary["step_wall_s"] / summary["physics_steps"]
+        res["sitl_step_us"] = step_us
+        res["sitl_step_share"] = step_us * 1e-6 * (sim * 1000.0) / wall
+    return res
 
 
 def bench_sitl_main(args: argparse.Namespace) -> int:
@@ -158,4 +173,10 @@ def bench_sitl_main(args: argparse.Namespace) -> int:
             f"(goal >= {res['goal_real_time_factor']:.0f}x: {'met' if res['goal_met'] else 'MISSED'}); "
             f"vehicle {'airborne' if res['airborne'] else 'NOT airborne'}"
         )
+        if "sitl_step_us" in res:
+            print(
+                f"  uam sitl in-process: {res['sitl_step_us']:.1f} us per 1 ms physics step (flight controller, "
+                f"physics, encoding, sending): {100.0 * res['sitl_step_share']:.0f} % of the wall time, the rest "
+                "is messaging"
+            )
     return 0

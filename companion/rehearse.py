@@ -429,8 +429,10 @@ def _print(summary: dict[str, Any]) -> None:
     print(f"  aborts: {summary['aborts'] or 'none'}")
     g = summary.get("ground_station")
     if g:
+        err = f", ERROR {g['error']}" if g["error"] else ""
         print(
-            f"  ground station (MAVSDK): modes {g['modes']}, armed seen {g['armed_seen']}, {g['attitude_samples']} attitude samples{' ERROR ' + g['error'] if g['error'] else ''}"
+            f"  ground station (MAVSDK): modes {g['modes']}, armed seen {g['armed_seen']}, "
+            f"{g['attitude_samples']} attitude samples{err}"
         )
     for w in summary["warnings"]:
         print(f"  warning: {w}")

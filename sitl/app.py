@@ -157,6 +157,7 @@ def summary_dict(summary: RunSummary) -> dict[str, Any]:
         "wall_time_s": summary.wall_time_s,
         "real_time_factor": summary.real_time_factor,
         "physics_steps": summary.physics_steps,
+        "step_wall_s": summary.step_wall_s,
         "crashed": summary.crashed,
         "crash_reason": summary.crash_reason,
         "links": {

@@ -188,3 +188,67 @@ class Flight:
 
     def messages(self, mtype: str, since_s: float = 0.0) -> list[tuple[float, Any]]:
         return [(t, m) for t, m in self.log if m.get_type() == mtype and t >= since_s]
+
+
+class LockstepPilot:
+    """The benchmark's pilot: the loop of `Flight.run` without its bookkeeping, as a lean companion runs it.
+
+    Every datagram is read straight from the socket and every frame in it decoded by pymavlink's parser
+    (no mavutil message table, copies or per-message select); one SET_ATTITUDE_TARGET goes out per ATTITUDE
+    received, holding `q` and `thrust`, and one per 50 ms of wall silence (so a stalled SITL is re-prompted,
+    as `Flight` does). It keeps only what the climb-rate loop and the benchmark read."""
+
+    def __init__(self, client: Client) -> None:
+        self.c = client
+        self.q = [1.0, 0.0, 0.0, 0.0]
+        self.thrust = 0.0
+        self.alt_m = 0.0
+        self.vz_up = 0.0
+        self.messages = 0  # frames decoded
+        self._sock = client.conn.port
+        self._mav = client.mav
+
+    def sim_s(self) -> float:
+        return self.c.last_boot_ms / 1000.0
+
+    def _send(self) -> None:
+        self._mav.set_attitude_target_send(self.c.last_boot_ms, 1, 1, 7, self.q, 0.0, 0.0, 0.0, self.thrust)
+
+    def run(self, sim_s: float, hold_climb_m_s: float | None = None, hover: float = 0.37) -> None:
+        """Fly `sim_s` of simulation time (at most 60 s of wall time), with `Flight.run`'s climb-rate loop."""
+        c, mav, sock = self.c, self._mav, self._sock
+        end = self.sim_s() + sim_s
+        wall_end = time.monotonic() + 60.0
+        frames = mav.parse_buffer(b"") or []  # what the mavutil connection left buffered
+        blocking = sock.gettimeout()
+        sock.settimeout(0.05)  # a blocking read with a timeout: one system call per datagram
+        try:
+            while c.last_boot_ms / 1000.0 < end and time.monotonic() < wall_end:
+                if not frames:
+                    try:
+                        data = sock.recv(65536)
+                    except TimeoutError:
+                        self._send()
+                        continue
+                    frames = mav.parse_buffer(data) or []
+                self._handle(frames, hold_climb_m_s, hover)
+                frames = []
+        finally:
+            sock.settimeout(blocking)
+
+    def _handle(self, frames: list[Any], hold_climb_m_s: float | None, hover: float) -> None:
+        c = self.c
+        for msg in frames:
+            self.messages += 1
+            t = msg.get_type()
+            boot_ms = getattr(msg, "time_boot_ms", None)
+            if boot_ms is not None and boot_ms > c.last_boot_ms:
+                c.last_boot_ms = int(boot_ms)
+            if t == "ATTITUDE":
+                if hold_climb_m_s is not None:  # a P loop on climb rate, as the reference client flew
+                    self.thrust = min(0.8, max(0.1, hover + 0.15 * (hold_climb_m_s - self.vz_up)))
+                self._send()
+            elif t == "LOCAL_POSITION_NED":
+                self.alt_m, self.vz_up = -msg.z, -msg.vz
+            elif t == "STATUSTEXT":
+                c.statustexts.append(msg.text)

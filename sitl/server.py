@@ -2,7 +2,7 @@
 
 Time is simulation time everywhere (message time fields, timeouts). It advances in one of two ways:
 - paced: simulation time runs at `speedup` times wall time (1 = real time);
-- lockstep: one control period of simulation time per SET_ATTITUDE_TARGET accepted, so a client that
+- lockstep: one control period of simulation time per SET_ATTITUDE_TARGET received, so a client that
   answers every telemetry sample with one setpoint gets identical results run after run; if no setpoint
   arrives for `lockstep_guard_s` of wall time the clock advances one period anyway (no deadlock while a
   client starts, stalls or dies).
@@ -46,6 +46,7 @@ class FlavourLike(Protocol):
 
     def add_link(self, link: int) -> None: ...
     def handle_message(self, now_s: float, msg: Any, link: int) -> list[Any]: ...
+    # world: the true state, or a function returning it (called only when the flavour reads it)
     def tick(self, now_s: float, world: Any, attitude: Any, position: Any, load_cell: Any) -> Any: ...
     def setpoint_received(self) -> bool: ...
 
@@ -54,7 +55,7 @@ class FlavourLike(Protocol):
 class ClockConfig:
     lockstep: bool = False
     speedup: float = 1.0
-    control_period_s: float = 0.01  # lockstep: simulation time per accepted setpoint
+    control_period_s: float = 0.01  # lockstep: simulation time per received setpoint
     lockstep_guard_s: float = 0.2  # lockstep: wall time without a setpoint before time moves anyway
     duration_s: float | None = None  # simulation time to run, None = until stopped
 
@@ -77,6 +78,9 @@ class RunSummary:
     links: dict[str, LinkStats]
     crashed: bool
     crash_reason: str | None
+    # wall time spent advancing the simulation (flight controller, physics, encoding and sending), without
+    # the waits for input: the in-process cost, for comparing with the real-time factor over the wire
+    step_wall_s: float = 0.0
 
     @property
     def real_time_factor(self) -> float:
@@ -103,6 +107,7 @@ class SitlServer:
         self.sim_time_s = 0.0
         self.physics_steps = 0
         self._stop = False
+        self.step_wall_s = 0.0  # see RunSummary.step_wall_s
         self._links: list[Endpoint] = []
         try:
             for i, spec in enumerate(endpoints):
@@ -116,7 +121,6 @@ class SitlServer:
         self._logged_bad = [0] * len(self._links)
         self._last = None  # last TickOutput
         self._setpoints_pending = 0
-        self._batching = False
         cfg = getattr(flavour, "config", None)
         self._own_components = {1} | (
             {cfg.ground_truth_component, cfg.load_cell_component} if cfg is not None else set()
@@ -146,27 +150,31 @@ class SitlServer:
         """Tick the flight controller, send what it emitted, advance the physics one step."""
         world = self.world
         now = self.sim_time_s
+        # the state as a function: the flavour builds it only on the steps that read it
         out = self.flavour.tick(
-            now, world.state(), world.attitude_sample(), world.position_sample(), world.load_cell_sample()
+            now, world.state, world.attitude_sample(), world.position_sample(), world.load_cell_sample()
         )
-        self._send(out.outgoing)
+        if out.outgoing:  # most steps send nothing
+            self._send(out.outgoing)
+            # A step's frames leave together, as soon as the step has produced them (UDP: one datagram).
+            # Sending before the physics step (not at the end of a lockstep period) lets the client decode
+            # and answer while the rest of the period is computed: on two cores the messaging overlaps the
+            # simulation. The setpoint it sends is handled after the period either way (lockstep semantics).
+            self.flush()
         world.step(out.motor_pwm_us, out.servo_angle_cmd_rad)
         self.physics_steps += 1
         self.sim_time_s = self.physics_steps * world.physics_step_s
         self._last = out
-        if not self._batching:
-            self.flush()
 
     def advance(self, duration_s: float) -> None:
-        """Several steps; what they send leaves together at the end (lockstep: one datagram per period)."""
+        """Several steps (lockstep: one control period); each step's messages leave when it produced them."""
         n = max(1, round(duration_s / self.world.physics_step_s))
-        self._batching = True
+        t0 = time.perf_counter()
         try:
             for _ in range(n):
                 self.step()
         finally:
-            self._batching = False
-            self.flush()
+            self.step_wall_s += time.perf_counter() - t0
 
     def flush(self) -> None:
         for ep in self._links:
@@ -263,8 +271,10 @@ class SitlServer:
                     n = min(int(behind / step_s), 20)
                     if end is not None:
                         n = min(n, max(1, round((end - self.sim_time_s) / step_s)))
+                    t0 = time.perf_counter()
                     for _ in range(n):
                         self.step()
+                    self.step_wall_s += time.perf_counter() - t0
                     self.poll(0.0)
                 else:
                     self.poll(min(0.002, (step_s - behind) / clock.speedup))
@@ -276,6 +286,7 @@ class SitlServer:
             {str(ep.spec): ep.stats for ep in self._links},
             bool(getattr(state, "crashed", False)),
             getattr(state, "crash_reason", None),
+            self.step_wall_s,
         )
 
     @property

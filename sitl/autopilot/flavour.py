@@ -22,7 +22,7 @@ import collections
 import dataclasses
 import math
 import operator
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from typing import ClassVar, Protocol
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
@@ -314,6 +314,7 @@ class Flavour:
         self._streams = StreamScheduler(default_intervals_us)
         self._links: list[int] = []
         self._param_queues: dict[int, collections.deque[int]] = {}
+        self._params_queued = False  # some link's queue is not empty
         self._now_us = 0
         self._last_tick_s: float | None = None  # last main-loop run
         self._next_loop_us: int | None = None
@@ -353,7 +354,7 @@ class Flavour:
             self._param_queues[link] = collections.deque()
 
     def setpoint_received(self) -> bool:
-        """True once per accepted SET_ATTITUDE_TARGET since the last call (lockstep pacing)."""
+        """True once per SET_ATTITUDE_TARGET received since the last call, accepted or not (lockstep pacing)."""
         flag, self._setpoint_flag = self._setpoint_flag, False
         return flag
 
@@ -368,8 +369,10 @@ class Flavour:
             self.add_link(link)
         t = msg.get_type()
         if t == "SET_ATTITUDE_TARGET":  # first: by far the most frequent
-            if self._attitude_target_message(now_s, msg):
-                self._setpoint_flag = True
+            # Lockstep pays one period for every setpoint received, taken or not: a companion streams them
+            # before the autopilot is in a mode that takes them (and while it lands), and time must move then.
+            self._attitude_target_message(now_s, msg)
+            self._setpoint_flag = True
             return []
         if t == "COMMAND_LONG":
             p = (msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6, msg.param7)
@@ -381,6 +384,7 @@ class Flavour:
             return self._set_mode_message(msg, link)
         if t == "PARAM_REQUEST_LIST":
             self._param_queues[link].extend(range(self.params.count))
+            self._params_queued = True  # `_send_queued_params` clears it once every queue is empty
             return []
         if t == "PARAM_REQUEST_READ":
             pv = self.params.by_index(msg.param_index) if msg.param_index >= 0 else self.params.by_name(msg.param_id)
@@ -396,12 +400,16 @@ class Flavour:
     def tick(
         self,
         now_s: float,
-        world: WorldState,
+        world: WorldState | Callable[[], WorldState],
         attitude: AttitudeSample,
         position: PositionSample,
         load_cell: LoadCellSample | None,
     ) -> TickOutput:
-        """Advance the emulation to `now_s` (called every physics step) and return what it sends and outputs."""
+        """Advance the emulation to `now_s` (called every physics step) and return what it sends and outputs.
+
+        `world` is the true state, or a function returning it (e.g. `World.state`): it is then called only on
+        the steps that read the state (main-loop runs, ground-truth messages), which the server's hot path
+        uses so that the 1 kHz step does not build a WorldState the 400 Hz loop and the 100 Hz rig never see."""
         now_us = round(now_s * 1e6)
         if now_us > self._now_us:
             self._now_us = now_us
@@ -413,7 +421,7 @@ class Flavour:
         if next_loop_us is None or now_us >= next_loop_us:
             dt = 0.0 if self._last_tick_s is None else min(max(now_s - self._last_tick_s, 0.0), _TICK_DT_MAX_S)
             self._last_tick_s = now_s
-            self._update(dt, now_s, world, out)
+            self._update(dt, now_s, world() if callable(world) else world, out)
             self._update_battery(dt)
             nxt = now_us if next_loop_us is None else next_loop_us
             while nxt <= now_us:
@@ -421,25 +429,41 @@ class Flavour:
             self._next_loop_us = nxt
         self._periodic(now_s, out)
         t_us = self._now_us
-        for link, msg_id in self._streams.due(t_us):
-            msg = self._build(msg_id)
-            if msg is not None:
-                out.append(Outgoing(msg, self.component_id, link))
+        # Between main-loop runs most steps send nothing: each source is checked against its next due time
+        # inline, so a quiet step costs a few comparisons and returns the previous (unchanged) output.
+        streams = self._streams
+        due = streams.next_due_us
+        if due is not None and t_us >= due:
+            for link, msg_id in streams.due(t_us):
+                msg = self._build(msg_id)
+                if msg is not None:
+                    out.append(Outgoing(msg, self.component_id, link))
+        if self._params_queued:
+            self._send_queued_params(out)
+        rig = self._truth
+        if t_us >= rig.next_due_us:
+            component = rig.component
+            out.extend(Outgoing(m, component) for m in rig.tick(t_us, world() if callable(world) else world))
+        if load_cell is not None:  # a fitted load cell (None: the board does not exist on the bus)
+            cell = self._load_cell.tick(t_us, load_cell)
+            if cell:
+                component = self._load_cell.component
+                out.extend(Outgoing(m, component) for m in cell)
+        if not out and not self._servo_dirty and self._motor_pwm is self._out_motor_pwm:
+            idle = self._idle_output
+            if idle is not None:
+                return idle  # nothing sent, outputs held: the previous idle output (never mutated)
+        return self._tick_output(out)
+
+    def _send_queued_params(self, out: list[Outgoing]) -> None:
+        """PARAM_VALUEs of a PARAM_REQUEST_LIST, PARAM_SEND_PER_TICK per link per step."""
         for link, queue in self._param_queues.items():
             if queue:
                 for _ in range(min(self.PARAM_SEND_PER_TICK, len(queue))):
                     pv = self.params.by_index(queue.popleft())
                     if pv is not None:
                         out.append(Outgoing(self._param_value(pv, by_name=False), 1, link))
-        truth = self._truth.tick(t_us, world)
-        if truth:
-            component = self._truth.component
-            out.extend(Outgoing(m, component) for m in truth)
-        cell = self._load_cell.tick(t_us, load_cell)
-        if cell:
-            component = self._load_cell.component
-            out.extend(Outgoing(m, component) for m in cell)
-        return self._tick_output(out)
+        self._params_queued = any(self._param_queues.values())
 
     def _tick_output(self, out: list[Outgoing]) -> TickOutput:
         """The tick's TickOutput; the servo map and (when nothing is sent) the object itself are reused while the
@@ -453,6 +477,8 @@ class Flavour:
                 self._out_angle_rad = arm.angle_rad(self._servo_pwm.get(arm.servo, 0))
                 self._servo_dirty = False
             self._out_motor_pwm, self._out_servo, self._idle_output = motor, servo, None
+        else:
+            self._out_motor_pwm = motor  # equal values: adopt the new tuple so `tick`'s identity check holds
         if out:
             return TickOutput(out, motor, self._out_angle_rad, self._out_servo)
         if self._idle_output is None:

@@ -22,7 +22,7 @@ DEFAULT = 0
 class StreamScheduler:
     """Which (link, message id) pairs are due at a given time."""
 
-    __slots__ = ("_defaults", "_next_due_us", "_streams")
+    __slots__ = ("_defaults", "_streams", "next_due_us")
 
     def __init__(self, default_intervals_us: Mapping[int, int]) -> None:
         for msg_id, interval in default_intervals_us.items():
@@ -31,7 +31,8 @@ class StreamScheduler:
         self._defaults = dict(default_intervals_us)
         # link -> message id -> [interval_us, next_due_us], each link's dict kept in message-id order
         self._streams: dict[int, dict[int, list[int]]] = {}
-        self._next_due_us: int | None = None  # earliest next_due_us of all streams (None = no stream)
+        # earliest due time of all streams (None = no stream): read by callers to skip `due` on quiet steps
+        self.next_due_us: int | None = None
 
     def add_link(self, link: int, now_us: int) -> None:
         """A new client endpoint: it gets the default streams (no-op if the link exists)."""
@@ -64,7 +65,7 @@ class StreamScheduler:
         self._update_next_due()
 
     def _update_next_due(self) -> None:
-        self._next_due_us = min(
+        self.next_due_us = min(
             (entry[1] for streams in self._streams.values() for entry in streams.values()), default=None
         )
 
@@ -76,7 +77,7 @@ class StreamScheduler:
     def due(self, now_us: int) -> list[tuple[int, int]]:
         """(link, message id) pairs to send now, advancing their schedule; ordered by link, then message id."""
         out: list[tuple[int, int]] = []
-        if self._next_due_us is None or now_us < self._next_due_us:
+        if self.next_due_us is None or now_us < self.next_due_us:
             return out  # the common case: nothing due this tick
         for link, streams in self._streams.items():
             for msg_id, entry in streams.items():

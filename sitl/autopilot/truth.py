@@ -32,7 +32,7 @@ def _heartbeat() -> mavlink.MAVLink_message:
 class GroundTruthPublisher:
     """CFORCE / CPEN / CFN / CSLIP at a fixed sim-time rate from `component`."""
 
-    __slots__ = ("_interval_us", "_next_hb_us", "_next_us", "component")
+    __slots__ = ("_interval_us", "_next_hb_us", "_next_us", "component", "next_due_us")
 
     def __init__(self, component: int, rate_hz: float) -> None:
         if not 1.0 <= rate_hz <= 1000.0:
@@ -41,6 +41,9 @@ class GroundTruthPublisher:
         self._interval_us = round(1e6 / rate_hz)
         self._next_us = self._interval_us
         self._next_hb_us = HEARTBEAT_INTERVAL_US
+        # sim time (us) of the next message: `tick` sends nothing before it, so a caller may skip the call
+        # (and building the state it needs) until then
+        self.next_due_us = min(self._next_us, self._next_hb_us)
 
     def tick(self, now_us: int, world: WorldState) -> list[mavlink.MAVLink_message]:
         """Messages due at `now_us` (the caller sends them from `component` to every link)."""
@@ -64,6 +67,7 @@ class GroundTruthPublisher:
             self._next_us += self._interval_us
             if self._next_us <= now_us:
                 self._next_us = now_us + self._interval_us
+        self.next_due_us = min(self._next_us, self._next_hb_us)
         return out
 
 

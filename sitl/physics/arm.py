@@ -57,6 +57,10 @@ class ArmServo:
 
     def update(self, angle_cmd_rad: float) -> None:
         """Advance one step towards `angle_cmd_rad` (a NaN command holds the angle)."""
+        if angle_cmd_rad == self.angle_rad and self.rate_rad_s == 0.0:
+            # at rest on its command (most of the time): the lag and the limits below leave it there exactly
+            self.accel_rad_s2 = 0.0
+            return
         lo, hi, dt, rate_max, angle = self._lo, self._hi, self._dt, self._rate_max, self.angle_rad
         cmd = angle if angle_cmd_rad != angle_cmd_rad else min(max(angle_cmd_rad, lo), hi)
         target = cmd + (angle - cmd) * self._decay

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import collections
 import math
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -95,10 +96,18 @@ class Sensors:
         """Sample whatever is due at `t_s` from the true state, then deliver what has arrived.
 
         `axial_force_n` is only read when the load cell is due (pass None when it is not fitted)."""
+        self.update_from_state(t_s, [*pos, *vel, *q, *omega], axial_force_n)
+
+    def update_from_state(self, t_s: float, s: Sequence[float], axial_force_n: float | None = None) -> None:
+        """`update` from the rigid body's state vector `s` (NED position, NED velocity, q_wxyz, FRD rates): its
+        parts are read only when a channel samples (attitude at 400 Hz, position at 100 Hz by default), so the
+        1 kHz physics step builds no tuples in between."""
         p = self._p
         att = self._att
         due_t = t_s + _EPS_S  # `_Channel.due`, inlined: compared with each channel's next sample time
         if due_t >= att.next_s:
+            q = (s[6], s[7], s[8], s[9])
+            omega = (s[10], s[11], s[12])
             n = self._n_att
             sa = p.attitude_noise_rad
             ex, ey, ez = sa * n.next(), sa * n.next(), sa * n.next()
@@ -120,6 +129,8 @@ class Sensors:
             att.deliver(t_s)
         ps = self._pos
         if due_t >= ps.next_s:
+            pos = (s[0], s[1], s[2])
+            vel = (s[3], s[4], s[5])
             n = self._n_pos
             sp, sv = p.position_noise_m, p.velocity_noise_m_s
             pm = (pos[0] + sp * n.next(), pos[1] + sp * n.next(), pos[2] + sp * n.next())

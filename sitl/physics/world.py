@@ -24,12 +24,12 @@ import numpy as np
 
 from companion.control.frames import quat_from_euler
 from companion.control.params import param, validate
-from sitl.physics.arm import ArmServo, joint_reaction_torque_y, tip_position_frd, tip_velocity_frd
+from sitl.physics.arm import ArmServo, tip_position_frd, tip_velocity_frd
 from sitl.physics.contact import NO_CONTACT, FrictionPoint, PointContact, TargetParams
 from sitl.physics.environment import Environment, FanParams, PaperDisturbanceParams, WindParams
 from sitl.physics.presets import Preset, as_vec3, check_bool
 from sitl.physics.rigid_body import rk4_step
-from sitl.physics.rotors import MOTOR_DIRECTIONS_FRD, Rotors, rotor_body_torque
+from sitl.physics.rotors import MOTOR_DIRECTIONS_FRD, MOTOR_SPIN_CCW, Rotors
 from sitl.physics.sensors import Sensors
 from sitl.physics.types import AttitudeSample, ContactState, LoadCellSample, PositionSample, Vec3, WorldState
 
@@ -106,6 +106,13 @@ class World:
         )
         self._motor_arm = preset.rotors.motor_arm_m
         self._k_yaw = preset.rotors.motor_yaw_torque_per_thrust_m
+        # rotor_body_torque's per-motor factors: L dx (pitch), L dy (roll), spin * k_yaw (yaw)
+        la = self._motor_arm
+        self._rotor_torque_factors = (
+            tuple(la * dx for dx, _ in MOTOR_DIRECTIONS_FRD),
+            tuple(la * dy for _, dy in MOTOR_DIRECTIONS_FRD),
+            tuple(c * self._k_yaw for c in MOTOR_SPIN_CCW),
+        )
         self.rotors = Rotors(
             preset.rotors,
             preset.rotors.motor_thrust_max_n * (1.0 + scenario.thrust_error_fraction),
@@ -228,9 +235,15 @@ class World:
     # ------------------------------------------------------------------ per-step inputs
     def _hold_inputs(self) -> None:
         """Inputs held over the coming step: thrust, rotor torque, arm geometry and reaction, active contacts."""
-        th = self.rotors.thrusts_n
-        self._thrust_total = th[0] + th[1] + th[2] + th[3]
-        self._rotor_torque = rotor_body_torque(th, self._motor_arm, self._k_yaw)
+        t1, t2, t3, t4 = self.rotors.thrusts_n
+        self._thrust_total = t1 + t2 + t3 + t4
+        # rotor_body_torque(thrusts, motor_arm, k_yaw) with its per-motor factors taken once (same arithmetic)
+        (ax1, ax2, ax3, ax4), (ay1, ay2, ay3, ay4), (az1, az2, az3, az4) = self._rotor_torque_factors
+        self._rotor_torque = (
+            0.0 - ay1 * t1 - ay2 * t2 - ay3 * t3 - ay4 * t4,
+            0.0 + ax1 * t1 + ax2 * t2 + ax3 * t3 + ax4 * t4,
+            0.0 + az1 * t1 + az2 * t2 + az3 * t3 + az4 * t4,
+        )
         sv = self.servo
         angle, rate = sv.angle_rad, sv.rate_rad_s
         # the arm geometry changes only while the servo moves (it rests at its command most of the time)
@@ -238,7 +251,7 @@ class World:
             self._tip_b = tip_position_frd(angle, self._arm_len, self._arm_off)
             self._tip_rate_b = tip_velocity_frd(angle, rate, self._arm_len)
             self._tip_for = (angle, rate)
-        self._joint_torque = joint_reaction_torque_y(self._arm_inertia, sv.accel_rad_s2)
+        self._joint_torque = self._arm_inertia * sv.accel_rad_s2  # joint_reaction_torque_y, inlined
         s = self._s
         tgt = self._target
         self._tip_active = tgt is not None and tgt.signed_distance(s[0], s[1], s[2]) < (
@@ -566,16 +579,8 @@ class World:
         self._step_count += 1
         self._time_s = t = self._step_count * self.physics_step_s
         self._state = None  # the state has moved on
-        s = self._s
         sensors = self.sensors
-        sensors.update(
-            t,
-            (s[6], s[7], s[8], s[9]),
-            (s[10], s[11], s[12]),
-            (s[0], s[1], s[2]),
-            (s[3], s[4], s[5]),
-            self._axial_force() if sensors.load_cell_due(t) else None,
-        )
+        sensors.update_from_state(t, self._s, self._axial_force() if sensors.load_cell_due(t) else None)
 
     @property
     def time_s(self) -> float:
