@@ -210,8 +210,10 @@ def test_non_unit_quaternion_ignored_and_timeout_not_refreshed() -> None:
     s.run(0.6, pitch_q2, 0.5)  # past t_last + GUID_TIMEOUT although |q| = 2 messages kept coming
     assert s.f._fallback.active and s.t - t_last > 3.0
     s.f.setpoint_received()  # clear the flag
+    # lockstep pays a period for every setpoint received, taken or not; the ignored one does not refresh the timeout
     s.setpoint(pitch_q2, 0.5)
-    assert not s.f.setpoint_received()
+    assert s.f.setpoint_received() and not s.f.setpoint_received()
+    assert s.f._fallback.active
     s.setpoint((1, 0, 0, 0), 0.5)
     assert s.f.setpoint_received() and not s.f.setpoint_received()
 
