@@ -6,9 +6,9 @@
     FlightLog (MCAP, its own thread) listens at both edges of the link and takes every cycle's record.
 
 The loop runs on each ATTITUDE sample (or on a timer with `control.trigger: fixed`); when no sample arrives
-within two periods it runs anyway on what it has, so a stalled stream is seen as stale telemetry, not as a
-frozen loop. Autopilot procedures (streams, preflight, mode, arming, landing) run as their own task and never
-block the loop. SIGINT/SIGTERM (or COMMAND_LONG MAV_CMD_DO_PAUSE_CONTINUE with param1 = 0, or MAV_CMD_USER_1,
+within `control.deadline_periods` periods it runs anyway on what it has, so a stalled stream is seen as stale
+telemetry, not as a frozen loop. Autopilot procedures (streams, preflight, mode, arming, landing) run as their
+own task and never block the loop. SIGINT/SIGTERM (or COMMAND_LONG MAV_CMD_DO_PAUSE_CONTINUE with param1 = 0, or MAV_CMD_USER_1,
 addressed to the companion) is an operator abort: release, back off, hover, land; a second signal ends the
 program at once (the flight controller's own setpoint timeout then takes over).
 """
@@ -290,7 +290,10 @@ class CompanionApp:
         while not self._stop.is_set():
             if c.trigger == "attitude":
                 try:
-                    await asyncio.wait_for(self._attitude_event.wait(), timeout=2.0 * period)
+                    # before the first sample (streams not yet requested) the loop idles at its nominal rate
+                    streaming = self.telemetry.latest(tm.ATTITUDE) is not None
+                    deadline = c.deadline_periods * period if streaming else period
+                    await asyncio.wait_for(self._attitude_event.wait(), timeout=deadline)
                     fresh = True
                 except TimeoutError:
                     fresh = False
@@ -535,7 +538,7 @@ class CompanionApp:
             self.stats.latency_s.append(latency)
 
         # servo
-        sc = self.servo.command(now, mo.arm_joint_rad)
+        sc = self.servo.command(t_s, mo.arm_joint_rad)  # vehicle time: rate limits repeat run after run
         self.servo_angle_rad = sc.angle_rad
         if sc.send:
             self._servo_backend().write(sc.pwm_us)

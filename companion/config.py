@@ -115,7 +115,14 @@ class AutopilotConfig:
 class ControlConfig:
     method: str = "rbfnn"  # rbfnn (NGFTSMC + adaptive RBF equivalent control) | ngftsmc (model-based)
     rate_hz: float = param(100.0, unit="Hz", min=50.0, max=250.0, doc="control rate (= ATTITUDE rate, or fixed)")
-    trigger: str = "attitude"  # attitude: one cycle per ATTITUDE sample (deadline 2 periods) | fixed: a timer
+    trigger: str = "attitude"  # attitude: one cycle per ATTITUDE sample (or at the deadline) | fixed: a timer
+    deadline_periods: float = param(
+        2.0,
+        unit="periods",
+        min=1.2,
+        max=100.0,
+        doc="trigger attitude: no sample this long (wall time) -> run the cycle anyway, on stale data",
+    )
     tilt_max_deg: float = param(40.0, unit="deg", min=5.0, max=70.0, doc="largest commanded tilt of the thrust")
     force_trim_gain_1_s: float = param(
         4.0, unit="1/s", min=0.0, max=20.0, doc="integral gain of the force trim on the measured force error"

@@ -371,6 +371,17 @@ class Mission:
             self.phase_since_s = t
         if self.phase in (Phase.DONE, Phase.FAILED):
             return self._out(None, self._stow, None, None)
+        if (
+            self.abort_cause is not None
+            and self.phase not in (Phase.LAND,)
+            and (not inp.armed or not inp.attitude_mode)
+        ):
+            # already aborted and the flight controller has the vehicle (disarmed, or its own failsafe / a pilot
+            # took it out of the attitude mode): nothing left for the companion to fly
+            why = "disarmed" if not inp.armed else "the autopilot left the attitude mode"
+            self.failure = f"{why} during the abort ({self.phase.value}): the flight controller has the vehicle"
+            self._enter(Phase.FAILED, t)
+            return self._out(None, self._stow, None, self.failure)
         if self.phase == Phase.ABORT:
             return self._abort_output(inp, None)
         if self.abort_cause is None:  # once aborted (now landing), later causes change nothing

@@ -68,6 +68,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-gcs", action="store_true", help="no MAVSDK ground station")
     p.add_argument("--sitl-extra", type=str, default=None, help=argparse.SUPPRESS)  # tests: YAML merged into sitl.yaml
     p.add_argument("--companion-extra", type=str, default=None, help=argparse.SUPPRESS)  # tests: merged into companion
+    # tests: fixed loopback ports instead of free ones (e.g. a proxy between the companion and the SITL)
+    p.add_argument("--companion-port", type=int, default=None, help=argparse.SUPPRESS)
+    p.add_argument("--gcs-port", type=int, default=None, help=argparse.SUPPRESS)
 
 
 def _free_udp_port() -> int:
@@ -122,7 +125,9 @@ def build_configs(
         "autopilot": {"flavor": args.flavor, "attitude_rate_hz": args.rate_hz},
         "vehicle": {"mass_kg": 1.8},
         "target": {"point_ned_m": point, "inclination_deg": args.slope_deg},
-        "control": {"method": args.controller, "rate_hz": args.rate_hz},
+        # lockstep: a deadline cycle would send an extra setpoint and buy an extra period, so results would
+        # depend on the machine's load; the SITL's own 0.2 s guard keeps time moving instead
+        "control": {"method": args.controller, "rate_hz": args.rate_hz, "deadline_periods": 50.0 if lockstep else 2.0},
         "mission": {"force_n": args.force_n, "ramp_s": args.ramp_s, "hold_s": args.hold_s, "takeoff": True},
         "servo": {**servo_map, "angle_min_rad": -math.pi / 2.0, "angle_max_rad": math.pi / 2.0},
         "load_cell": {"enabled": bool(args.load_cell)},
@@ -371,7 +376,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     log_path = out / "flight.mcap"
     if log_path.exists():
         raise SystemExit(f"uam rehearse: {log_path} exists; choose another --out")
-    companion_port, gcs_port = _free_udp_port(), _free_udp_port()
+    companion_port = args.companion_port if args.companion_port is not None else _free_udp_port()
+    gcs_port = args.gcs_port if args.gcs_port is not None else _free_udp_port()
     sitl_cfg, comp_cfg = build_configs(args, companion_port, gcs_port)
     (out / "sitl.yaml").write_text(yaml.safe_dump(sitl_cfg, sort_keys=False))
     (out / "companion.yaml").write_text(yaml.safe_dump(comp_cfg, sort_keys=False))

@@ -113,11 +113,32 @@ def from_mapping(cls: type[T], mapping: Mapping[str, Any], where: str = "") -> T
     for key, value in mapping.items():
         hint = hints.get(key)
         path = f"{where}.{key}" if where else key
-        if isinstance(hint, type) and dataclasses.is_dataclass(hint):
-            kwargs[key] = from_mapping(hint, value, path)
+        if dataclasses.is_dataclass(value) and not isinstance(value, type):
+            kwargs[key] = value  # already built (a default carried over by _onto)
+        elif isinstance(hint, type) and dataclasses.is_dataclass(hint):
+            # A partial section keeps the field's own default for the keys it does not name (a default instance
+            # such as tuned flight gains, not the class's defaults such as the paper's).
+            default = fields[key].default
+            if dataclasses.is_dataclass(default) and not isinstance(default, type):
+                kwargs[key] = _onto(default, value, path)
+            else:
+                kwargs[key] = from_mapping(hint, value, path)
         else:
             kwargs[key] = value
     try:
         return cls(**kwargs)
     except ValueError as exc:
         raise ValueError(f"{where + ': ' if where else ''}{exc}") from None
+
+
+def _onto(default: Any, mapping: Any, where: str) -> Any:
+    """`from_mapping` for a nested section whose field default is an instance: unnamed keys keep its values."""
+    if not isinstance(mapping, Mapping):
+        raise ValueError(f"{where}: expected a mapping, got {type(mapping).__name__}")
+    base = {f.name: getattr(default, f.name) for f in dataclasses.fields(default)}
+    unknown = sorted(set(mapping) - set(base))
+    if unknown:
+        raise ValueError(
+            f"{where}: unknown key(s) {', '.join(map(str, unknown))}; known keys: {', '.join(sorted(base))}"
+        )
+    return from_mapping(type(default), {**base, **mapping}, where)

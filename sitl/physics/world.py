@@ -63,6 +63,13 @@ class WorldScenario:
     mass_error_fraction: float = param(
         0.0, unit="-", min=-0.5, max=1.0, doc="real mass = preset * (1 + this) (inertia unchanged)"
     )
+    # The target retreats along its normal from this sim time on (a panel that gives way, a rehearsal of contact
+    # loss); None = it stays put
+    target_retreat_start_s: float | None = None
+    target_retreat_m: float = param(0.3, unit="m", min=0.0, max=10.0, doc="how far the target retreats")
+    target_retreat_speed_m_s: float = param(
+        0.5, unit="m/s", min=0.0, min_exclusive=True, max=20.0, doc="how fast the target retreats"
+    )
     # TEST ONLY: hold the attitude fixed (rates zero) so closed forms of held pitch and thrust can be checked
     lock_attitude: bool = False
 
@@ -72,6 +79,9 @@ class WorldScenario:
         for name in ("initial_pos_ned_m", "initial_vel_ned_m_s", "initial_euler_frd_rad"):
             object.__setattr__(self, name, as_vec3("WorldScenario", name, getattr(self, name)))
         validate(self)
+        rs = self.target_retreat_start_s
+        if rs is not None and (isinstance(rs, bool) or not isinstance(rs, (int, float)) or not 0.0 <= rs < 1e6):
+            raise ValueError(f"WorldScenario.target_retreat_start_s = {rs!r}: a time >= 0 s, or null for never")
         if self.initial_on_ground and (self.initial_euler_frd_rad[0] != 0.0 or self.initial_euler_frd_rad[1] != 0.0):
             raise ValueError(
                 f"WorldScenario.initial_euler_frd_rad = {self.initial_euler_frd_rad!r}: roll and pitch must be 0 "
@@ -126,6 +136,8 @@ class World:
 
         tg = scenario.target
         self._target_point = tg.point_ned_m
+        self._target_normal_ned = tg.normal_ned()
+        self._retreat_start_s = scenario.target_retreat_start_s
         self._target: FrictionPoint | None = None
         if tg.enabled:
             self._target = FrictionPoint(
@@ -555,6 +567,8 @@ class World:
             self._advance_time()
             return
         dt = self.physics_step_s
+        if self._retreat_start_s is not None and self._time_s >= self._retreat_start_s:
+            self._retreat()
         self.rotors.update(motor_pwm_us)
         self.servo.update(float(servo_angle_cmd_rad))
         s = self._s
@@ -638,6 +652,15 @@ class World:
 
     def load_cell_sample(self) -> LoadCellSample | None:
         return self.sensors.load_cell()
+
+    def _retreat(self) -> None:
+        sc = self.scenario
+        d = min(sc.target_retreat_m, sc.target_retreat_speed_m_s * (self._time_s - sc.target_retreat_start_s))
+        if self._target is not None:
+            nx, ny, nz = self._target_normal_ned
+            self.set_target_offset((-d * nx, -d * ny, -d * nz))  # away from the vehicle: along -n
+        if d >= sc.target_retreat_m:
+            self._retreat_start_s = None  # done: no more moves
 
     def set_target_offset(self, offset_ned_m: Vec3) -> None:
         """Move the target plane by `offset_ned_m` from its scenario point (the tip has to re-stick)."""

@@ -380,6 +380,29 @@ def test_target_offset_loses_contact():
     assert not w.state().contact.in_contact
 
 
+def test_scenario_target_retreat_moves_the_plane_along_minus_n_and_stops():
+    w, delta = _slope_world(20.0, 8.2)
+    pwm = _pwm(X680, 8.2 / 4.0)
+    scn = dataclasses.replace(w.scenario, target_retreat_start_s=0.3, target_retreat_m=0.2, target_retreat_speed_m_s=0.5)
+    w = World(X680, scn, seed=0)
+    n = scn.target.normal_ned()
+    p0 = scn.target.point_ned_m
+    for _ in range(300):
+        w.step((pwm,) * 4, delta)
+    assert w.state().contact.in_contact  # before the retreat
+    for _ in range(300):  # 0.3 s at 0.5 m/s: 0.15 m of the 0.2 m
+        w.step((pwm,) * 4, delta)
+    assert not w.state().contact.in_contact
+    moved = [w._target_point[i] - p0[i] for i in range(3)]
+    assert moved == [0.0, 0.0, 0.0]  # the scenario point itself is not rewritten
+    for _ in range(1000):
+        w.step((pwm,) * 4, delta)
+    # the plane ended 0.2 m away along -n: a point on it is the original point - 0.2 n
+    assert w._target.signed_distance(*(p0[i] - 0.2 * n[i] for i in range(3))) == pytest.approx(0.0, abs=1e-9)
+    with pytest.raises(ValueError, match="target_retreat_start_s"):
+        WorldScenario(target_retreat_start_s=-1.0)
+
+
 # ---------------------------------------------------------------- ground and crashes
 
 

@@ -1,0 +1,117 @@
+"""`uam rehearse` end to end, through the real rehearsal path: the CLI starts `uam sitl` and `uam fly` as separate
+processes talking MAVLink over loopback UDP (lockstep), flies the whole mission and scores the force against the
+SITL's ground truth. Issue 4's acceptance: in the hold phase the true force stays within 0.5 N of 10 N and contact is
+never lost, on defaults (30 deg slope, friction, fan), at 0, 60 and 90 deg, with PX4, with +-15 % thrust-model error
+and with +-20 % mass error when the load cell is on."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+HOLD_LIMIT_N = 0.5
+
+
+def rehearse(tmp_path: Path, *args: str) -> tuple[int, dict[str, Any]]:
+    out = tmp_path / "run"
+    proc = subprocess.run(
+        [sys.executable, "-m", "companion.cli", "rehearse", "--no-gcs", "--json", "--out", str(out), *args],
+        capture_output=True,
+        text=True,
+        timeout=400,
+    )
+    try:
+        summary = json.loads(proc.stdout)
+    except json.JSONDecodeError:
+        raise AssertionError(f"no JSON summary (exit {proc.returncode}): {proc.stdout[-2000:]} {proc.stderr[-2000:]}")
+    assert (out / "flight.mcap").is_file() and (out / "sitl.yaml").is_file() and (out / "companion.yaml").is_file()
+    assert json.loads((out / "summary.json").read_text())["passed"] == summary["passed"]
+    return proc.returncode, summary
+
+
+def assert_flight_met_limits(code: int, s: dict[str, Any]) -> None:
+    hold = s["phases"]["hold"]
+    detail = f"hold {hold}, failures {s['failures']}"
+    assert hold["samples"] >= 400, detail  # 5 s at 100 Hz, less the phase edges
+    assert hold["force_error_max_n"] <= HOLD_LIMIT_N, detail
+    assert s["contact_lost"] is False, detail
+    assert s["aborts"] == [], detail
+    assert [p["phase"] for p in s["phase_log"]][-1] == "done", detail
+    assert "ramp" in s["phases"] and s["phases"]["ramp"]["force_error_rms_n"] >= 0.0  # reported
+    assert s["passed"] is True and code == 0, detail
+
+
+def test_default_rehearsal_holds_10_n_within_half_a_newton(tmp_path: Path) -> None:
+    code, s = rehearse(tmp_path)
+    assert_flight_met_limits(code, s)
+    phases = [p["phase"] for p in s["phase_log"]]
+    assert phases == [
+        "wait_link", "preflight", "arm", "takeoff", "calibrate", "goto_standoff", "approach", "contact", "ramp",
+        "hold", "release", "retract", "hover", "return", "land", "done",
+    ]  # fmt: skip
+    assert 28.0 < s["max_tilt_deg"] < 35.0  # the 10 N equilibrium on a 30 deg slope pitches 29 deg (SPEC section 3)
+    assert 95.0 < s["loop_rate_hz"] < 105.0
+    assert s["latency_p99_ms"] is not None and s["compute_p99_ms"] is not None
+    assert any("configured mass" in w for w in s["warnings"])  # no load cell: the summary says what that means
+    assert s["wall_time_s"] < 60.0  # issue 4: under a minute here
+
+
+@pytest.mark.parametrize(
+    "args",
+    [
+        ("--slope-deg", "0"),
+        ("--slope-deg", "60"),
+        ("--slope-deg", "90"),
+        ("--flavor", "px4"),
+        ("--thrust-error", "0.15"),
+    ],
+    ids=["floor", "slope60", "wall", "px4", "thrust+15%"],
+)
+def test_rehearsal_variants_hold_within_half_a_newton(tmp_path: Path, args: tuple[str, ...]) -> None:
+    code, s = rehearse(tmp_path, *args)
+    assert_flight_met_limits(code, s)
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="missed goal (issue 4 notes): with -15 % thrust the hold stays within 0.48 N, but the tip slips and "
+    "loses contact late in the release ramp",
+)
+def test_rehearsal_thrust_minus_15_percent(tmp_path: Path) -> None:
+    code, s = rehearse(tmp_path, "--thrust-error", "-0.15")
+    assert_flight_met_limits(code, s)
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="missed goal (issue 4 notes): with +-20 % mass and the load cell fused, the hold error is 0.6-0.9 N",
+)
+@pytest.mark.parametrize("mass_error", ["0.2", "-0.2"])
+def test_rehearsal_mass_error_with_load_cell(tmp_path: Path, mass_error: str) -> None:
+    code, s = rehearse(tmp_path, "--mass-error", mass_error, "--load-cell")
+    assert_flight_met_limits(code, s)
+
+
+def test_mass_error_without_load_cell_shows_up_as_a_force_error_and_a_warning(tmp_path: Path) -> None:
+    # SPEC section 5: hover calibrates only the thrust-to-weight ratio, so a 20 % heavier vehicle pushes 20 % harder
+    code, s = rehearse(tmp_path, "--mass-error", "0.2")
+    hold = s["phases"]["hold"]
+    assert 1.5 < hold["force_error_mean_n"] < 2.5, hold  # about +20 % of 10 N
+    assert any("configured mass" in w and "+20%" in w for w in s["warnings"]), s["warnings"]
+    assert s["passed"] is False and code == 1
+
+
+def test_target_retreat_in_hold_is_a_contact_loss_abort(tmp_path: Path) -> None:
+    # the hold starts at about 33 s of simulated time on defaults; the target gives way 1 s into it
+    code, s = rehearse(tmp_path, "--sitl-extra", "{scenario: {target_retreat_start_s: 34.0, target_retreat_m: 0.3}}")
+    assert s["passed"] is False and code == 1
+    causes = [a["cause"] for a in s["aborts"]]
+    assert causes == ["contact_lost"], s["aborts"]
+    phases = [p["phase"] for p in s["phase_log"]]
+    assert phases[phases.index("hold") + 1] == "abort"
+    assert phases[-3:] == ["return", "land", "done"]  # backed off, returned and landed: a safe end
