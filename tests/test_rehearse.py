@@ -28,7 +28,9 @@ def rehearse(tmp_path: Path, *args: str) -> tuple[int, dict[str, Any]]:
     try:
         summary = json.loads(proc.stdout)
     except json.JSONDecodeError:
-        raise AssertionError(f"no JSON summary (exit {proc.returncode}): {proc.stdout[-2000:]} {proc.stderr[-2000:]}")
+        raise AssertionError(
+            f"no JSON summary (exit {proc.returncode}): {proc.stdout[-2000:]} {proc.stderr[-2000:]}"
+        ) from None
     assert (out / "flight.mcap").is_file() and (out / "sitl.yaml").is_file() and (out / "companion.yaml").is_file()
     assert json.loads((out / "summary.json").read_text())["passed"] == summary["passed"]
     return proc.returncode, summary

@@ -383,7 +383,9 @@ def test_target_offset_loses_contact():
 def test_scenario_target_retreat_moves_the_plane_along_minus_n_and_stops():
     w, delta = _slope_world(20.0, 8.2)
     pwm = _pwm(X680, 8.2 / 4.0)
-    scn = dataclasses.replace(w.scenario, target_retreat_start_s=0.3, target_retreat_m=0.2, target_retreat_speed_m_s=0.5)
+    scn = dataclasses.replace(
+        w.scenario, target_retreat_start_s=0.3, target_retreat_m=0.2, target_retreat_speed_m_s=0.5
+    )
     w = World(X680, scn, seed=0)
     n = scn.target.normal_ned()
     p0 = scn.target.point_ned_m
