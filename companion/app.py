@@ -9,8 +9,8 @@ The loop runs on each ATTITUDE sample (or on a timer with `control.trigger: fixe
 within `control.deadline_periods` periods it runs anyway on what it has, so a stalled stream is seen as stale
 telemetry, not as a frozen loop. Autopilot procedures (streams, preflight, mode, arming, landing) run as their
 own task and never block the loop. SIGINT/SIGTERM (or COMMAND_LONG MAV_CMD_DO_PAUSE_CONTINUE with param1 = 0,
-or MAV_CMD_USER_1, addressed to the companion) is an operator abort: release, back off, hover, land; a second signal ends the
-program at once (the flight controller's own setpoint timeout then takes over).
+or MAV_CMD_USER_1, addressed to the companion) is an operator abort: release, back off, hover, land; a second
+signal ends the program at once (the flight controller's own setpoint timeout then takes over).
 """
 
 from __future__ import annotations
