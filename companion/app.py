@@ -21,6 +21,7 @@ import dataclasses
 import logging
 import math
 import signal
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -131,6 +132,9 @@ class CompanionApp:
     # ---- entry -------------------------------------------------------------------------------------------
 
     async def run(self) -> int:
+        # The log writer is a thread: with CPython's default 5 ms GIL switch interval a control cycle could wait
+        # that long for the writer to let go; 0.2 ms bounds that wait well inside the loop's budget.
+        sys.setswitchinterval(2e-4)
         meta = {"config": config_metadata(self.config_text, self.config_name)}
         self.log_path.parent.mkdir(parents=True, exist_ok=True)
         async with FlightLog(self.log_path, meta, self.config.log.writer.flush_interval_s) as flog:

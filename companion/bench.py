@@ -36,6 +36,18 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     s.add_argument("--sim-seconds", type=float, default=20.0, help="simulation time to fly (default 20 s)")
     s.add_argument("--json", action="store_true", help="print the figures as JSON")
     s.set_defaults(func=bench_sitl_main)
+    c2 = sub.add_parser(
+        "companion",
+        help="per-cycle compute time and receive-to-send latency of `uam fly` against the lockstep SITL",
+        description="Fly the default rehearsal (the companion and the SITL as separate processes on loopback UDP, "
+        "lockstep) at 100 Hz and at 250 Hz and print the companion's per-cycle compute time (telemetry in to "
+        "setpoint out, measured inside the companion) and its receive-to-send latency (ATTITUDE datagram received "
+        "to SET_ATTITUDE_TARGET handed to the socket), p50 and p99 over every cycle of the flight. Goal: p99 compute "
+        "under 1 ms.",
+    )
+    c2.add_argument("--rates", type=float, nargs="+", default=[100.0, 250.0], help="control rates (Hz)")
+    c2.add_argument("--json", action="store_true", help="print the figures as JSON")
+    c2.set_defaults(func=bench_companion_main)
 
 
 def bench_control(steps: int, method: str = "rbfnn", warmup: int = 2000) -> dict[str, Any]:
@@ -179,4 +191,50 @@ def bench_sitl_main(args: argparse.Namespace) -> int:
                 f"physics, encoding, sending): {100.0 * res['sitl_step_share']:.0f} % of the wall time, the rest "
                 "is messaging"
             )
+    return 0
+
+
+def bench_companion(rates_hz: list[float]) -> dict[str, Any]:
+    import tempfile
+    from pathlib import Path
+
+    from companion import rehearse
+
+    parser = argparse.ArgumentParser()
+    rehearse.add_arguments(parser)
+    out: dict[str, Any] = {"runs": []}
+    with tempfile.TemporaryDirectory() as tmp:
+        for rate in rates_hz:
+            args = parser.parse_args(["--rate-hz", str(rate), "--no-gcs", "--out", str(Path(tmp) / f"r{rate:g}")])
+            s = rehearse.run(args)
+            out["runs"].append(
+                {
+                    "rate_hz": rate,
+                    "passed": s["passed"],
+                    "loop_rate_hz": s["loop_rate_hz"],
+                    "overruns": s["overruns"],
+                    "compute_p50_ms": s["compute_p50_ms"],
+                    "compute_p99_ms": s["compute_p99_ms"],
+                    "latency_p50_ms": s["latency_p50_ms"],
+                    "latency_p99_ms": s["latency_p99_ms"],
+                    "hold_force_error_max_n": s["phases"].get("hold", {}).get("force_error_max_n"),
+                }
+            )
+    out["goal_compute_p99_ms"] = 1.0
+    out["goal_met"] = all(r["compute_p99_ms"] is not None and r["compute_p99_ms"] < 1.0 for r in out["runs"])
+    return out
+
+
+def bench_companion_main(args: argparse.Namespace) -> int:
+    res = bench_companion(list(args.rates))
+    if args.json:
+        print(json.dumps(res, indent=2))
+        return 0
+    for r in res["runs"]:
+        print(
+            f"{r['rate_hz']:5.0f} Hz: loop {r['loop_rate_hz']} Hz, compute p50 {r['compute_p50_ms']} ms, p99 "
+            f"{r['compute_p99_ms']} ms; receive-to-send latency p50 {r['latency_p50_ms']} ms, p99 "
+            f"{r['latency_p99_ms']} ms; overruns {r['overruns']}; hold error max {r['hold_force_error_max_n']} N"
+        )
+    print(f"goal p99 compute < 1 ms: {'met' if res['goal_met'] else 'MISSED'}")
     return 0

@@ -106,7 +106,8 @@ def build_configs(
         "flavor": args.flavor,
         "seed": args.seed,
         "mavlink": [f"udpin:127.0.0.1:{companion_port}", gcs],
-        "clock": {"lockstep": lockstep, "speedup": speedup},
+        # lockstep: one control period of simulation time per setpoint, at the companion's rate
+        "clock": {"lockstep": lockstep, "speedup": speedup, "control_period_s": 1.0 / args.rate_hz},
         "scenario": {
             "target": {"point_ned_m": point, "inclination_deg": args.slope_deg, "mu": args.friction},
             "fan": {"enabled": not args.no_fan},
