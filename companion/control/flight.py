@@ -194,7 +194,14 @@ class FlightController:
         u = _tangent((outs[0].u, outs[1].u, outs[2].u), n, contact)
         if contact:
             if measured_force_n is not None and math.isfinite(measured_force_n):
-                trim = self._trim_n + p.force_trim_gain_1_s * (ref.force_n - measured_force_n) * dt_s
+                # The trim acts through the whole thrust vector; how fast the realized force follows depends on the
+                # collective the equilibrium needs: little thrust (a slope pushed from above carries part of the
+                # weight) leaves the motors near their low end, where the autopilot's attitude authority is least,
+                # so the gain is raised by W / |T_plan| (capped at 2).
+                f_plan = max(ref.force_n, 0.0)
+                t_plan = math.hypot(f_plan * n[0], f_plan * n[1], p.weight_n - f_plan * n[2])
+                gain = p.force_trim_gain_1_s * min(2.0, p.weight_n / max(t_plan, 1e-6))
+                trim = self._trim_n + gain * (ref.force_n - measured_force_n) * dt_s
                 self._trim_n = max(-p.force_trim_max_n, min(p.force_trim_max_n, trim))
             f_cmd = max(0.0, ref.force_n + self._trim_n)
         else:
