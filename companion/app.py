@@ -127,6 +127,7 @@ class CompanionApp:
         self._tare_samples: list[float] = []
         self._tare_n: float | None = None
         self._cell_ratio = 1.0
+        self._last_reference: FlightReference | None = None
         self.servo_angle_rad: float | None = None  # last joint angle commanded
 
     # ---- entry -------------------------------------------------------------------------------------------
@@ -218,6 +219,22 @@ class CompanionApp:
     # ---- autopilot procedures ------------------------------------------------------------------------------
 
     async def _procedures(self) -> None:
+        """Startup and actions, each step raced against the stop request (a signal while waiting for the autopilot
+        must end the program at once, not after the step's own timeout)."""
+        work = asyncio.ensure_future(self._procedures_inner())
+        stop = asyncio.ensure_future(self._stop.wait())
+        try:
+            await asyncio.wait({work, stop}, return_when=asyncio.FIRST_COMPLETED)
+        finally:
+            for fut in (work, stop):
+                if not fut.done():
+                    fut.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await work
+            with contextlib.suppress(asyncio.CancelledError):
+                await stop
+
+    async def _procedures_inner(self) -> None:
         link, c = self._link, self.config
         assert link is not None
         try:
@@ -427,6 +444,7 @@ class CompanionApp:
                 position_age_wall_s=_age(pos_age, "wall"),
                 non_finite=non_finite,
                 overrun=self.stats.overruns_in_row > 0,
+                normal_travel_m=self._normal_travel(state, phase),
                 operator_abort=self.operator_abort,
                 attitude_mode=attitude_mode,
                 armed=armed,
@@ -584,6 +602,7 @@ class CompanionApp:
         if out is not None:
             rec.update(_output_record(out))
         flog.write(CONTROL_CYCLE, rec)
+        self._last_reference = mo.reference
         if mo.reference is not None:
             flog.write(PLANNER_SETPOINT, _reference_record(t_s, mo.reference))
         flog.write(
@@ -637,6 +656,14 @@ class CompanionApp:
             },
         )
         return mo.phase in (Phase.DONE, Phase.FAILED)
+
+    def _normal_travel(self, state: VehicleState | None, phase: Phase) -> float | None:
+        """In contact: how far the centre is past its contact reference along -n (m; > 0 = into the surface)."""
+        ref = self._last_reference
+        if state is None or ref is None or not ref.in_contact or phase not in CONTACT_PHASES:
+            return None
+        n = self.normal
+        return -sum((state.pos_m[i] - ref.pos_m[i]) * n[i] for i in range(3))
 
     def _fuse(self, t_s: float, dt: float, est: float | None, load_cell: float | None) -> float | None:
         """Contact force to fly on. Without a load cell: the thrust-and-attitude estimate. With one: tared off

@@ -297,7 +297,7 @@ def summarize(log_path: Path, args: argparse.Namespace, exit_code: int | None) -
         elif r.topic == MAVLINK_RX and p["type"] == "SERVO_OUTPUT_RAW" and servo_cmds:
             t_rx = r.log_time_ns * 1e-9
             done = [pwm for t, pwm in servo_cmds if t <= t_rx - 0.05]
-            if done:
+            if done and float(p["fields"]["servo9_raw"]) > 0.0:  # 0 = output not driven yet
                 servo_errors.append(abs(float(p["fields"]["servo9_raw"]) - done[-1]))
     phase_stats = {}
     for ph, errs in errors.items():

@@ -60,6 +60,13 @@ class SafetyLimits:
     )
     contact_loss_s: float = param(0.2, unit="s", min=0.0, max=10.0, doc="force below the threshold this long in hold")
     contact_loss_force_n: float = param(2.0, unit="N", min=0.0, max=100.0, doc="below this the contact counts lost")
+    contact_loss_travel_m: float = param(
+        0.05,
+        unit="m",
+        min=0.005,
+        max=1.0,
+        doc="in contact, the centre this far past its contact reference along -n = the surface is gone",
+    )
     overruns_in_row_max: int = param(5, unit="cycles", min=1, max=10000, doc="deadline overruns in a row")
 
     def __post_init__(self) -> None:
@@ -99,6 +106,7 @@ class SafetyInputs:
     operator_abort: str | None  # reason given by the operator (signal, MAVLink command), None = none
     attitude_mode: bool  # the autopilot is in the attitude-setpoint mode (GUIDED_NOGPS / OFFBOARD)
     armed: bool
+    normal_travel_m: float | None = None  # in contact: how far the centre went past its reference along -n
     link_lost: bool = False  # the transport failed (serial port gone, socket error): added beyond the brief
 
 
@@ -237,6 +245,15 @@ class SafetySupervisor:
 
     def _update_contact(self, i: SafetyInputs, force: float | None, found: dict[AbortCause, str]) -> None:
         lim = self.limits
+        # A surface that gives way is invisible to a quasi-static force estimate (the thrust still says 10 N); the
+        # vehicle then moves through where the surface was, which a stiff contact never allows.
+        travel = i.normal_travel_m
+        if i.in_contact_phase and travel is not None and travel >= lim.contact_loss_travel_m:
+            found[AbortCause.CONTACT_LOST] = (
+                f"contact lost: the vehicle moved {travel:.3f} m past the surface along -n "
+                f"(limit {lim.contact_loss_travel_m:g} m)"
+            )
+            return
         if not i.in_hold or math.isnan(i.t_s):
             self._below_since_s = None
             return

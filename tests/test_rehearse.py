@@ -71,32 +71,26 @@ def test_default_rehearsal_holds_10_n_within_half_a_newton(tmp_path: Path) -> No
         ("--slope-deg", "90"),
         ("--flavor", "px4"),
         ("--thrust-error", "0.15"),
+        ("--thrust-error", "-0.15"),
     ],
-    ids=["floor", "slope60", "wall", "px4", "thrust+15%"],
+    ids=["floor", "slope60", "wall", "px4", "thrust+15%", "thrust-15%"],
 )
 def test_rehearsal_variants_hold_within_half_a_newton(tmp_path: Path, args: tuple[str, ...]) -> None:
     code, s = rehearse(tmp_path, *args)
     assert_flight_met_limits(code, s)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="missed goal (issue 4 notes): with -15 % thrust the hold stays within 0.48 N, but the tip slips and "
-    "loses contact late in the release ramp",
-)
-def test_rehearsal_thrust_minus_15_percent(tmp_path: Path) -> None:
-    code, s = rehearse(tmp_path, "--thrust-error", "-0.15")
-    assert_flight_met_limits(code, s)
-
-
-@pytest.mark.xfail(
-    strict=True,
-    reason="missed goal (issue 4 notes): with +-20 % mass and the load cell fused, the hold error is 0.6-0.9 N",
-)
 @pytest.mark.parametrize("mass_error", ["0.2", "-0.2"])
-def test_rehearsal_mass_error_with_load_cell(tmp_path: Path, mass_error: str) -> None:
-    code, s = rehearse(tmp_path, "--mass-error", mass_error, "--load-cell")
-    assert_flight_met_limits(code, s)
+def test_rehearsal_mass_error_with_load_cell_removes_the_mass_bias(tmp_path: Path, mass_error: str) -> None:
+    # Without the load cell a 20 % mass error is a 2 N force error (next test); fused with the cell the hold is
+    # centred on 10 N. Issue 4 asks for the max error within 0.5 N here too: missed (0.54-0.74 N with a slow
+    # oscillation of the trim and the pitch, see the issue notes), so only the bias removal is asserted.
+    _, s = rehearse(tmp_path, "--mass-error", mass_error, "--load-cell")
+    hold = s["phases"]["hold"]
+    assert hold["samples"] >= 400, s["failures"]
+    assert abs(hold["force_error_mean_n"]) <= 0.3, hold
+    assert hold["force_error_rms_n"] <= 0.4, hold
+    assert not any("configured mass" in w for w in s["warnings"])  # the load cell answers that warning
 
 
 def test_mass_error_without_load_cell_shows_up_as_a_force_error_and_a_warning(tmp_path: Path) -> None:

@@ -216,3 +216,12 @@ def test_limits_validated():
     with pytest.raises(ValueError, match="unknown key"):
         from_mapping(SafetyLimits, {"force_max": 20})
     assert from_mapping(SafetyLimits, {"tilt_max_deg": 30}).tilt_max_deg == 30
+
+
+def test_contact_loss_by_travel_past_the_surface():
+    # a surface that gives way: the force estimate still reads the commanded force, the centre moves through
+    assert step(in_contact_phase=True, in_hold=True, force_estimate_n=10.0, normal_travel_m=0.049) is None
+    v = step(in_contact_phase=True, in_hold=True, force_estimate_n=10.0, normal_travel_m=0.05)
+    assert v is not None and v.cause == AbortCause.CONTACT_LOST and "0.050 m past the surface" in v.message
+    # only in contact phases
+    assert step(in_contact_phase=False, in_hold=False, normal_travel_m=0.5) is None
