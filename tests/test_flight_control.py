@@ -185,7 +185,9 @@ def test_force_trim_integrates_the_error_and_is_clamped():
     c = FlightController(P)
     ref = contact_ref(10.0, n)
     out = c.step(state(), ref, DT, measured_force_n=8.0)
-    step = P.force_trim_gain_1_s * 2.0 * DT  # 0.08 N per cycle
+    # the gain is raised by W / |T_plan| (capped at 2) where the equilibrium needs little collective thrust
+    t_plan = math.hypot(10.0 * n[0], W - 10.0 * n[2])
+    step = P.force_trim_gain_1_s * min(2.0, W / t_plan) * 2.0 * DT  # 0.08 N per cycle times that factor
     assert out.force_trim_n == pytest.approx(step)
     assert out.force_cmd_n == pytest.approx(10.0 + step)
     for _ in range(9):
@@ -209,7 +211,7 @@ def test_force_trim_integrates_the_error_and_is_clamped():
     # a long gap is clamped to MAX_DT_S
     c.reset_force_trim()
     assert c.step(state(), ref, 5.0, measured_force_n=9.0).force_trim_n == pytest.approx(
-        P.force_trim_gain_1_s * 1.0 * MAX_DT_S
+        P.force_trim_gain_1_s * min(2.0, W / t_plan) * 1.0 * MAX_DT_S
     )
 
 
