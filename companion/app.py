@@ -431,7 +431,7 @@ class CompanionApp:
         verdict = self.supervisor.step(
             SafetyInputs(
                 t_s=t_s,
-                in_contact_phase=phase in (Phase.RAMP, Phase.HOLD),
+                in_contact_phase=phase in (Phase.RAMP, Phase.HOLD, Phase.RELEASE),
                 in_hold=phase == Phase.HOLD,
                 airborne=phase in FLYING_PHASES,
                 force_estimate_n=est,

@@ -2,7 +2,6 @@
 load cell and ground truth decoded from the real SITL."""
 
 import asyncio
-import contextlib
 import dataclasses
 import math
 import socket
@@ -12,7 +11,7 @@ from pathlib import Path
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from companion.mavlink.link import Frame, LinkConfig, MavlinkLink, open_link
+from companion.mavlink.link import Frame, LinkConfig, open_link
 from companion.mavlink.telemetry import (
     ATTITUDE,
     ATTITUDE_QUATERNION,
@@ -26,64 +25,7 @@ from companion.mavlink.telemetry import (
     GroundTruth,
     Telemetry,
 )
-from sitl.loopback import free_udp_port, sitl_process
-
-# ---- the lockstep driver (as in test_mavlink_link.py) ------------------------------------------------------
-
-
-class Driver:
-    """A lockstep pilot on a link: one level zero-thrust SET_ATTITUDE_TARGET per autopilot ATTITUDE, and one per
-    20 ms of wall time without one, so simulation time moves fast and never stalls."""
-
-    def __init__(self, link: MavlinkLink) -> None:
-        self.link = link
-        self.sent = 0
-        self.first_ms: int | None = None  # vehicle time of the first ATTITUDE answered
-        self.last_ms = 0
-        self._last_tx = 0.0
-
-    def send(self) -> None:
-        msg = self.link.mav.set_attitude_target_encode(self.last_ms, 1, 1, 7, [1.0, 0.0, 0.0, 0.0], 0, 0, 0, 0.0)
-        self.link.send(msg)
-        self.sent += 1
-        self._last_tx = time.monotonic()
-
-    def on_frame(self, frame: Frame) -> None:
-        m = frame.msg
-        if frame.direction == "rx" and m.get_type() == "ATTITUDE" and m.get_srcComponent() == 1:
-            self.last_ms = m.time_boot_ms
-            if self.first_ms is None:
-                self.first_ms = m.time_boot_ms
-            self.send()
-
-    def streamed_s(self) -> float:
-        """Vehicle seconds of continuous setpoints so far."""
-        return 0.0 if self.first_ms is None else (self.last_ms - self.first_ms) / 1000.0
-
-    async def run(self) -> None:
-        while True:
-            await asyncio.sleep(0.02)
-            if time.monotonic() - self._last_tx >= 0.02:
-                self.send()
-
-
-@contextlib.asynccontextmanager
-async def driving(link: MavlinkLink):
-    d = Driver(link)
-    link.add_listener(d.on_frame)
-    task = asyncio.create_task(d.run())
-    try:
-        yield d
-    finally:
-        task.cancel()
-        with contextlib.suppress(asyncio.CancelledError):
-            await task
-        link.remove_listener(d.on_frame)
-
-
-async def until_vehicle_ms(link: MavlinkLink, ms: int, timeout_s: float = 20.0):
-    """The first autopilot message stamped at or after `ms` of vehicle time."""
-    return await link.wait_for(lambda m: m.get_srcComponent() == 1 and getattr(m, "time_boot_ms", -1) >= ms, timeout_s)
+from sitl.loopback import driving, free_udp_port, sitl_process, until_vehicle_ms
 
 
 def run(coro):

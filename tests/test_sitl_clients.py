@@ -286,7 +286,8 @@ def test_mavproxy_sets_mode_arms_and_sees_another_clients_changes(tmp_path, no_l
             # waits; the order of what it prints is not guaranteed either (its ACK line and its heartbeat-driven
             # state lines race), so each state line is looked for from the command that caused it
             at = mp.wait_for("online system 1", 20.0)
-            at = mp.wait_for("Mode STABILIZE", 15.0, at)  # the boot mode, from HEARTBEAT.custom_mode 0
+            # the boot mode (HEARTBEAT.custom_mode 0): MAVProxy may print it before or after "online system 1"
+            at = max(at, mp.wait_for("Mode STABILIZE", 15.0))
             # MAVProxy commands the vehicle ...
             sent = len(mp.output())
             mp.send("mode GUIDED_NOGPS")
