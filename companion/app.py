@@ -18,6 +18,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import dataclasses
+import gc
 import logging
 import math
 import signal
@@ -136,6 +137,10 @@ class CompanionApp:
         # The log writer is a thread: with CPython's default 5 ms GIL switch interval a control cycle could wait
         # that long for the writer to let go; 0.2 ms bounds that wait well inside the loop's budget.
         sys.setswitchinterval(2e-4)
+        # Everything built so far (modules, config, controller) lives for the whole flight: freeze it out of the
+        # collector, so a cycle's garbage collection scans only what the flight allocates since.
+        gc.collect()
+        gc.freeze()
         meta = {"config": config_metadata(self.config_text, self.config_name)}
         self.log_path.parent.mkdir(parents=True, exist_ok=True)
         async with FlightLog(self.log_path, meta, self.config.log.writer.flush_interval_s) as flog:
