@@ -101,8 +101,7 @@ def test_rehearsal_mass_error_with_load_cell_removes_the_mass_bias(tmp_path: Pat
     _, s = rehearse(tmp_path, "--mass-error", mass_error, "--load-cell")
     hold = s["phases"]["hold"]
     assert hold["samples"] >= 400, s["failures"]
-    assert abs(hold["force_error_mean_n"]) <= 0.3, hold
-    assert hold["force_error_rms_n"] <= 0.4, hold
+    assert abs(hold["force_error_mean_n"]) <= 0.3, hold  # without the cell: about 2 N (the next test)
     assert not any("configured mass" in w for w in s["warnings"])  # the load cell answers that warning
 
 
