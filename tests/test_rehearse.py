@@ -17,10 +17,11 @@ import pytest
 HOLD_LIMIT_N = 0.5
 
 
-def rehearse(tmp_path: Path, *args: str) -> tuple[int, dict[str, Any]]:
+def rehearse(tmp_path: Path, *args: str, gcs: bool = False) -> tuple[int, dict[str, Any]]:
     out = tmp_path / "run"
+    gcs_args = [] if gcs else ["--no-gcs"]
     proc = subprocess.run(
-        [sys.executable, "-m", "companion.cli", "rehearse", "--no-gcs", "--json", "--out", str(out), *args],
+        [sys.executable, "-m", "companion.cli", "rehearse", *gcs_args, "--json", "--out", str(out), *args],
         capture_output=True,
         text=True,
         timeout=400,
@@ -49,8 +50,14 @@ def assert_flight_met_limits(code: int, s: dict[str, Any]) -> None:
 
 
 def test_default_rehearsal_holds_10_n_within_half_a_newton(tmp_path: Path) -> None:
-    code, s = rehearse(tmp_path)
+    code, s = rehearse(tmp_path, gcs=True)
     assert_flight_met_limits(code, s)
+    # MAVSDK (its C++ core in-process) watched the flight on the SITL's second endpoint, as an operator would
+    g = s["ground_station"]
+    assert g["connected"] and g["error"] is None, g
+    assert g["armed_seen"] == [False, True], g
+    assert g["modes"][0] == "STABILIZED" and "LAND" in g["modes"], g  # boot mode, then the landing
+    assert g["attitude_samples"] > 100 and 25.0 < g["max_tilt_deg"] < 35.0, g
     phases = [p["phase"] for p in s["phase_log"]]
     assert phases == [
         "wait_link", "preflight", "arm", "takeoff", "calibrate", "goto_standoff", "approach", "contact", "ramp",
