@@ -131,6 +131,9 @@ class ControlConfig:
     contact_error_gain: float = param(
         1.3, unit="-", min=0.1, max=5.0, doc="in contact, the tangent position error and rate are scaled by this"
     )
+    contact_lateral_gain: float = param(
+        1.3, unit="-", min=0.1, max=5.0, doc="in contact, the sideways (mission y) error gets this much more still"
+    )
     position_gains: SlidingModeGains = FLIGHT_POSITION_GAINS
     rbf: RbfParams = FLIGHT_RBF
     attitude_feedforward: bool = False  # send the planned pitch rate as SET_ATTITUDE_TARGET body-rate feed-forward
@@ -212,6 +215,7 @@ class CompanionConfig:
             force_trim_gain_1_s=c.force_trim_gain_1_s,
             force_trim_max_n=c.force_trim_max_n,
             contact_error_gain=c.contact_error_gain,
+            contact_lateral_gain=c.contact_lateral_gain,
         )
 
 

@@ -39,6 +39,7 @@ control:
   force_trim_gain_1_s: 4.0        # integral of the force error seen by the estimator
   force_trim_max_n: 4.0
   contact_error_gain: 1.3         # tangent loop gain scale while the tip is on the target
+  contact_lateral_gain: 1.3       # and sideways on top (a pinned vehicle walks round the tip by yaw)
   attitude_feedforward: false     # planned pitch rate as SET_ATTITUDE_TARGET body-rate feed-forward
 
 thrust_model:

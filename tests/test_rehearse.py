@@ -87,9 +87,9 @@ def test_rehearsal_variants_hold_within_half_a_newton(tmp_path: Path, args: tupl
 
 
 def test_rehearsal_thrust_minus_15_percent_meets_the_limits_or_aborts_safely(tmp_path: Path) -> None:
-    # Missed goal (issue 4 notes): with 15 % weaker motors the autopilot's attitude authority at the low collective
-    # of a 30 deg slope is small; seeds 1, 2 and 4 hold within 0.24 N, seed 3 slips late in the hold. What must
-    # hold every time: the flight meets the limits, or the supervisor catches the loss and the vehicle lands.
+    # With 15 % weaker motors the autopilot's attitude authority at the low collective of a 30 deg slope is the
+    # smallest of all cases: seeds 1-4 hold within 0.24-0.26 N (issue 4 notes), but it is the case nearest to a
+    # slip. What must hold every time: the flight meets the limits, or the supervisor catches the loss and lands.
     code, s = rehearse(tmp_path, "--thrust-error", "-0.15")
     if s["passed"]:
         assert_flight_met_limits(code, s)

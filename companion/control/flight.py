@@ -70,6 +70,9 @@ class FlightControlParams:
     contact_error_gain: float = param(
         1.3, unit="-", min=0.1, max=5.0, doc="in contact, the tangent error and its rate are scaled by this"
     )
+    contact_lateral_gain: float = param(
+        1.3, unit="-", min=0.1, max=5.0, doc="in contact, the sideways (mission y) error gets this much more still"
+    )
 
     def __post_init__(self) -> None:
         validate(self)
@@ -187,9 +190,13 @@ class FlightController:
         if contact:
             # Pinned by friction, the centre can move only by swinging about the tip with the attitude: the
             # tangent loop then acts on a stiffer, kinematic plant, and a little more gain holds it better.
+            # Sideways (mission y, always in the surface) the centre of a vehicle pinned at the tip moves by yawing
+            # about the tip, and yaw is the autopilot's weakest axis at low collective: a soft lateral loop lets
+            # the vehicle walk round the tip until the tip slips, so it gets more gain still.
             k = p.contact_error_gain
-            err = (err[0] * k, err[1] * k, err[2] * k)
-            err_rate = (err_rate[0] * k, err_rate[1] * k, err_rate[2] * k)
+            ky = k * p.contact_lateral_gain
+            err = (err[0] * k, err[1] * ky, err[2] * k)
+            err_rate = (err_rate[0] * k, err_rate[1] * ky, err_rate[2] * k)
         outs = tuple(ch.step(err[i], err_rate[i], 0.0, 0.0, m, dt_s) for i, ch in enumerate(self.channels))
         u = _tangent((outs[0].u, outs[1].u, outs[2].u), n, contact)
         if contact:
