@@ -60,6 +60,8 @@ MAV_CMD_DO_SET_SERVO = 183
 MAV_CMD_DO_PAUSE_CONTINUE = 193
 MAV_CMD_USER_1 = 31010
 MSG_ATTITUDE, MSG_LOCAL_POSITION_NED, MSG_SYS_STATUS, MSG_SERVO_OUTPUT_RAW = 30, 32, 1, 36
+MSG_EXTENDED_SYS_STATE = 245
+MAV_LANDED_STATE_IN_AIR = 2
 MAV_RESULT_ACCEPTED = 0
 TRACKED_PHASES = frozenset(
     {Phase.APPROACH, Phase.CONTACT, Phase.RAMP, Phase.HOLD, Phase.RELEASE, Phase.RETRACT, Phase.HOVER}
@@ -128,6 +130,7 @@ class CompanionApp:
         self._tare_samples: list[float] = []
         self._tare_n: float | None = None
         self._cell_ratio = 1.0
+        self._landed_state: int | None = None  # EXTENDED_SYS_STATE.landed_state
         self._last_reference: FlightReference | None = None
         self.servo_angle_rad: float | None = None  # last joint angle commanded
 
@@ -201,8 +204,11 @@ class CompanionApp:
         if kind == tm.ATTITUDE:
             self._attitude_event.set()
         msg = frame.msg
-        if msg.get_type() == "COMMAND_LONG":
+        mtype = msg.get_type()
+        if mtype == "COMMAND_LONG":
             self._operator_command(msg)
+        elif mtype == "EXTENDED_SYS_STATE" and msg.get_srcSystem() == 1 and msg.get_srcComponent() == 1:
+            self._landed_state = int(msg.landed_state)
 
     def _operator_command(self, msg: Any) -> None:
         lc = self.config.link
@@ -262,6 +268,7 @@ class CompanionApp:
                     MSG_LOCAL_POSITION_NED: c.autopilot.position_rate_hz,
                     MSG_SYS_STATUS: c.autopilot.status_rate_hz,
                     MSG_SERVO_OUTPUT_RAW: c.autopilot.status_rate_hz,
+                    MSG_EXTENDED_SYS_STATE: c.autopilot.status_rate_hz,  # landed state: the operator flow
                 },
             )
             if MSG_ATTITUDE in refused or MSG_LOCAL_POSITION_NED in refused:
@@ -477,6 +484,8 @@ class CompanionApp:
             hover_calibrated=calibrated,
             abort=None if verdict is None else f"{verdict.cause.value}: {verdict.message}",
             failure=self.failure,
+            # the operator flow engages only in the air: the autopilot's landed state says so (unknown = no)
+            airborne=self._landed_state == MAV_LANDED_STATE_IN_AIR,
         )
         mo = self.mission.step(inp)
         if mo.phase != self._last_phase:
