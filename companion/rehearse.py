@@ -14,6 +14,7 @@ import asyncio
 import contextlib
 import datetime
 import json
+import logging
 import math
 import os
 import signal
@@ -169,6 +170,7 @@ class GroundStation:
         self.attitude_samples = 0
         self.max_tilt_deg = 0.0
         self.error: str | None = None
+        self.log_lines = 0  # MAVSDK core log lines routed to Python logging
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="mavsdk-gcs", daemon=True)
 
@@ -188,6 +190,17 @@ class GroundStation:
     async def _watch(self) -> None:
         from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
         from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
+        from mavsdk.logging import LogLevel, log_subscribe
+
+        mlog = logging.getLogger("mavsdk")
+
+        def route(level: LogLevel, message: str, file: str | None, line: int) -> bool:
+            # MAVSDK's core would print to stderr over the rehearsal's own output: keep it in Python logging
+            mlog.log(logging.WARNING if level >= LogLevel.WARN else logging.DEBUG, "%s", message)
+            self.log_lines += 1
+            return True
+
+        log_subscribe(route)
 
         async with Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION)) as mavsdk:
             await mavsdk.add_any_connection(self.url)
