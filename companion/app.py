@@ -406,12 +406,8 @@ class CompanionApp:
         if c.load_cell.enabled:
             lc = tel.latest(tm.LOAD_CELL)
             age = tel.age_s(tm.LOAD_CELL, now)
-            if (
-                lc is not None
-                and age is not None
-                and age.wall_s <= max(c.load_cell.max_age_s, 0.5)
-                and (age.vehicle_s is None or age.vehicle_s <= c.load_cell.max_age_s)
-            ):
+            # wall age only: a load-cell board stamps its samples with its own clock, not the autopilot's
+            if lc is not None and age is not None and age.wall_s <= c.load_cell.max_age_s:
                 load_cell = float(lc.value.force_n)
         if load_cell is not None and state is not None:
             # the cell measures along the arm; the joint is held at the hold pose, so until the pitch reaches

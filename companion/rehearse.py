@@ -132,7 +132,8 @@ def build_configs(
         "control": {"method": args.controller, "rate_hz": args.rate_hz, "deadline_periods": 50.0 if lockstep else 2.0},
         "mission": {"force_n": args.force_n, "ramp_s": args.ramp_s, "hold_s": args.hold_s, "takeoff": True},
         "servo": {**servo_map, "angle_min_rad": -math.pi / 2.0, "angle_max_rad": math.pi / 2.0},
-        "load_cell": {"enabled": bool(args.load_cell)},
+        # lockstep: a reading is as old in wall time as the simulation's last pause; paced: as on the vehicle
+        "load_cell": {"enabled": bool(args.load_cell), "max_age_s": 1.0 if lockstep else 0.1},
         # in lockstep the simulation may pause while a process waits for the CPU: wall-time ages say nothing
         "safety": {"telemetry_stale_wall_s": 5.0 if lockstep else 0.3},
     }
