@@ -51,8 +51,8 @@ from companion.mavlink import telemetry as tm
 from companion.mavlink.autopilot import AutopilotError, detect_flavour, make_autopilot, wait_for_autopilot
 from companion.mavlink.link import Frame, MavlinkLink, open_link
 from companion.mission import CONTACT_PHASES, FLYING_PHASES, Action, Geometry, Mission, MissionInputs, Phase
-from companion.safety import SafetyInputs, SafetySupervisor, SafetyVerdict
-from companion.servo import ArmServo, make_backend
+from companion.safety import SafetyInputs, SafetySupervisor
+from companion.servo import ArmServo, ServoBackend, make_backend
 
 log = logging.getLogger(__name__)
 
@@ -112,7 +112,6 @@ class CompanionApp:
         self.preflight_ok: bool | None = None
         self.failure: str | None = None
         self.operator_abort: str | None = None
-        self.verdict: SafetyVerdict | None = None
         self._attitude_event = asyncio.Event()
         self._actions: asyncio.Queue[Action] = asyncio.Queue()
         self._stop = asyncio.Event()
@@ -123,10 +122,8 @@ class CompanionApp:
         self._setpoints_since: float | None = None  # monotonic time the setpoint stream started
         self._rejected_seen = 0
         self._last_phase: Phase | None = None
-        self.phases: list[tuple[float, str, str]] = []  # (vehicle time, phase, why)
         self._link: MavlinkLink | None = None
         self._flog: FlightLog | None = None
-        self._boot_ms = 0
         self._tare_samples: list[float] = []
         self._tare_n: float | None = None
         self._cell_ratio = 1.0
@@ -149,6 +146,7 @@ class CompanionApp:
         async with FlightLog(self.log_path, meta, self.config.log.writer.flush_interval_s) as flog:
             self._flog = flog
             flog.event(LogLevel.INFO, "uam fly", f"uam {__version__} starting; log {self.log_path}")
+            self._servo_backend = self._make_servo_backend()
             async with open_link(self.config.link) as link:
                 self._link = link
                 link.add_listener(self._on_frame)
@@ -459,7 +457,6 @@ class CompanionApp:
             )
         )
         if verdict is not None and self.supervisor.tripped_now:
-            self.verdict = verdict
             flog.write(
                 SAFETY_EVENT,
                 {"t_vehicle_s": t_s, "cause": verdict.cause.value, "message": verdict.message, "phase": phase.value},
@@ -486,7 +483,6 @@ class CompanionApp:
         mo = self.mission.step(inp)
         if mo.phase != self._last_phase:
             why = mo.message or ""
-            self.phases.append((t_s, mo.phase.value, why))
             flog.write(
                 MISSION_PHASE,
                 {
@@ -573,7 +569,7 @@ class CompanionApp:
         sc = self.servo.command(t_s, mo.arm_joint_rad)  # vehicle time: rate limits repeat run after run
         self.servo_angle_rad = sc.angle_rad
         if sc.send:
-            self._servo_backend().write(sc.pwm_us)
+            self._servo_backend.write(sc.pwm_us)
             flog.write(
                 SERVO_COMMAND,
                 {
@@ -703,18 +699,19 @@ class CompanionApp:
             self._cell_ratio += (ratio - self._cell_ratio) * k
         return est * self._cell_ratio
 
-    def _servo_backend(self) -> Any:
-        if not hasattr(self, "_backend"):
+    def _make_servo_backend(self) -> ServoBackend:
+        """At start, before the link opens: a missing hardware library (smbus2) or PWM device is an error before
+        anything is sent, not in the middle of the approach."""
+
+        def send_command(servo: int, pwm: int) -> None:  # DO_SET_SERVO through the FC, without waiting for the ACK
             link = self._link
-            assert link is not None
+            if link is None:
+                return
+            link.send(
+                link.mav.command_long_encode(1, 1, MAV_CMD_DO_SET_SERVO, 0, float(servo), float(pwm), 0, 0, 0, 0, 0)
+            )
 
-            def send_command(servo: int, pwm: int) -> None:
-                link.send(
-                    link.mav.command_long_encode(1, 1, MAV_CMD_DO_SET_SERVO, 0, float(servo), float(pwm), 0, 0, 0, 0, 0)
-                )
-
-            self._backend = make_backend(self.config.servo, send_command)
-        return self._backend
+        return make_backend(self.config.servo, send_command)
 
     def _event(self, level: LogLevel, message: str) -> None:
         log.log(

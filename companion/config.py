@@ -13,8 +13,6 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-import yaml
-
 from companion.control.flight import FLIGHT_POSITION_GAINS, FLIGHT_RBF, FlightControlParams
 from companion.control.frames import Vec3, mission_to_ned
 from companion.control.model import RbfParams, SlidingModeGains
@@ -25,6 +23,7 @@ from companion.mavlink.link import LinkConfig
 from companion.mission import MissionParams
 from companion.safety import SafetyLimits
 from companion.servo import ServoConfig
+from companion.yamlfile import load_yaml_config
 
 FLAVORS = ("auto", "ardupilot", "px4")
 CONTROL_METHODS = ("rbfnn", "ngftsmc")
@@ -288,15 +287,4 @@ def _cross_check(c: CompanionConfig) -> None:
 
 def load_config(path: Path) -> tuple[CompanionConfig, str]:
     """(config, YAML text) from a file; raises ConfigError with the file name."""
-    try:
-        text = path.read_text()
-    except OSError as exc:
-        raise ConfigError(f"config file {path}: {exc.strerror}") from None
-    try:
-        raw = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        raise ConfigError(f"config file {path} is not valid YAML: {exc}") from None
-    try:
-        return config_from_mapping(raw or {}), text
-    except ConfigError as exc:
-        raise ConfigError(f"config file {path}: {exc}") from None
+    return load_yaml_config(path, config_from_mapping, ConfigError)

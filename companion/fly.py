@@ -17,6 +17,7 @@ DESCRIPTION = (
     "before anything is sent. Exit status: 0 mission done, 2 bad config, 3 aborted (safe), 4 failed."
 )
 EXIT_CONFIG = 2
+EXIT_START = 4  # the hardware or the log could not be opened: nothing was flown
 log = logging.getLogger(__name__)
 
 
@@ -48,7 +49,14 @@ def main(args: argparse.Namespace) -> int:
     if path.exists():
         print(f"uam fly: log file {path} exists; a flight log is never overwritten", file=sys.stderr)
         return EXIT_CONFIG
+    from companion.servo import BackendUnavailableError
+
     app = CompanionApp(config, text, str(args.config), path)
-    code = asyncio.run(app.run())
+    try:
+        code = asyncio.run(app.run())
+    except (BackendUnavailableError, OSError) as exc:  # no serial port, no servo library/device, unwritable log
+        print(f"uam fly: cannot start: {exc}", file=sys.stderr)
+        return EXIT_START
+
     log.info("log: %s", path)
     return code

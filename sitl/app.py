@@ -12,8 +12,9 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from companion.mavlink.signing import load_signing_key
 from sitl.config import DEFAULT_ENDPOINT, FLAVORS, SigningConfig, SitlConfig, load_config
-from sitl.endpoints import load_signing_key, parse_endpoint
+from sitl.endpoints import parse_endpoint
 from sitl.server import RunSummary, SitlServer
 
 log = logging.getLogger("uam.sitl")

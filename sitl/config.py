@@ -19,9 +19,8 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-import yaml
-
 from companion.control.params import from_mapping
+from companion.yamlfile import load_yaml_config
 from sitl.autopilot.flavour import FlavourConfig
 from sitl.endpoints import EndpointSpec, parse_endpoint
 from sitl.physics.world import WorldScenario
@@ -103,15 +102,4 @@ def config_from_mapping(raw: Mapping[str, Any]) -> SitlConfig:
 
 
 def load_config(path: Path) -> SitlConfig:
-    try:
-        text = path.read_text()
-    except OSError as exc:
-        raise ValueError(f"config file {path}: {exc.strerror}") from None
-    try:
-        raw = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        raise ValueError(f"config file {path} is not valid YAML: {exc}") from None
-    try:
-        return config_from_mapping(raw or {})
-    except ValueError as exc:
-        raise ValueError(f"config file {path}: {exc}") from None
+    return load_yaml_config(path, config_from_mapping)[0]

@@ -10,12 +10,10 @@ from __future__ import annotations
 import collections
 import dataclasses
 import fcntl
-import hashlib
 import logging
 import os
 import re
 import select
-from pathlib import Path
 from typing import Any
 
 log = logging.getLogger(__name__)
@@ -84,26 +82,6 @@ def parse_endpoint(text: str) -> EndpointSpec:
     raise ValueError(
         f"endpoint {text!r} not understood; use udpin:HOST:PORT, udpout:HOST:PORT, tcpin:HOST:PORT or DEVICE,BAUD"
     )
-
-
-def load_signing_key(path: Path) -> bytes:
-    """A key file holds 32 raw bytes, or 64 hex digits, or a passphrase (hashed with SHA-256, as MAVProxy's
-    `signing setup` does)."""
-    try:
-        raw = path.read_bytes()
-    except OSError as exc:
-        raise ValueError(f"signing key file {path}: {exc.strerror}") from None
-    if len(raw) == 32:
-        return raw
-    text = raw.decode("utf-8", errors="replace").strip()
-    if len(text) == 64:
-        try:
-            return bytes.fromhex(text)
-        except ValueError:
-            pass
-    if not text:
-        raise ValueError(f"signing key file {path} is empty")
-    return hashlib.sha256(text.encode("utf-8")).digest()
 
 
 @dataclasses.dataclass(slots=True)

@@ -8,7 +8,8 @@ import time
 
 import pytest
 
-from sitl.endpoints import Endpoint, load_signing_key, mavlink2, parse_endpoint
+from companion.mavlink.signing import load_signing_key
+from sitl.endpoints import Endpoint, mavlink2, parse_endpoint
 
 
 def free_port() -> int:

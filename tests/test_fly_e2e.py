@@ -598,3 +598,29 @@ def test_sigkill_mid_hold_leaves_a_readable_log(tmp_path: Path) -> None:
     assert hold
     last_ns = max(r.log_time_ns for r in records)
     assert killed_ns - 1.5e9 <= last_ns <= killed_ns
+
+
+def test_missing_hardware_stops_at_start_with_a_message(tmp_path: Path) -> None:
+    # a serial device that is not there, and a servo backend whose library is not installed (smbus2 is not a
+    # dependency here): exit 4 with a one-line reason, no traceback, no byte to the vehicle, no flight
+    with _fake_autopilot() as autopilot:
+        cases = {
+            "serial": ({"link": {"endpoint": str(tmp_path / "ttyNOPE") + ",921600"}}, "ttyNOPE"),
+            "pca9685": ({"servo": {"backend": "pca9685"}}, "smbus2"),
+        }
+        for name, (extra, expect) in cases.items():
+            config = _base_config(int(autopilot.getsockname()[1]))
+            config = {**config, **{k: {**config.get(k, {}), **v} for k, v in extra.items()}}
+            path = tmp_path / f"{name}.yaml"
+            path.write_text(yaml.safe_dump(config))
+            log = tmp_path / f"{name}.mcap"
+            proc = subprocess.run(
+                [PY, "-m", "companion.cli", "fly", "--config", str(path), "--log", str(log)],
+                capture_output=True,
+                text=True,
+                timeout=30,
+            )
+            assert proc.returncode == 4, (name, proc.stderr[-2000:])
+            assert "cannot start" in proc.stderr and expect in proc.stderr, (name, proc.stderr[-2000:])
+            assert "Traceback" not in proc.stderr, (name, proc.stderr[-2000:])
+        assert _bytes_received(autopilot, 0.5) == 0

@@ -1,4 +1,4 @@
-"""MAVLink 2 signing keys (the companion's copy of `sitl.endpoints.load_signing_key`, same semantics)."""
+"""MAVLink 2 signing keys: the one key-file reader, used by the companion and the SITL alike."""
 
 from __future__ import annotations
 
