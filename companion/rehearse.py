@@ -17,7 +17,6 @@ import json
 import logging
 import math
 import os
-import signal
 import statistics
 import subprocess
 import sys
@@ -28,6 +27,8 @@ from pathlib import Path
 from typing import Any
 
 import yaml
+
+from sitl.loopback import free_udp_port, stop_process
 
 DESCRIPTION = (
     "Rehearse a contact flight: start `uam sitl` (x680, ArduPilot, 30 deg slope, friction, fan gusts) and the "
@@ -72,12 +73,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     # tests: fixed loopback ports instead of free ones (e.g. a proxy between the companion and the SITL)
     p.add_argument("--companion-port", type=int, default=None, help=argparse.SUPPRESS)
     p.add_argument("--gcs-port", type=int, default=None, help=argparse.SUPPRESS)
-
-
-def _free_udp_port() -> int:
-    from sitl.loopback import free_udp_port
-
-    return free_udp_port()
 
 
 def _merge(base: dict[str, Any], extra: dict[str, Any]) -> dict[str, Any]:
@@ -151,13 +146,7 @@ def _process(cmd: list[str], log_path: Path) -> Iterator[subprocess.Popen[bytes]
         try:
             yield proc
         finally:
-            if proc.poll() is None:
-                proc.send_signal(signal.SIGTERM)
-                try:
-                    proc.wait(timeout=10)
-                except subprocess.TimeoutExpired:
-                    proc.kill()
-                    proc.wait()
+            stop_process(proc)
 
 
 class GroundStation:
@@ -391,8 +380,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     log_path = out / "flight.mcap"
     if log_path.exists():
         raise SystemExit(f"uam rehearse: {log_path} exists; choose another --out")
-    companion_port = args.companion_port if args.companion_port is not None else _free_udp_port()
-    gcs_port = args.gcs_port if args.gcs_port is not None else _free_udp_port()
+    companion_port = args.companion_port if args.companion_port is not None else free_udp_port()
+    gcs_port = args.gcs_port if args.gcs_port is not None else free_udp_port()
     sitl_cfg, comp_cfg = build_configs(args, companion_port, gcs_port)
     (out / "sitl.yaml").write_text(yaml.safe_dump(sitl_cfg, sort_keys=False))
     (out / "companion.yaml").write_text(yaml.safe_dump(comp_cfg, sort_keys=False))

@@ -47,13 +47,19 @@ def sitl_process(args: Sequence[str], startup_s: float = 0.0) -> Iterator[subpro
             raise RuntimeError(f"uam sitl exited at start ({proc.returncode}): {read_log(proc)[-2000:]}")
         yield proc
     finally:
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGTERM)
-            try:
-                proc.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
+        stop_process(proc)
+
+
+def stop_process(proc: subprocess.Popen[Any], timeout_s: float = 10.0) -> None:
+    """SIGTERM (the programs stop cleanly on it, writing their summaries and logs), then SIGKILL after
+    `timeout_s`."""
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
 
 
 def read_log(proc: subprocess.Popen[str]) -> str:
