@@ -4,6 +4,7 @@ import configparser
 import os
 import shutil
 import subprocess
+import tempfile
 from pathlib import Path
 
 import pytest
@@ -74,7 +75,29 @@ def test_refuses_non_root_without_dry_run(tmp_path):
         setpriv = shutil.which("setpriv")
         if setpriv is None:
             pytest.skip("running as root and no setpriv to drop privileges")
-        out = run_install(f"--prefix={tmp_path}", user=[setpriv, "--reuid=65534", "--regid=65534", "--clear-groups"])
+        # the unprivileged user must be able to read the script wherever the repository was cloned (a clone in
+        # a 0700 directory is not readable by nobody): run a copy from a world-readable directory
+        with tempfile.TemporaryDirectory() as d:
+            os.chmod(d, 0o755)
+            script = Path(d) / "install.sh"
+            shutil.copy(INSTALL, script)
+            os.chmod(script, 0o755)
+            prefix = Path(d) / "prefix"
+            prefix.mkdir(mode=0o777)
+            os.chmod(prefix, 0o777)
+            drop = [setpriv, "--reuid=65534", "--regid=65534", "--clear-groups"]
+            out = subprocess.run(
+                [*drop, "bash", str(script), f"--prefix={prefix}"],
+                capture_output=True,
+                text=True,
+                timeout=60,
+                check=False,
+                cwd=d,
+            )
+            assert list(prefix.iterdir()) == []
+        assert out.returncode == 1, out.stderr
+        assert "must run as root" in out.stderr and "--dry-run" in out.stderr
+        return
     assert out.returncode == 1
     assert "must run as root" in out.stderr and "--dry-run" in out.stderr
     assert list(tmp_path.iterdir()) == []
