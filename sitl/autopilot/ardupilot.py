@@ -50,7 +50,7 @@ from sitl.autopilot.flavour import (
     statustext,
 )
 from sitl.autopilot.params import ARDUPILOT_PARAMS, ParamTable
-from sitl.autopilot.types import AttitudeDemand
+from sitl.autopilot.types import AttitudeDemand, new_attitude_demand
 from sitl.physics.types import WorldState
 
 ARMING_DELAY_S = 2.0  # Copter's ARMING_DELAY_SEC: motors held at MOT_PWM_MIN after arming
@@ -449,7 +449,7 @@ class ArduPilotFlavour(Flavour):
             throttle = max(sp.thrust, 0.0)
         else:
             throttle = self.climb.update(dt_s, self.climb_rate_from_thrust(sp.thrust), vd, hover)
-        return AttitudeDemand(sp.q_wxyz, sp.body_rates_frd_rad_s, angle_boost(throttle, q_body)), throttle
+        return new_attitude_demand(sp.q_wxyz, sp.body_rates_frd_rad_s, angle_boost(throttle, q_body)), throttle
 
     def _auto_disarm(self, dt_s: float, out: list[Outgoing], delay: float) -> None:
         """DISARM_DELAY (`delay`, s) after landing with the motors armed."""

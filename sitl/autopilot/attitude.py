@@ -29,12 +29,15 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from typing import TypeVar
 
 from companion.control.model import RbfParams, SlidingModeGains
 from companion.control.params import param, validate
 from companion.control.sliding_mode import SlidingModeChannel
-from sitl.autopilot.types import AttitudeDemand, AxisDemands, MixerOutput
+from sitl.autopilot.types import AttitudeDemand, AxisDemands, MixerOutput, new_axis_demands
 from sitl.physics.types import AttitudeSample, Quat, Vec3
+
+_T = TypeVar("_T")
 
 DT_MIN_S = 1e-4
 DT_MAX_S = 0.05  # a longer gap is clamped: the integrators and the shaper must not jump
@@ -245,6 +248,15 @@ def _lowpass_alpha(dt_s: float, cutoff_hz: float) -> float:
         return 1.0
     rc = 1.0 / (2.0 * math.pi * cutoff_hz)
     return dt_s / (dt_s + rc)
+
+
+def _memo(cache: dict, key: object, value: _T) -> _T:
+    """Store `value` under `key` in a small per-object cache (emptied when it grows past 8: the loops see only a
+    few distinct steps) and return it."""
+    if len(cache) >= 8:
+        cache.clear()
+    cache[key] = value
+    return value
 
 
 def _finite(values: tuple[float, ...]) -> bool:
@@ -470,15 +482,15 @@ class InputShaper:
 class RatePid:
     """ArduPilot's AC_PID::update_all on one axis (output in normalized demand units)."""
 
-    __slots__ = ("_alpha_d", "_alpha_dt", "_alpha_e", "_alpha_t", "_d", "_ff", "_fltd", "_flte", "_fltt", "_i",
-                 "_imax", "_p", "_reset", "derivative", "error", "integrator", "target")  # fmt: skip
+    __slots__ = ("_alphas", "_d", "_ff", "_fltd", "_flte", "_fltt", "_i", "_imax", "_p", "_reset", "derivative",
+                 "error", "integrator", "target")  # fmt: skip
 
     def __init__(self, p: float, i: float, d: float, imax: float, fltt: float, flte: float, fltd: float, ff: float):
         self._p, self._i, self._d, self._imax, self._ff = p, i, d, imax, ff
         self._fltt, self._flte, self._fltd = fltt, flte, fltd
-        # The three filter coefficients, recomputed only when dt changes (it is constant in flight).
-        self._alpha_dt = math.nan
-        self._alpha_t = self._alpha_e = self._alpha_d = 1.0
+        # The three filter coefficients by dt, computed once per dt (a 400 Hz loop on 1 kHz physics steps
+        # alternates between two)
+        self._alphas: dict[float, tuple[float, float, float]] = {}
         self.reset()
 
     def reset(self) -> None:
@@ -495,17 +507,21 @@ class RatePid:
             self.error = error = target - measurement
             self.derivative = derivative = 0.0
         else:
-            if dt_s != self._alpha_dt:
-                self._alpha_dt = dt_s
-                self._alpha_t = _lowpass_alpha(dt_s, self._fltt)
-                self._alpha_e = _lowpass_alpha(dt_s, self._flte)
-                self._alpha_d = _lowpass_alpha(dt_s, self._fltd)
+            alphas = self._alphas.get(dt_s)
+            if alphas is None:
+                alphas = (
+                    _lowpass_alpha(dt_s, self._fltt),
+                    _lowpass_alpha(dt_s, self._flte),
+                    _lowpass_alpha(dt_s, self._fltd),
+                )
+                _memo(self._alphas, dt_s, alphas)
+            alpha_t, alpha_e, alpha_d = alphas
             last = self.error
             filtered = self.target
-            self.target = filtered = filtered + self._alpha_t * (target - filtered)
-            self.error = error = last + self._alpha_e * ((filtered - measurement) - last)
+            self.target = filtered = filtered + alpha_t * (target - filtered)
+            self.error = error = last + alpha_e * ((filtered - measurement) - last)
             derivative = self.derivative
-            self.derivative = derivative = derivative + self._alpha_d * ((error - last) / dt_s - derivative)
+            self.derivative = derivative = derivative + alpha_d * ((error - last) / dt_s - derivative)
         if self._i > 0.0:
             # Integrate unless a motor limit is hit, and then only in the direction that unwinds.
             integrator = self.integrator
@@ -526,8 +542,7 @@ class _Base:
         self._shaper = shaper
         self._gyro_hz = gyro_filter_hz
         self._gyro: Vec3 | None = None
-        self._gyro_alpha_dt = math.nan  # the gyro filter's coefficient, recomputed only when dt changes
-        self._gyro_alpha = 1.0
+        self._gyro_alphas: dict[float, float] = {}  # the gyro filter's coefficient by dt (see RatePid)
         self._initialised = False
         self._limit_rp = False
         self._limit_yaw = False
@@ -593,10 +608,9 @@ class _Base:
         if g is None:
             self._gyro = g = omega
         else:
-            if dt != self._gyro_alpha_dt:
-                self._gyro_alpha_dt = dt
-                self._gyro_alpha = _lowpass_alpha(dt, self._gyro_hz)
-            a = self._gyro_alpha
+            a = self._gyro_alphas.get(dt)
+            if a is None:
+                a = _memo(self._gyro_alphas, dt, _lowpass_alpha(dt, self._gyro_hz))
             self._gyro = g = (g[0] + a * (omega[0] - g[0]), g[1] + a * (omega[1] - g[1]), g[2] + a * (omega[2] - g[2]))
         return dt, body, g, q_des, rates
 
@@ -701,7 +715,7 @@ class ArduAttitudeController(_Base):
         roll = -1.0 if roll < -1.0 else 1.0 if roll > 1.0 else roll
         pitch = -1.0 if pitch < -1.0 else 1.0 if pitch > 1.0 else pitch
         yaw = -1.0 if yaw < -1.0 else 1.0 if yaw > 1.0 else yaw
-        return AxisDemands(roll, pitch, yaw, demand.throttle)
+        return new_axis_demands(roll, pitch, yaw, demand.throttle)
 
     @property
     def integrators(self) -> Vec3:

@@ -219,7 +219,7 @@ class LandDetector:
     with the motors spooled up.
     """
 
-    __slots__ = ("_accel_filt", "_alpha", "_alpha_dt_s", "_trigger_s", "landed", "timer_s")
+    __slots__ = ("_accel_filt", "_alphas", "_trigger_s", "landed", "timer_s")
 
     ACCEL_MAX_M_S2 = 1.0
     DESCENT_MAX_M_S = 1.0
@@ -228,8 +228,8 @@ class LandDetector:
     def __init__(self, trigger_s: float) -> None:
         self._trigger_s = trigger_s
         self._accel_filt: Vec3 = (0.0, 0.0, 0.0)
-        self._alpha_dt_s: float | None = None  # the step `_alpha` was computed for (the loop's is constant)
-        self._alpha = 0.0
+        # the filter coefficient by step (a 400 Hz loop on 1 kHz physics alternates between two steps)
+        self._alphas: dict[float, float] = {}
         self.landed = True
         self.timer_s = 0.0
 
@@ -244,10 +244,12 @@ class LandDetector:
         accel_ned: Vec3,
         vel_down_m_s: float,
     ) -> None:
-        if dt_s != self._alpha_dt_s:
-            self._alpha_dt_s = dt_s
-            self._alpha = 1.0 - math.exp(-2.0 * math.pi * self.ACCEL_LPF_HZ * dt_s) if dt_s > 0.0 else 0.0
-        a = self._alpha
+        a = self._alphas.get(dt_s)
+        if a is None:
+            if len(self._alphas) >= 8:  # only a few distinct steps occur
+                self._alphas.clear()
+            a = 1.0 - math.exp(-2.0 * math.pi * self.ACCEL_LPF_HZ * dt_s) if dt_s > 0.0 else 0.0
+            self._alphas[dt_s] = a
         fx, fy, fz = self._accel_filt
         vx, vy, vz = accel_ned
         fx, fy, fz = fx + a * (vx - fx), fy + a * (vy - fy), fz + a * (vz - fz)

@@ -36,7 +36,7 @@ import dataclasses
 import math
 
 from companion.control.params import param, validate
-from sitl.autopilot.types import AxisDemands, MixerOutput
+from sitl.autopilot.types import AxisDemands, MixerOutput, new_mixer_output
 
 # (roll, pitch, yaw) factor per motor, ArduPilot order.
 QUAD_X_FACTORS: tuple[tuple[float, float, float], ...] = (
@@ -246,7 +246,7 @@ class QuadXMixer:
                 a = 1.0 - expo
                 t = (-a + math.sqrt(a * a + 4.0 * expo * t)) / (2.0 * expo)
             pwm.append(pwm_min + pwm_span * (spin_min + spin_span * t))
-        return MixerOutput(
+        return new_mixer_output(
             (pwm[0], pwm[1], pwm[2], pwm[3]),
             (fractions[0], fractions[1], fractions[2], fractions[3]),
             lim_rp,

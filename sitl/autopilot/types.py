@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 
-from sitl.physics.types import Quat, Vec3
+from sitl.physics.types import Quat, Vec3, slot_constructor
 
 
 @dataclasses.dataclass(frozen=True, slots=True)
@@ -38,3 +38,9 @@ class MixerOutput:
     limit_yaw: bool
     limit_throttle_lower: bool
     limit_throttle_upper: bool
+
+
+# the main loop's constructors (see `slot_constructor`)
+new_attitude_demand = slot_constructor(AttitudeDemand)
+new_axis_demands = slot_constructor(AxisDemands)
+new_mixer_output = slot_constructor(MixerOutput)

@@ -46,6 +46,14 @@ class _BlockStream:
         self._i += 1
         return v
 
+    def take6(self) -> list[float]:
+        """The next six numbers (as six `next` calls give them)."""
+        i = self._i
+        if i + 6 <= len(self._buf):
+            self._i = i + 6
+            return self._buf[i : i + 6]
+        return [self.next() for _ in range(6)]
+
 
 class NormalStream(_BlockStream):
     """Standard normal numbers."""
@@ -185,6 +193,10 @@ class Environment:
         self.wind_ned_m_s: Vec3 = wind.mean_ned_m_s
         self.paper_accel_ned_m_s2: Vec3 = (0.0, 0.0, 0.0)
         self.paper_ang_accel_frd_rad_s2: Vec3 = (0.0, 0.0, 0.0)
+        # nothing random, nothing moving: `update` would leave everything as it is (the caller may skip it)
+        self.steady = (
+            self._turb is None and self._gust_start == math.inf and not fan.enabled and self._paper_scale <= 0.0
+        )
 
     def _draw_gust_interval(self, after_s: float) -> float:
         return after_s + float(self._rng_gust.exponential(self._wind.gust_interval_mean_s))

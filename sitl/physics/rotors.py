@@ -59,7 +59,18 @@ def pwm_for_thrust(thrust_n: float, thrust_max_n: float, spin_min: float, spin_m
 class Rotors:
     """The four motors' thrust states (first-order lag toward the static curve's thrust)."""
 
-    __slots__ = ("_alpha", "_dt", "_expo", "_spin_max", "_spin_min", "_tau", "thrust_max_n", "thrusts_n")
+    __slots__ = (
+        "_alpha",
+        "_cmd",
+        "_dt",
+        "_expo",
+        "_pwm",
+        "_spin_max",
+        "_spin_min",
+        "_tau",
+        "thrust_max_n",
+        "thrusts_n",
+    )
 
     def __init__(self, params: RotorParams, thrust_max_n: float, dt_s: float, initial_pwm_us: float) -> None:
         """`thrust_max_n` is the real rotor's maximum (the preset's scaled by any thrust-model error)."""
@@ -73,6 +84,10 @@ class Rotors:
         self._alpha = 1.0 - math.exp(-dt_s / params.motor_time_constant_s)
         t0 = self.static_thrust(initial_pwm_us)
         self.thrusts_n: list[float] = [t0, t0, t0, t0]
+        # the PWMs of the last update and their static thrusts: the flight controller holds its outputs between
+        # its main-loop runs, so most steps reuse them
+        self._pwm: tuple[float, ...] | None = None
+        self._cmd = (0.0, 0.0, 0.0, 0.0)
 
     def static_thrust(self, pwm_us: float) -> float:
         return thrust_for_pwm(pwm_us, self.thrust_max_n, self._spin_min, self._spin_max, self._expo)
@@ -81,23 +96,32 @@ class Rotors:
         """Advance the lag by one step with the PWMs held; returns the thrusts (N) at the end of the step."""
         if len(motor_pwm_us) != 4:
             raise ValueError(f"motor_pwm_us must have 4 values (motors 1..4), got {len(motor_pwm_us)}")
+        pwms = motor_pwm_us if type(motor_pwm_us) is tuple else tuple(motor_pwm_us)
+        if pwms != self._pwm:
+            tmax, spin_min, expo = self.thrust_max_n, self._spin_min, self._expo
+            spin_range = self._spin_max - spin_min
+            cmds = []
+            for v in pwms:
+                pwm = float(v)
+                # a NaN PWM (a broken command) is treated as motor off rather than poisoning the state
+                if pwm == pwm:
+                    # thrust_for_pwm, written out (same arithmetic) to save two calls per motor at 1 kHz
+                    a = (pwm - PWM_MIN_US) / PWM_RANGE_US
+                    a = 0.0 if a < 0.0 else (1.0 if a > 1.0 else a)
+                    x = (a - spin_min) / spin_range
+                    x = 0.0 if x < 0.0 else (1.0 if x > 1.0 else x)
+                    cmds.append(tmax * ((1.0 - expo) * x + expo * x * x))
+                else:
+                    cmds.append(0.0)
+            self._pwm, self._cmd = pwms, tuple(cmds)
+        c1, c2, c3, c4 = self._cmd
         th = self.thrusts_n
         al = self._alpha
-        tmax, spin_min, expo = self.thrust_max_n, self._spin_min, self._expo
-        spin_range = self._spin_max - spin_min
-        for i in range(4):
-            pwm = float(motor_pwm_us[i])
-            # a NaN PWM (a broken command) is treated as motor off rather than poisoning the state
-            if pwm == pwm:
-                # thrust_for_pwm, written out (same arithmetic) to save two calls per motor at 1 kHz
-                a = (pwm - PWM_MIN_US) / PWM_RANGE_US
-                a = 0.0 if a < 0.0 else (1.0 if a > 1.0 else a)
-                x = (a - spin_min) / spin_range
-                x = 0.0 if x < 0.0 else (1.0 if x > 1.0 else x)
-                cmd = tmax * ((1.0 - expo) * x + expo * x * x)
-            else:
-                cmd = 0.0
-            th[i] += (cmd - th[i]) * al
+        t1, t2, t3, t4 = th
+        th[0] = t1 + (c1 - t1) * al
+        th[1] = t2 + (c2 - t2) * al
+        th[2] = t3 + (c3 - t3) * al
+        th[3] = t4 + (c4 - t4) * al
         return th
 
 

@@ -20,7 +20,15 @@ import numpy as np
 
 from sitl.physics.environment import NormalStream
 from sitl.physics.presets import SensorParams
-from sitl.physics.types import AttitudeSample, LoadCellSample, PositionSample, Quat, Vec3
+from sitl.physics.types import (
+    AttitudeSample,
+    LoadCellSample,
+    PositionSample,
+    Quat,
+    Vec3,
+    new_attitude_sample,
+    new_position_sample,
+)
 
 _EPS_S = 1e-9  # scheduling tolerance against float round-off of k * period
 
@@ -28,7 +36,7 @@ _EPS_S = 1e-9  # scheduling tolerance against float round-off of k * period
 class _Channel:
     """One sampled, delayed stream."""
 
-    __slots__ = ("_count", "_delay", "_pending", "_period", "latest", "next_s")
+    __slots__ = ("_count", "_delay", "_pending", "_period", "deliver_s", "latest", "next_s")
 
     def __init__(self, rate_hz: float, delay_s: float, first: object) -> None:
         self._period = 1.0 / rate_hz
@@ -36,22 +44,29 @@ class _Channel:
         self._count = 1
         self.next_s = self._period
         self._pending: collections.deque[tuple[float, object]] = collections.deque()
+        self.deliver_s = math.inf  # when the oldest pending sample arrives (stamp + delay; inf: none pending)
         self.latest = first
 
     def due(self, now_s: float) -> bool:
         return now_s + _EPS_S >= self.next_s
 
     def push(self, stamp_s: float, sample: object) -> None:
-        self._pending.append((stamp_s, sample))
+        p = self._pending
+        if not p:
+            self.deliver_s = stamp_s + self._delay
+        p.append((stamp_s, sample))
         # the next sample time after `stamp_s` on the k * period grid
         while self.next_s <= stamp_s + _EPS_S:
             self._count += 1
             self.next_s = self._count * self._period
 
     def deliver(self, now_s: float) -> None:
+        """Make the samples that have arrived by `now_s` visible (the caller may skip it while
+        `now_s + _EPS_S < deliver_s`: nothing arrives before then)."""
         p = self._pending
         while p and p[0][0] + self._delay <= now_s + _EPS_S:
             self.latest = p.popleft()[1]
+        self.deliver_s = p[0][0] + self._delay if p else math.inf
 
 
 class Sensors:
@@ -106,16 +121,14 @@ class Sensors:
         att = self._att
         due_t = t_s + _EPS_S  # `_Channel.due`, inlined: compared with each channel's next sample time
         if due_t >= att.next_s:
-            q = (s[6], s[7], s[8], s[9])
-            omega = (s[10], s[11], s[12])
-            n = self._n_att
             sa = p.attitude_noise_rad
-            ex, ey, ez = sa * n.next(), sa * n.next(), sa * n.next()
+            n0, n1, n2, n3, n4, n5 = self._n_att.take6()
+            ex, ey, ez = sa * n0, sa * n1, sa * n2
             # q * dq, dq = small rotation by (ex, ey, ez) in the body frame
             dw, dx, dy, dz = 1.0, 0.5 * ex, 0.5 * ey, 0.5 * ez
             inv = 1.0 / math.sqrt(dw * dw + dx * dx + dy * dy + dz * dz)
             dw, dx, dy, dz = dw * inv, dx * inv, dy * inv, dz * inv
-            w, x, y, z = q
+            w, x, y, z = s[6], s[7], s[8], s[9]
             qm = (
                 w * dw - x * dx - y * dy - z * dz,
                 w * dx + x * dw + y * dz - z * dy,
@@ -123,26 +136,25 @@ class Sensors:
                 w * dz + x * dy - y * dx + z * dw,
             )
             sg = p.gyro_noise_rad_s
-            om = (omega[0] + sg * n.next(), omega[1] + sg * n.next(), omega[2] + sg * n.next())
-            att.push(t_s, AttitudeSample(t_s, qm, om))
-        if att._pending:
+            om = (s[10] + sg * n3, s[11] + sg * n4, s[12] + sg * n5)
+            att.push(t_s, new_attitude_sample(t_s, qm, om))
+        if due_t >= att.deliver_s:  # `deliver` when something arrives (its own test, same arithmetic)
             att.deliver(t_s)
         ps = self._pos
         if due_t >= ps.next_s:
-            pos = (s[0], s[1], s[2])
-            vel = (s[3], s[4], s[5])
-            n = self._n_pos
+            n0, n1, n2, n3, n4, n5 = self._n_pos.take6()
             sp, sv = p.position_noise_m, p.velocity_noise_m_s
-            pm = (pos[0] + sp * n.next(), pos[1] + sp * n.next(), pos[2] + sp * n.next())
-            vm = (vel[0] + sv * n.next(), vel[1] + sv * n.next(), vel[2] + sv * n.next())
-            ps.push(t_s, PositionSample(t_s, pm, vm))
-        if ps._pending:
+            pm = (s[0] + sp * n0, s[1] + sp * n1, s[2] + sp * n2)
+            vm = (s[3] + sv * n3, s[4] + sv * n4, s[5] + sv * n5)
+            ps.push(t_s, new_position_sample(t_s, pm, vm))
+        if due_t >= ps.deliver_s:
             ps.deliver(t_s)
         lc = self._load
         if lc is not None:
             if lc.due(t_s):
                 lc.push(t_s, self._load_sample(t_s, 0.0 if axial_force_n is None else axial_force_n))
-            lc.deliver(t_s)
+            if due_t >= lc.deliver_s:
+                lc.deliver(t_s)
 
     def load_cell_due(self, t_s: float) -> bool:
         """Whether the load cell takes a sample at `t_s` (so the caller computes the axial force only then)."""

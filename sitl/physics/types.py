@@ -7,9 +7,25 @@ Body frame: FRD. Quaternions are (w, x, y, z), body FRD -> NED, as MAVLink's ATT
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
+from typing import Any, TypeVar
 
 Vec3 = tuple[float, float, float]
 Quat = tuple[float, float, float, float]
+
+_C = TypeVar("_C")
+
+
+def slot_constructor(cls: type[_C]) -> Callable[..., _C]:
+    """A function building `cls` (a frozen, slotted dataclass without defaults or __post_init__) from its fields
+    in order: the same object as `cls(*args)`, made by setting its slots directly, which costs about half of
+    the generated __init__ (an object.__setattr__ call per field). For the objects the 1 kHz step builds."""
+    names = [f.name for f in dataclasses.fields(cls)]  # type: ignore[arg-type]
+    ns: dict[str, Any] = {f"_set_{n}": getattr(cls, n).__set__ for n in names}
+    ns.update(_new=object.__new__, _cls=cls)
+    sets = "".join(f"    _set_{n}(o, {n})\n" for n in names)
+    exec(f"def make({', '.join(names)}):\n    o = _new(_cls)\n{sets}    return o\n", ns)
+    return ns["make"]  # type: ignore[no-any-return]
 
 
 @dataclasses.dataclass(frozen=True, slots=True)
@@ -68,3 +84,9 @@ class LoadCellSample:
 
     stamp_s: float
     force_n: float
+
+
+# the 1 kHz step's constructors (see `slot_constructor`)
+new_world_state = slot_constructor(WorldState)
+new_attitude_sample = slot_constructor(AttitudeSample)
+new_position_sample = slot_constructor(PositionSample)

@@ -28,10 +28,17 @@ from sitl.physics.arm import ArmServo, tip_position_frd, tip_velocity_frd
 from sitl.physics.contact import NO_CONTACT, FrictionPoint, PointContact, TargetParams
 from sitl.physics.environment import Environment, FanParams, PaperDisturbanceParams, WindParams
 from sitl.physics.presets import Preset, as_vec3, check_bool
-from sitl.physics.rigid_body import rk4_step
 from sitl.physics.rotors import MOTOR_DIRECTIONS_FRD, MOTOR_SPIN_CCW, Rotors
 from sitl.physics.sensors import Sensors
-from sitl.physics.types import AttitudeSample, ContactState, LoadCellSample, PositionSample, Vec3, WorldState
+from sitl.physics.types import (
+    AttitudeSample,
+    ContactState,
+    LoadCellSample,
+    PositionSample,
+    Vec3,
+    WorldState,
+    new_world_state,
+)
 
 _NO_CONTACT_STATE = ContactState(False, 0.0, 0.0, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), False)
 _GROUND_NORMAL_NED = (0.0, 0.0, -1.0)  # out of the ground = up
@@ -106,7 +113,7 @@ class World:
         self._g = body.gravity_m_s2
         self._lock = scenario.lock_attitude
         ixx, iyy, izz = self._inertia
-        # the rigid body's constants for `_deriv` (which writes out `rigid_body_derivative`)
+        # the rigid body's constants for `_rk4` (which writes out `rigid_body_derivative`)
         self._body_consts = (1.0 / self.mass_kg, self._g, ixx, iyy, izz, izz - iyy, ixx - izz, iyy - ixx, self._lock)
         half_rho = 0.5 * aero.air_density_kg_m3
         self._kd = (
@@ -176,6 +183,9 @@ class World:
         )
         self._foot_reach = math.sqrt(gear.gear_foot_x_m**2 + gear.gear_foot_y_m**2 + gear.gear_height_m**2)
         self._tip_reach = arm.arm_length_m + arm.arm_base_offset_m
+        # the contacts are evaluated when the centre is this close to their plane (see _CONTACT_MARGIN_M)
+        self._tip_active_within = self._tip_reach + _CONTACT_MARGIN_M
+        self._ground_active_below = -(self._foot_reach + _CONTACT_MARGIN_M)
         self._crash_speed = gear.crash_touchdown_speed_m_s
         self._cos_tilt_limit = math.cos(math.radians(gear.crash_tilt_deg))
         self._body_radius = gear.body_crash_radius_m
@@ -190,7 +200,7 @@ class World:
         v0 = scenario.initial_vel_ned_m_s
         self._s: list[float] = [*pos, *v0, *q0, 0.0, 0.0, 0.0]
         self._step_count = 0
-        self._accel_ned: Vec3 | None = None  # mean acceleration over the last step (NED)
+        self._step_from: list[float] | None = None  # the state the last step started from (None: no step yet)
         self._time_s = 0.0
 
         # per-step held inputs
@@ -209,7 +219,7 @@ class World:
         self._paper_on = scenario.paper_disturbance.scale > 0.0
         # servo angle and rate the held arm geometry was computed for (NaN: not yet)
         self._tip_for = (math.nan, math.nan)
-        self._tip_held: tuple[float, ...] = ()  # the target's constants for `_deriv` while the tip is active
+        self._tip_held: tuple[float, ...] = ()  # the target's constants for `_rk4` while the tip is active
         self._hold_inputs()
 
         self.env = Environment(
@@ -266,14 +276,12 @@ class World:
         self._joint_torque = self._arm_inertia * sv.accel_rad_s2  # joint_reaction_torque_y, inlined
         s = self._s
         tgt = self._target
-        self._tip_active = tgt is not None and tgt.signed_distance(s[0], s[1], s[2]) < (
-            self._tip_reach + _CONTACT_MARGIN_M
-        )
-        self._ground_active = s[2] > -(self._foot_reach + _CONTACT_MARGIN_M)
+        self._tip_active = tgt is not None and tgt.signed_distance(s[0], s[1], s[2]) < self._tip_active_within
+        self._ground_active = s[2] > self._ground_active_below
         self._pack_held()
 
     def _pack_held(self) -> None:
-        """Everything `_deriv` reads that is held over the step, as one tuple it unpacks once per evaluation
+        """Everything `_rk4` reads that is held over the step, as one tuple it unpacks once per step
         (the constant part of the torque summed here, in the order the derivative used to sum it)."""
         w, kd, ef, df = self._wind, self._kd, self._ext_force, self._dist_force
         rt, et, dt_ = self._rotor_torque, self._ext_torque, self._dist_torque
@@ -322,141 +330,208 @@ class World:
             )
 
     # ------------------------------------------------------------------ dynamics
-    def _deriv(self, s: list[float]) -> list[float]:
-        sn, se, sd, vn, ve, vd, qw, qx, qy, qz, wp, wq, wr = s
-        wn, we, wd, kdx, kdy, kdz, thrust, efn, efe, efd, dfn, dfe, dfd, tx, ty, tz, tip_active, ground_active = (
+    def _rk4(self, s: list[float], dt_s: float, first_only: bool = False) -> list[float]:
+        """One classical RK4 step of the rigid body under the held inputs, the quaternion renormalised afterwards
+        (`rk4_step(s, dt_s, deriv)` with the derivative written into its stage loop, the same arithmetic stage by
+        stage: at 1 kHz the four derivative calls, their state lists and the unpacking of the held inputs in each
+        were a large share of the step). `first_only`: the derivative at `s` instead (RK4's k1)."""
+        wn, we, wd, kdx, kdy, kdz, thrust, efn, efe, efd, dfn, dfe, dfd, htx, hty, htz, tip_active, ground_active = (
             self._held
         )
-        # body FRD -> NED rotation
-        r00 = 1.0 - 2.0 * (qy * qy + qz * qz)
-        r01 = 2.0 * (qx * qy - qw * qz)
-        r02 = 2.0 * (qx * qz + qw * qy)
-        r10 = 2.0 * (qx * qy + qw * qz)
-        r11 = 1.0 - 2.0 * (qx * qx + qz * qz)
-        r12 = 2.0 * (qy * qz - qw * qx)
-        r20 = 2.0 * (qx * qz - qw * qy)
-        r21 = 2.0 * (qy * qz + qw * qx)
-        r22 = 1.0 - 2.0 * (qx * qx + qy * qy)
-        # air-relative velocity in the body frame, quadratic drag per axis
-        an, ae, ad = vn - wn, ve - we, vd - wd
-        ub = r00 * an + r10 * ae + r20 * ad
-        vb = r01 * an + r11 * ae + r21 * ad
-        wb = r02 * an + r12 * ae + r22 * ad
-        fbx = -kdx * abs(ub) * ub
-        fby = -kdy * abs(vb) * vb
-        fbz = -kdz * abs(wb) * wb - thrust
-        fn_ = r00 * fbx + r01 * fby + r02 * fbz + efn + dfn
-        fe_ = r10 * fbx + r11 * fby + r12 * fbz + efe + dfe
-        fd_ = r20 * fbx + r21 * fby + r22 * fbz + efd + dfd
-        # tx, ty, tz: rotor, external and disturbance torques and the joint reaction (held, see _pack_held)
-        if tip_active:
-            # the target's law (FrictionPoint.force, same arithmetic), written out for speed
-            ox, oy, oz, nx, ny, nz, k, c, kt, ct, mu, rx, ry, rz, rdx, rdy, rdz = self._tip_held
-            pn = sn + r00 * rx + r01 * ry + r02 * rz
-            pe = se + r10 * rx + r11 * ry + r12 * rz
-            pd = sd + r20 * rx + r21 * ry + r22 * rz
-            dist = (pn - ox) * nx + (pe - oy) * ny + (pd - oz) * nz
-            if dist < 0.0:
-                # tip velocity: v + R (omega x r + r'), r' from the joint's motion
-                cx = wq * rz - wr * ry + rdx
-                cy = wr * rx - wp * rz + rdy
-                cz = wp * ry - wq * rx + rdz
-                un = vn + r00 * cx + r01 * cy + r02 * cz
-                ue = ve + r10 * cx + r11 * cy + r12 * cz
-                ud = vd + r20 * cx + r21 * cy + r22 * cz
-                u_n = un * nx + ue * ny + ud * nz
-                f_n = k * -dist - c * u_n  # penetration -dist, its rate -u.n
-                if f_n < 0.0:
-                    f_n = 0.0  # never pulls
-                a = self._target.anchor  # type: ignore[union-attr]
-                if a is None:
-                    dx = dy = dz = 0.0
-                else:
-                    dx, dy, dz = pn - a[0], pe - a[1], pd - a[2]
-                    dn = dx * nx + dy * ny + dz * nz
-                    dx, dy, dz = dx - dn * nx, dy - dn * ny, dz - dn * nz
-                # stick spring to the anchor and damping of the tangential velocity, capped at mu f
-                fx = -kt * dx - ct * (un - u_n * nx)
-                fy = -kt * dy - ct * (ue - u_n * ny)
-                fz = -kt * dz - ct * (ud - u_n * nz)
-                trial = math.sqrt(fx * fx + fy * fy + fz * fz)
-                cap = mu * f_n
-                if trial > cap:
-                    sc = cap / trial if trial > 0.0 else 0.0
-                    fx, fy, fz = fx * sc, fy * sc, fz * sc
-                fx, fy, fz = f_n * nx + fx, f_n * ny + fy, f_n * nz + fz
-                fn_ += fx
-                fe_ += fy
-                fd_ += fz
-                # moment about the centre of mass, in the body frame
-                bx = r00 * fx + r10 * fy + r20 * fz
-                by = r01 * fx + r11 * fy + r21 * fz
-                bz = r02 * fx + r12 * fy + r22 * fz
-                tx += ry * bz - rz * by
-                ty += rz * bx - rx * bz
-                tz += rx * by - ry * bx
-        if ground_active:
-            # the ground plane is down = 0 with normal up: the same law as FrictionPoint, written out for speed
-            gk, gc, gkt, gct, gmu = self._ground_law
-            for foot, rx, ry, rz in self._feet_geom:
-                pd = sd + r20 * rx + r21 * ry + r22 * rz
-                if pd <= 0.0:
-                    continue
-                pn = sn + r00 * rx + r01 * ry + r02 * rz
-                pe = se + r10 * rx + r11 * ry + r12 * rz
-                cx = wq * rz - wr * ry
-                cy = wr * rx - wp * rz
-                cz = wp * ry - wq * rx
-                un = vn + r00 * cx + r01 * cy + r02 * cz
-                ue = ve + r10 * cx + r11 * cy + r12 * cz
-                ud = vd + r20 * cx + r21 * cy + r22 * cz
-                fz = gk * pd + gc * ud
-                if fz < 0.0:
-                    fz = 0.0
-                a = foot.anchor
-                if a is None:  # not stuck yet: damping only
-                    fx = -gct * un
-                    fy = -gct * ue
-                else:
-                    fx = -gkt * (pn - a[0]) - gct * un
-                    fy = -gkt * (pe - a[1]) - gct * ue
-                trial = math.sqrt(fx * fx + fy * fy)
-                cap = gmu * fz
-                if trial > cap:
-                    sc = cap / trial
-                    fx *= sc
-                    fy *= sc
-                fz = -fz  # the normal force points up (-down)
-                fn_ += fx
-                fe_ += fy
-                fd_ += fz
-                bx = r00 * fx + r10 * fy + r20 * fz
-                by = r01 * fx + r11 * fy + r21 * fz
-                bz = r02 * fx + r12 * fy + r22 * fz
-                tx += ry * bz - rz * by
-                ty += rz * bx - rx * bz
-                tz += rx * by - ry * bx
-        # rigid_body_derivative(s, (fn_, fe_, fd_), (tx, ty, tz), mass, inertia, g, lock), written out (same
-        # arithmetic): the call and its argument tuples are a large share of a stage
         inv_m, g, ixx, iyy, izz, cp, cq, cr, lock = self._body_consts
-        if lock:
-            return [vn, ve, vd, fn_ * inv_m, fe_ * inv_m, fd_ * inv_m + g, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
-        # Euler's equations with the gyroscopic term -omega x I omega
-        return [
-            vn,
-            ve,
-            vd,
-            fn_ * inv_m,
-            fe_ * inv_m,
-            fd_ * inv_m + g,
-            0.5 * (-qx * wp - qy * wq - qz * wr),
-            0.5 * (qw * wp + qy * wr - qz * wq),
-            0.5 * (qw * wq - qx * wr + qz * wp),
-            0.5 * (qw * wr + qx * wq - qy * wp),
-            (tx - cp * wq * wr) / ixx,
-            (ty - cq * wr * wp) / iyy,
-            (tz - cr * wp * wq) / izz,
+        if tip_active:
+            ox, oy, oz, nx, ny, nz, k, c, kt, ct, mu, trx, try_, trz, rdx, rdy, rdz = self._tip_held
+            anchor = self._target.anchor  # type: ignore[union-attr]  # held over the step, moved by the commit
+        if ground_active:
+            gk, gc, gkt, gct, gmu = self._ground_law
+            feet = self._feet_geom
+        nkdx, nkdy, nkdz = -kdx, -kdy, -kdz
+        h2 = 0.5 * dt_s
+        s0, s1, s2, s3, s4, s5, s6, s7, s8, s9, s10, s11, s12 = s
+        # the stage's state (first: the step's start)
+        sn, se, sd, vn, ve, vd, qw, qx, qy, qz, wp, wq, wr = s
+        for stage in range(4):
+            # ---- the derivative at the stage's state
+            # body FRD -> NED rotation (each product once)
+            xx, yy, zz = qx * qx, qy * qy, qz * qz
+            xy, xz, yz = qx * qy, qx * qz, qy * qz
+            wx, wy, wz = qw * qx, qw * qy, qw * qz
+            r00 = 1.0 - 2.0 * (yy + zz)
+            r01 = 2.0 * (xy - wz)
+            r02 = 2.0 * (xz + wy)
+            r10 = 2.0 * (xy + wz)
+            r11 = 1.0 - 2.0 * (xx + zz)
+            r12 = 2.0 * (yz - wx)
+            r20 = 2.0 * (xz - wy)
+            r21 = 2.0 * (yz + wx)
+            r22 = 1.0 - 2.0 * (xx + yy)
+            # air-relative velocity in the body frame, quadratic drag per axis: -kd |u| u, with the sign of
+            # |u| taken into the constant ((-kd) (-u) = kd u exactly)
+            an, ae, ad = vn - wn, ve - we, vd - wd
+            ub = r00 * an + r10 * ae + r20 * ad
+            vb = r01 * an + r11 * ae + r21 * ad
+            wb = r02 * an + r12 * ae + r22 * ad
+            fbx = (nkdx * ub if ub >= 0.0 else kdx * ub) * ub
+            fby = (nkdy * vb if vb >= 0.0 else kdy * vb) * vb
+            fbz = (nkdz * wb if wb >= 0.0 else kdz * wb) * wb - thrust
+            fn_ = r00 * fbx + r01 * fby + r02 * fbz + efn + dfn
+            fe_ = r10 * fbx + r11 * fby + r12 * fbz + efe + dfe
+            fd_ = r20 * fbx + r21 * fby + r22 * fbz + efd + dfd
+            # rotor, external and disturbance torques and the joint reaction (held, see _pack_held)
+            tx, ty, tz = htx, hty, htz
+            if tip_active:
+                # the target's law (FrictionPoint.force, same arithmetic), written out for speed
+                pn = sn + r00 * trx + r01 * try_ + r02 * trz
+                pe = se + r10 * trx + r11 * try_ + r12 * trz
+                pd = sd + r20 * trx + r21 * try_ + r22 * trz
+                dist = (pn - ox) * nx + (pe - oy) * ny + (pd - oz) * nz
+                if dist < 0.0:
+                    # tip velocity: v + R (omega x r + r'), r' from the joint's motion
+                    cx = wq * trz - wr * try_ + rdx
+                    cy = wr * trx - wp * trz + rdy
+                    cz = wp * try_ - wq * trx + rdz
+                    un = vn + r00 * cx + r01 * cy + r02 * cz
+                    ue = ve + r10 * cx + r11 * cy + r12 * cz
+                    ud = vd + r20 * cx + r21 * cy + r22 * cz
+                    u_n = un * nx + ue * ny + ud * nz
+                    f_n = k * -dist - c * u_n  # penetration -dist, its rate -u.n
+                    if f_n < 0.0:
+                        f_n = 0.0  # never pulls
+                    if anchor is None:
+                        dx = dy = dz = 0.0
+                    else:
+                        dx, dy, dz = pn - anchor[0], pe - anchor[1], pd - anchor[2]
+                        dn = dx * nx + dy * ny + dz * nz
+                        dx, dy, dz = dx - dn * nx, dy - dn * ny, dz - dn * nz
+                    # stick spring to the anchor and damping of the tangential velocity, capped at mu f
+                    fx = -kt * dx - ct * (un - u_n * nx)
+                    fy = -kt * dy - ct * (ue - u_n * ny)
+                    fz = -kt * dz - ct * (ud - u_n * nz)
+                    trial = math.sqrt(fx * fx + fy * fy + fz * fz)
+                    cap = mu * f_n
+                    if trial > cap:
+                        sc = cap / trial if trial > 0.0 else 0.0
+                        fx, fy, fz = fx * sc, fy * sc, fz * sc
+                    fx, fy, fz = f_n * nx + fx, f_n * ny + fy, f_n * nz + fz
+                    fn_ += fx
+                    fe_ += fy
+                    fd_ += fz
+                    # moment about the centre of mass, in the body frame
+                    bx = r00 * fx + r10 * fy + r20 * fz
+                    by = r01 * fx + r11 * fy + r21 * fz
+                    bz = r02 * fx + r12 * fy + r22 * fz
+                    tx += try_ * bz - trz * by
+                    ty += trz * bx - trx * bz
+                    tz += trx * by - try_ * bx
+            if ground_active:
+                # the ground plane is down = 0 with normal up: the same law as FrictionPoint, written out for speed
+                for foot, rx, ry, rz in feet:
+                    pd = sd + r20 * rx + r21 * ry + r22 * rz
+                    if pd <= 0.0:
+                        continue
+                    pn = sn + r00 * rx + r01 * ry + r02 * rz
+                    pe = se + r10 * rx + r11 * ry + r12 * rz
+                    cx = wq * rz - wr * ry
+                    cy = wr * rx - wp * rz
+                    cz = wp * ry - wq * rx
+                    un = vn + r00 * cx + r01 * cy + r02 * cz
+                    ue = ve + r10 * cx + r11 * cy + r12 * cz
+                    ud = vd + r20 * cx + r21 * cy + r22 * cz
+                    fz = gk * pd + gc * ud
+                    if fz < 0.0:
+                        fz = 0.0
+                    a = foot.anchor
+                    if a is None:  # not stuck yet: damping only
+                        fx = -gct * un
+                        fy = -gct * ue
+                    else:
+                        fx = -gkt * (pn - a[0]) - gct * un
+                        fy = -gkt * (pe - a[1]) - gct * ue
+                    trial = math.sqrt(fx * fx + fy * fy)
+                    cap = gmu * fz
+                    if trial > cap:
+                        sc = cap / trial
+                        fx *= sc
+                        fy *= sc
+                    fz = -fz  # the normal force points up (-down)
+                    fn_ += fx
+                    fe_ += fy
+                    fd_ += fz
+                    bx = r00 * fx + r10 * fy + r20 * fz
+                    by = r01 * fx + r11 * fy + r21 * fz
+                    bz = r02 * fx + r12 * fy + r22 * fz
+                    tx += ry * bz - rz * by
+                    ty += rz * bx - rx * bz
+                    tz += rx * by - ry * bx
+            # rigid_body_derivative(state, (fn_, fe_, fd_), (tx, ty, tz), mass, inertia, g, lock), written out
+            # (same arithmetic): d0..d2 = vn, ve, vd
+            d3, d4, d5 = fn_ * inv_m, fe_ * inv_m, fd_ * inv_m + g
+            if lock:
+                d6 = d7 = d8 = d9 = d10 = d11 = d12 = 0.0
+            else:
+                # Euler's equations with the gyroscopic term -omega x I omega
+                d6 = 0.5 * (-qx * wp - qy * wq - qz * wr)
+                d7 = 0.5 * (qw * wp + qy * wr - qz * wq)
+                d8 = 0.5 * (qw * wq - qx * wr + qz * wp)
+                d9 = 0.5 * (qw * wr + qx * wq - qy * wp)
+                d10 = (tx - cp * wq * wr) / ixx
+                d11 = (ty - cq * wr * wp) / iyy
+                d12 = (tz - cr * wp * wq) / izz
+            # ---- the RK4 stages: k1 = a, k2 = b, k3 = c, k4 = d (this one's derivative, used as it is)
+            if stage == 3:
+                break
+            dk = (vn, ve, vd, d3, d4, d5, d6, d7, d8, d9, d10, d11, d12)
+            if stage == 0:
+                if first_only:
+                    return list(dk)
+                ka, h = dk, h2
+            elif stage == 1:
+                kb, h = dk, h2
+            else:
+                kc, h = dk, dt_s
+            # the next stage's state: s + h dk
+            sn = s0 + h * vn
+            se = s1 + h * ve
+            sd = s2 + h * vd
+            vn = s3 + h * d3
+            ve = s4 + h * d4
+            vd = s5 + h * d5
+            qw = s6 + h * d6
+            qx = s7 + h * d7
+            qy = s8 + h * d8
+            qz = s9 + h * d9
+            wp = s10 + h * d10
+            wq = s11 + h * d11
+            wr = s12 + h * d12
+        a0, a1, a2, a3, a4, a5, a6, a7, a8, a9, a10, a11, a12 = ka
+        b0, b1, b2, b3, b4, b5, b6, b7, b8, b9, b10, b11, b12 = kb
+        c0, c1, c2, c3, c4, c5, c6, c7, c8, c9, c10, c11, c12 = kc
+        h6 = dt_s / 6.0
+        qw = s6 + h6 * (a6 + 2.0 * (b6 + c6) + d6)
+        qx = s7 + h6 * (a7 + 2.0 * (b7 + c7) + d7)
+        qy = s8 + h6 * (a8 + 2.0 * (b8 + c8) + d8)
+        qz = s9 + h6 * (a9 + 2.0 * (b9 + c9) + d9)
+        out = [
+            s0 + h6 * (a0 + 2.0 * (b0 + c0) + vn),
+            s1 + h6 * (a1 + 2.0 * (b1 + c1) + ve),
+            s2 + h6 * (a2 + 2.0 * (b2 + c2) + vd),
+            s3 + h6 * (a3 + 2.0 * (b3 + c3) + d3),
+            s4 + h6 * (a4 + 2.0 * (b4 + c4) + d4),
+            s5 + h6 * (a5 + 2.0 * (b5 + c5) + d5),
+            qw,
+            qx,
+            qy,
+            qz,
+            s10 + h6 * (a10 + 2.0 * (b10 + c10) + d10),
+            s11 + h6 * (a11 + 2.0 * (b11 + c11) + d11),
+            s12 + h6 * (a12 + 2.0 * (b12 + c12) + d12),
         ]
+        # normalise_quaternion(out), inlined
+        n = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
+        if n > 0.0:
+            inv = 1.0 / n
+            out[6], out[7], out[8], out[9] = qw * inv, qx * inv, qy * inv, qz * inv
+        return out
 
     def _commit_contacts(self) -> None:
         """Evaluate the contacts at the current state, update the stick anchors and record the contact state."""
@@ -572,19 +647,20 @@ class World:
         self.rotors.update(motor_pwm_us)
         self.servo.update(float(servo_angle_cmd_rad))
         s = self._s
-        self.env.update(self._time_s, (s[0], s[1], s[2]))
-        self._wind = self.env.wind_ned_m_s
+        env = self.env
+        if not env.steady:  # (a steady environment's wind is its mean, and there is nothing to draw)
+            env.update(self._time_s, (s[0], s[1], s[2]))
+        self._wind = env.wind_ned_m_s
         if self._paper_on:
-            dp, da = self.env.paper_accel_ned_m_s2, self.env.paper_ang_accel_frd_rad_s2
+            dp, da = env.paper_accel_ned_m_s2, env.paper_ang_accel_frd_rad_s2
             m, (ixx, iyy, izz) = self.mass_kg, self._inertia
             self._dist_force = (-m * dp[0], -m * dp[1], -m * dp[2])
             self._dist_torque = (-ixx * da[0], -iyy * da[1], -izz * da[2])
         self._hold_inputs()
-        self._s = rk4_step(s, dt, self._deriv)
-        # mean acceleration over the step (what an accelerometer integrates), so state() needs no
-        # extra derivative evaluation
-        n = self._s
-        self._accel_ned = ((n[3] - s[3]) / dt, (n[4] - s[4]) / dt, (n[5] - s[5]) / dt)
+        self._s = self._rk4(s, dt)
+        # the mean acceleration over the step (what an accelerometer integrates) is taken from the two states
+        # when state() is built, so it needs no extra derivative evaluation
+        self._step_from = s
         self._commit_contacts()
         self._check_crash()
         self._advance_time()
@@ -610,10 +686,13 @@ class World:
         if self.crashed:
             sf = (0.0, 0.0, -self._g)
         else:
-            if self._accel_ned is None:  # before the first step
-                d = self._deriv(s)
-                self._accel_ned = (d[3], d[4], d[5])
-            an, ae, ad = self._accel_ned
+            p = self._step_from
+            if p is None:  # before the first step
+                d = self._rk4(s, self.physics_step_s, first_only=True)
+                an, ae, ad = d[3], d[4], d[5]
+            else:  # the mean acceleration over the last step
+                dt = self.physics_step_s
+                an, ae, ad = (s[3] - p[3]) / dt, (s[4] - p[4]) / dt, (s[5] - p[5]) / dt
             ad -= self._g  # specific force = acceleration minus gravity
             sf = (r00 * an + r10 * ae + r20 * ad, r01 * an + r11 * ae + r21 * ad, r02 * an + r12 * ae + r22 * ad)
         rx, ry, rz = self._tip_b
@@ -625,7 +704,7 @@ class World:
         th = self.rotors.thrusts_n
         sv = self.servo
         # positional (in field order): noticeably cheaper than keywords at one state per physics step
-        st = WorldState(
+        st = new_world_state(
             self._time_s,  # time_s
             (s[0], s[1], s[2]),  # pos_ned_m
             (s[3], s[4], s[5]),  # vel_ned_m_s
