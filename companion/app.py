@@ -477,6 +477,7 @@ class CompanionApp:
             hover_calibrated=calibrated,
             abort=None if verdict is None else f"{verdict.cause.value}: {verdict.message}",
             failure=self.failure,
+            force_scale=self._cell_ratio,
             # the operator flow engages only in the air: the autopilot's landed state says so (unknown = no)
             airborne=self._landed_state == MAV_LANDED_STATE_IN_AIR,
         )
@@ -503,7 +504,13 @@ class CompanionApp:
         # control
         out = None
         if mo.reference is not None and state is not None:
-            out = self.controller.step(state, mo.reference, dt, fused if mo.reference.in_contact else None)
+            out = self.controller.step(
+                state,
+                mo.reference,
+                dt,
+                fused if mo.reference.in_contact else None,
+                self._cell_ratio,
+            )
             self._last_output = out
             thrust_n = out.thrust_n
             q = frames.mission_attitude_to_frd_quat(out.euler_rad, self.azimuth)

@@ -76,7 +76,7 @@ class MissionParams:
     force_n: float = param(10.0, unit="N", min=0.0, min_exclusive=True, max=60.0, doc="force to form and hold")
     ramp_s: float = param(5.0, unit="s", min=0.1, max=120.0, doc="ramp from the preload up to force_n")
     hold_s: float = param(5.0, unit="s", min=0.0, max=600.0, doc="hold at force_n")
-    release_s: float = param(2.0, unit="s", min=0.1, max=120.0, doc="ramp back down to the preload")
+    release_s: float = param(3.0, unit="s", min=0.1, max=120.0, doc="ramp back down to the preload")
     preload_n: float = param(1.0, unit="N", min=0.2, max=5.0, doc="force held between contact and ramp")
     contact_force_n: float = param(0.8, unit="N", min=0.1, max=5.0, doc="estimated force that means contact")
     contact_confirm_s: float = param(0.05, unit="s", min=0.0, max=1.0, doc="contact held this long = detected")
@@ -184,6 +184,9 @@ class MissionInputs:
     abort: str | None = None  # the supervisor's (or operator's) cause, if any
     failure: str | None = None  # a refused step (preflight, arming) the app ran into
     airborne: bool = True  # the autopilot's landed state (operator flow: wait for airborne)
+    # measured normal force per commanded newton (the load cell's ratio, FlightController.step's force_scale;
+    # 1 = none): the contact centre takes the pitch of the force the loop will command (see _contact)
+    force_scale: float = 1.0
 
 
 @dataclasses.dataclass(frozen=True, slots=True)
@@ -261,6 +264,7 @@ class Mission:
         self._force_at_phase_n = 0.0
         self._force_ref_n = 0.0
         self._action_sent = False
+        self._scale = 1.0  # measured force per commanded newton, from the inputs
         self.abort_cause: str | None = None
         self.failure: str | None = None
 
@@ -280,9 +284,18 @@ class Mission:
     def _contact(self, force_n: float, force_rate_n_s: float = 0.0) -> FlightReference:
         # The tip stays where it touched and the joint stays at the contact pose; the centre swings about the
         # tip with the pitch the force needs, so the tangent loop does not fight that pitch (friction would
-        # hold the tip and the loop wind up).
+        # hold the tip and the loop wind up). With a measured force scale (the load cell's: a mass error) the
+        # loop commands profile / scale, whose pitch differs: a heavier vehicle than configured (scale > 1)
+        # leans less, and a centre on the profile's pitch would have the tangent loop hold the body against it
+        # while friction carries the difference (seen: the force trim and that hold trading off, 0.5 N of slow
+        # swing). A lighter one (scale < 1) would have to lean further, on a slope pushed from above to where
+        # the collective is least and the autopilot's attitude authority with it (seen: the pitch runs away past
+        # 40 deg and the tip slips), so it keeps the profile's pitch and friction carries the difference.
         assert self._tip_m is not None  # set on entering CONTACT; an internal invariant, not input validation
-        pos = self.geometry.centre_for_tip(self._tip_m, self._pose, force_n)
+        g = self.geometry
+        pitch = min(g.pitch(force_n), g.pitch(force_n / self._scale))
+        o = g.tip_offset(self._pose, pitch)
+        pos = (self._tip_m[0] - o[0], self._tip_m[1] - o[1], self._tip_m[2] - o[2])
         return FlightReference(pos, _ZERO, _ZERO, self.geometry.normal, True, force_n, force_rate_n_s)
 
     def _standoff(self) -> Vec3:
@@ -367,6 +380,9 @@ class Mission:
     def step(self, inp: MissionInputs) -> MissionOutput:
         p = self.params
         t = inp.t_s
+        if not (math.isfinite(inp.force_scale) and inp.force_scale > 0.0):
+            raise ValueError(f"MissionInputs.force_scale = {inp.force_scale!r} must be finite and > 0")
+        self._scale = inp.force_scale
         if self.phase_since_s is None:
             self.phase_since_s = t
         if self.phase in (Phase.DONE, Phase.FAILED):

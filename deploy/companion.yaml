@@ -59,7 +59,7 @@ mission:
   force_n: 10.0                   # the paper's flight: ramp to 10 N over 5 s, hold 5 s
   ramp_s: 5.0
   hold_s: 5.0
-  release_s: 2.0
+  release_s: 3.0                  # ramp down slowly enough for the autopilot to follow the pitch back
   preload_n: 1.0
   contact_force_n: 0.8
   standoff_m: 0.3                 # tip distance from the surface before the approach

@@ -215,6 +215,61 @@ def test_force_trim_integrates_the_error_and_is_clamped():
     )
 
 
+def test_a_measured_force_scale_is_fed_forward_and_divides_the_trim_gain():
+    # a load cell showing 1.25 N per commanded newton (the vehicle 25 % heavier than configured): the profile is
+    # commanded divided by it, and the trim (on what the scale leaves) moves 1.25 times slower
+    n = slope_normal(30.0)
+    ref = contact_ref(10.0, n)
+    t_plan = math.hypot(10.0 * n[0], W - 10.0 * n[2])
+    step = P.force_trim_gain_1_s * min(2.0, W / t_plan) * 2.0 * DT
+    c = FlightController(P)
+    assert c.step(state(), ref, DT, None, force_scale=1.25).force_cmd_n == pytest.approx(8.0)
+    out = c.step(state(), ref, DT, 8.0, force_scale=1.25)
+    assert out.force_trim_n == pytest.approx(step / 1.25)
+    assert out.force_cmd_n == pytest.approx(8.0 + step / 1.25)
+    # the thrust vector carries the scaled force: its normal part is W n_z - f / scale
+    assert dot(out.thrust_vec_n, n) == pytest.approx(W * n[2] - out.force_cmd_n, abs=0.2)
+    for bad in (0.0, -1.0, 0.2, 5.0, math.nan, math.inf):
+        with pytest.raises(ValueError, match="force_scale"):
+            c.step(state(), ref, DT, 8.0, force_scale=bad)
+    assert c.force_trim_n == pytest.approx(step / 1.25)  # unchanged by the refused calls
+
+
+def _output_steps(params: FlightControlParams, normal, force_n: float = 10.0) -> tuple[float, float]:
+    """Cycle-to-cycle change (rms) of the channels' output in mission x and y under noisy position and velocity
+    (1 mm, 5 mm/s, the x680 preset's motion capture) while pressing `force_n`."""
+    import random
+
+    rng = random.Random(3)
+    c = FlightController(params)
+    prev, dx, dy = None, [], []
+    for _ in range(400):
+        s = state((rng.gauss(0, 0.001), rng.gauss(0, 0.001), 0.0), (rng.gauss(0, 0.005), rng.gauss(0, 0.005), 0.0))
+        u = c.step(s, contact_ref(force_n, normal), DT, force_n).virtual_force_n
+        if prev is not None:
+            dx.append(u[0] - prev[0])
+            dy.append(u[1] - prev[1])
+        prev = u
+    return math.sqrt(sum(d * d for d in dx) / len(dx)), math.sqrt(sum(d * d for d in dy) / len(dy))
+
+
+def test_contact_low_pass_takes_the_noise_chatter_out_of_the_output():
+    slope = slope_normal(30.0)
+    raw = _output_steps(FlightControlParams(contact_filter_s=0.0), slope)
+    filt = _output_steps(P, slope)
+    # in the plane of the normal (x here) always: k = dt / tau = 0.2 of the step passes
+    assert filt[0] < 0.4 * raw[0]
+    # sideways only where the collective is small: a 10 N push on a 30 deg slope needs |T| ~ 10 N of the 17.7 N
+    # weight (W / |T| ~ 1.7, below contact_lateral_filter_from): not filtered
+    assert filt[1] == pytest.approx(raw[1], rel=1e-9)
+    # 15 N on a 15 deg slope from above needs |T| ~ 5 N (W / |T| ~ 3.5, past contact_lateral_filter_full): filtered
+    shallow = slope_normal(15.0)
+    raw_y = _output_steps(FlightControlParams(contact_filter_s=0.0), shallow, 15.0)[1]
+    assert _output_steps(P, shallow, 15.0)[1] < 0.4 * raw_y
+    with pytest.raises(ValueError, match="contact_lateral_filter_full"):
+        FlightControlParams(contact_lateral_filter_from=2.5, contact_lateral_filter_full=2.0)
+
+
 def test_force_command_never_pulls():
     c = FlightController(FlightControlParams(force_trim_max_n=4.0))
     for _ in range(200):

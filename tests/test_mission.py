@@ -1,5 +1,6 @@
 """The contact task's state machine (companion/mission.py), driven by a tiny fake vehicle on synthetic inputs."""
 
+import dataclasses
 import itertools
 import math
 
@@ -77,6 +78,7 @@ class FakeVehicle:
         self.failure: str | None = None
         self.force_override: float | None = None
         self.force_missing = False  # no force estimate at all (None)
+        self.force_scale = 1.0  # the load cell's measured force per commanded newton
         self.react_to_arm = True
         self.force = 0.0
         self.out: MissionOutput | None = None
@@ -110,6 +112,7 @@ class FakeVehicle:
             abort=self.abort,
             failure=self.failure,
             airborne=self.airborne,
+            force_scale=self.force_scale,
         )
 
     def step(self) -> MissionOutput:
@@ -228,6 +231,31 @@ def test_happy_path_geometry_of_the_waypoints():
     start, end = ret[0][2].reference.pos_m, ret[-1][2].reference.pos_m
     assert end[0] == pytest.approx(HOME[0], abs=1e-6) and end[1] == pytest.approx(HOME[1], abs=1e-6)
     assert all(o.reference.pos_m[2] == pytest.approx(start[2]) for _, _, o in ret)
+
+
+@pytest.mark.parametrize("scale", [1.25, 0.8])
+def test_a_measured_force_scale_swings_the_contact_centre_to_the_pitch_of_the_commanded_force(scale):
+    # the loop commands profile / scale: a heavier vehicle (scale > 1) leans less, and the centre follows; a
+    # lighter one keeps the profile's pitch (leaning further would need the least collective)
+    p = fast_params()
+    geo = geometry(30.0)
+    pose = geo.arm_joint_rad(p.force_n)
+    v = FakeVehicle(p, geo)
+    v.force_scale = scale
+    v.run_to(Phase.DONE)
+    tip0 = v.mission._tip_m
+    rows = v.rows(Phase.HOLD)
+    assert rows
+    for _, _, o in rows:
+        f = o.force_ref_n
+        lean = f / scale if scale > 1.0 else f
+        assert geo.tip_for_centre(o.reference.pos_m, pose, lean) == pytest.approx(tip0, abs=1e-9)
+    if scale > 1.0:  # and it is a different centre from the profile's
+        assert geo.tip_for_centre(rows[0][2].reference.pos_m, pose, p.force_n)[0] != pytest.approx(tip0[0], abs=1e-3)
+    m = Mission(p, geo)
+    for bad in (0.0, -1.0, math.nan, math.inf):
+        with pytest.raises(ValueError, match="force_scale"):
+            m.step(dataclasses.replace(v.trace[0][1], force_scale=bad))
 
 
 def test_ramp_follows_the_quintic_and_its_rate_feedforward_is_its_derivative():

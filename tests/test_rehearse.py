@@ -101,14 +101,14 @@ def test_rehearsal_thrust_minus_15_percent_meets_the_limits_or_aborts_safely(tmp
 
 
 @pytest.mark.parametrize("mass_error", ["0.2", "-0.2"])
-def test_rehearsal_mass_error_with_load_cell_removes_the_mass_bias(tmp_path: Path, mass_error: str) -> None:
-    # Without the load cell a 20 % mass error is a 2 N force error (next test); fused with the cell the hold is
-    # centred on 10 N. Issue 4 asks for the max error within 0.5 N here too: missed (0.54-0.74 N with a slow
-    # oscillation of the trim and the pitch, see the issue notes), so only the bias removal is asserted.
-    _, s = rehearse(tmp_path, "--mass-error", mass_error, "--load-cell")
-    hold = s["phases"]["hold"]
-    assert hold["samples"] >= 400, s["failures"]
-    assert abs(hold["force_error_mean_n"]) <= 0.3, hold  # without the cell: about 2 N (the next test)
+def test_rehearsal_mass_error_with_load_cell_holds_within_half_a_newton(tmp_path: Path, mass_error: str) -> None:
+    # Without the load cell a 20 % mass error is a 2 N force error (next test). With it, its ratio to the
+    # thrust-and-attitude estimate measures the scale (m_true / m_configured): fed forward, and the contact centre
+    # swung to the lean of the force commanded, the hold meets the same limits as on defaults (seeds 1-4: 0.22-0.49
+    # N, issue 4 notes).
+    code, s = rehearse(tmp_path, "--mass-error", mass_error, "--load-cell")
+    assert_flight_met_limits(code, s)
+    assert abs(s["phases"]["hold"]["force_error_mean_n"]) <= 0.3, s["phases"]["hold"]  # without the cell: ~2 N
     assert not any("configured mass" in w for w in s["warnings"])  # the load cell answers that warning
 
 

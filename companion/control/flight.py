@@ -11,9 +11,10 @@ On a real UAM the flight controller closes the attitude loop; the companion comm
   the model-based equivalent part reduces to the surface-rate terms of Eq. 11.
 - In contact the direction along the surface normal n is force-controlled: the position error, the reference and
   the channel output lose their normal components (the surface fixes the position along n), and
-  `f_cmd = f_d + trim`, where the trim integrates the force error seen by the estimator (thrust-and-attitude
-  estimate or the load cell), so a thrust-model error absorbed by the hover calibration (or, with a load cell, a
-  mass error) does not become a force error.
+  `f_cmd = f_d / scale + trim`, where the trim integrates the force error seen by the estimator (thrust-and-attitude
+  estimate or the load cell), so a thrust-model error absorbed by the hover calibration does not become a force
+  error, and `scale` is the measured force per commanded newton when a load cell shows it (a mass error, SPEC
+  section 5). Pressed on the target, the channels' output is low-passed against the contact's stiffness mode.
 - Attitude from the direction of T_d with the yaw held (ZYX, yaw 0 in the mission frame), tilt limited;
   collective thrust |T_d| limited to the vehicle's range; arm joint delta = atan2(n_z, -n_x) - theta_plan so the
   arm stays along -n (SPEC section 3, "Arm angle"), with theta_plan the pitch of the planned equilibrium
@@ -73,9 +74,27 @@ class FlightControlParams:
     contact_lateral_gain: float = param(
         1.3, unit="-", min=0.1, max=5.0, doc="in contact, the sideways (mission y) error gets this much more still"
     )
+    contact_filter_s: float = param(
+        0.05,
+        unit="s",
+        min=0.0,
+        max=0.5,
+        doc="in contact, time constant of the low-pass on the channels' output (0 = off)",
+    )
+    contact_lateral_filter_from: float = param(
+        2.0, unit="-", min=1.0, max=10.0, doc="in contact, weight / collective where mission y starts to be filtered"
+    )
+    contact_lateral_filter_full: float = param(
+        2.5, unit="-", min=1.0, max=10.0, doc="in contact, weight / collective where mission y is filtered fully"
+    )
 
     def __post_init__(self) -> None:
         validate(self)
+        if self.contact_lateral_filter_full <= self.contact_lateral_filter_from:
+            raise ValueError(
+                f"FlightControlParams.contact_lateral_filter_full = {self.contact_lateral_filter_full} must exceed "
+                f"contact_lateral_filter_from = {self.contact_lateral_filter_from}"
+            )
         if self.thrust_max_n <= self.thrust_min_n:
             raise ValueError(
                 f"FlightControlParams.thrust_max_n = {self.thrust_max_n} must exceed thrust_min_n = {self.thrust_min_n}"
@@ -136,7 +155,7 @@ def _tangent(v: Vec3, n: Vec3, in_contact: bool) -> Vec3:
 class FlightController:
     """Thrust-vector outer loop with force control along the normal in contact (see the module docstring)."""
 
-    __slots__ = ("_trim_n", "channels", "method", "params")
+    __slots__ = ("_thrust_prev_n", "_trim_n", "_u_filt", "channels", "method", "params")
 
     def __init__(
         self,
@@ -151,6 +170,8 @@ class FlightController:
         net = rbf if method == "rbfnn" else None
         self.channels = (SlidingModeChannel(gains, net), SlidingModeChannel(gains, net), SlidingModeChannel(gains, net))
         self._trim_n = 0.0
+        self._u_filt: Vec3 | None = None  # the contact low-pass's state (None = out of contact)
+        self._thrust_prev_n = params.weight_n
 
     @property
     def force_trim_n(self) -> float:
@@ -160,16 +181,25 @@ class FlightController:
         self._trim_n = 0.0
 
     def step(
-        self, state: VehicleState, ref: FlightReference, dt_s: float, measured_force_n: float | None = None
+        self,
+        state: VehicleState,
+        ref: FlightReference,
+        dt_s: float,
+        measured_force_n: float | None = None,
+        force_scale: float = 1.0,
     ) -> FlightOutput:
         """One control period. `measured_force_n` is the estimator's normal force (None = not available: the
-        trim holds). Raises ValueError, changing nothing, on a non-finite state or a bad dt."""
+        trim holds); `force_scale` is the measured normal force per commanded newton, when a sensor shows it (the
+        load cell's ratio to the thrust-and-attitude estimate, m_true / m_configured; 1 = none). Raises
+        ValueError, changing nothing, on a non-finite state, a bad dt or a bad scale."""
         if not state.is_finite():
             raise ValueError(f"vehicle state is not finite: {state}")
         if not (math.isfinite(dt_s) and dt_s > 0.0):
             raise ValueError(f"dt_s = {dt_s!r} must be a finite positive number of seconds")
         if ref.force_n < 0.0 or not math.isfinite(ref.force_n) or (ref.force_n > 0.0 and not ref.in_contact):
             raise ValueError(f"reference force_n = {ref.force_n!r} N: must be >= 0, and 0 out of contact")
+        if not (math.isfinite(force_scale) and 0.25 <= force_scale <= 4.0):
+            raise ValueError(f"force_scale = {force_scale!r} must be finite, in [0.25, 4]")
         if not math.isfinite(ref.force_rate_n_s):
             raise ValueError(f"reference force_rate_n_s = {ref.force_rate_n_s!r} N/s must be finite")
         dt_s = min(dt_s, MAX_DT_S)
@@ -199,6 +229,26 @@ class FlightController:
             err_rate = (err_rate[0] * k, err_rate[1] * ky, err_rate[2] * k)
         outs = tuple(ch.step(err[i], err_rate[i], 0.0, 0.0, m, dt_s) for i, ch in enumerate(self.channels))
         u = _tangent((outs[0].u, outs[1].u, outs[2].u), n, contact)
+        if contact and p.contact_filter_s > 0.0:
+            # Pressed on the target, the vehicle sits on the contact's stiffness: a lightly damped mode near
+            # sqrt(k / m) (about 10 Hz for a 1.4-1.8 kg vehicle on 5 kN/m) that the channels' share of the
+            # position and velocity noise (the cycle-to-cycle chatter of the attitude target, larger the
+            # smaller the collective) keeps ringing. A first-order low-pass well above the loop's bandwidth
+            # (1.55 rad/s) and below that mode takes the chatter out; it starts from the output it takes over.
+            uf = u if self._u_filt is None else self._u_filt
+            k = min(1.0, dt_s / p.contact_filter_s)
+            # Sideways the low-pass's lag costs the lateral loop the margin that keeps a pinned vehicle from
+            # walking round the tip (seen: -15 % thrust error, +20 % mass without the load cell), so it filters
+            # mission y only as the collective falls (W / |T| from contact_lateral_filter_from to _full, the
+            # previous cycle's |T|): there the same u makes the most roll chatter (seen: -20 % mass with the
+            # load cell, W / |T| ~ 2.9, the mode ringing at +-0.9 N without it).
+            lo, hi = p.contact_lateral_filter_from, p.contact_lateral_filter_full
+            r = p.weight_n / max(self._thrust_prev_n, 1e-6)
+            ky = 1.0 - max(0.0, min(1.0, (r - lo) / (hi - lo))) * (1.0 - k)
+            u = (uf[0] + (u[0] - uf[0]) * k, uf[1] + (u[1] - uf[1]) * ky, uf[2] + (u[2] - uf[2]) * k)
+            self._u_filt = u
+        else:
+            self._u_filt = None
         if contact:
             if measured_force_n is not None and math.isfinite(measured_force_n):
                 # The trim acts through the whole thrust vector; how fast the realized force follows depends on the
@@ -207,10 +257,15 @@ class FlightController:
                 # so the gain is raised by W / |T_plan| (capped at 2).
                 f_plan = max(ref.force_n, 0.0)
                 t_plan = math.hypot(f_plan * n[0], f_plan * n[1], p.weight_n - f_plan * n[2])
-                gain = p.force_trim_gain_1_s * min(2.0, p.weight_n / max(t_plan, 1e-6))
+                # The loop's gain from commanded to measured force is force_scale: divided out, it stays the one
+                # the trim was tuned for.
+                gain = p.force_trim_gain_1_s * min(2.0, p.weight_n / max(t_plan, 1e-6)) / force_scale
                 trim = self._trim_n + gain * (ref.force_n - measured_force_n) * dt_s
                 self._trim_n = max(-p.force_trim_max_n, min(p.force_trim_max_n, trim))
-            f_cmd = max(0.0, ref.force_n + self._trim_n)
+            # A measured scale (the load cell's: a mass error) is a feed-forward: the profile divided by it is the
+            # force to command, so the trim is left with what the scale does not explain, and a release ramps the
+            # whole command down with the profile instead of leaving a fixed trim to cross zero before it ends.
+            f_cmd = max(0.0, ref.force_n / force_scale + self._trim_n)
         else:
             f_cmd = 0.0
         w = p.weight_n
@@ -229,6 +284,7 @@ class FlightController:
         mag = math.sqrt(tx * tx + ty * ty + tz * tz)
         thrust = min(max(mag, p.thrust_min_n), p.thrust_max_n)
         thrust_limited = thrust != mag
+        self._thrust_prev_n = thrust
         bx, by, bz = tx / mag, ty / mag, tz / mag
         # R e3 = (c phi s theta, -s phi, c phi c theta) at yaw 0 (mission frame, ZYX)
         roll = math.asin(max(-1.0, min(1.0, -by)))
