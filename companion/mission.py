@@ -291,11 +291,9 @@ class Mission:
         # swing). A lighter one (scale < 1) would have to lean further, on a slope pushed from above to where
         # the collective is least and the autopilot's attitude authority with it (seen: the pitch runs away past
         # 40 deg and the tip slips), so it keeps the profile's pitch and friction carries the difference.
+        # (For a target at 0-90 deg the pitch grows with the force, so the smaller lean is the smaller force.)
         assert self._tip_m is not None  # set on entering CONTACT; an internal invariant, not input validation
-        g = self.geometry
-        pitch = min(g.pitch(force_n), g.pitch(force_n / self._scale))
-        o = g.tip_offset(self._pose, pitch)
-        pos = (self._tip_m[0] - o[0], self._tip_m[1] - o[1], self._tip_m[2] - o[2])
+        pos = self.geometry.centre_for_tip(self._tip_m, self._pose, min(force_n, force_n / self._scale))
         return FlightReference(pos, _ZERO, _ZERO, self.geometry.normal, True, force_n, force_rate_n_s)
 
     def _standoff(self) -> Vec3:

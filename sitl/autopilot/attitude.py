@@ -28,16 +28,14 @@ positive axis demand produces a positive torque about that axis (see `sitl.autop
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
-from typing import TypeVar
 
 from companion.control.model import RbfParams, SlidingModeGains
 from companion.control.params import param, validate
 from companion.control.sliding_mode import SlidingModeChannel
 from sitl.autopilot.types import AttitudeDemand, AxisDemands, MixerOutput, new_axis_demands
 from sitl.physics.types import AttitudeSample, Quat, Vec3
-
-_T = TypeVar("_T")
 
 DT_MIN_S = 1e-4
 DT_MAX_S = 0.05  # a longer gap is clamped: the integrators and the shaper must not jump
@@ -243,20 +241,12 @@ def _shaped_rate(
     return rate
 
 
+@functools.lru_cache(maxsize=64)  # the loops see only a few distinct steps (400 Hz on 1 kHz physics: two)
 def _lowpass_alpha(dt_s: float, cutoff_hz: float) -> float:
     if cutoff_hz <= 0.0:
         return 1.0
     rc = 1.0 / (2.0 * math.pi * cutoff_hz)
     return dt_s / (dt_s + rc)
-
-
-def _memo(cache: dict, key: object, value: _T) -> _T:
-    """Store `value` under `key` in a small per-object cache (emptied when it grows past 8: the loops see only a
-    few distinct steps) and return it."""
-    if len(cache) >= 8:
-        cache.clear()
-    cache[key] = value
-    return value
 
 
 def _finite(values: tuple[float, ...]) -> bool:
@@ -482,15 +472,12 @@ class InputShaper:
 class RatePid:
     """ArduPilot's AC_PID::update_all on one axis (output in normalized demand units)."""
 
-    __slots__ = ("_alphas", "_d", "_ff", "_fltd", "_flte", "_fltt", "_i", "_imax", "_p", "_reset", "derivative",
+    __slots__ = ("_d", "_ff", "_fltd", "_flte", "_fltt", "_i", "_imax", "_p", "_reset", "derivative",
                  "error", "integrator", "target")  # fmt: skip
 
     def __init__(self, p: float, i: float, d: float, imax: float, fltt: float, flte: float, fltd: float, ff: float):
         self._p, self._i, self._d, self._imax, self._ff = p, i, d, imax, ff
         self._fltt, self._flte, self._fltd = fltt, flte, fltd
-        # The three filter coefficients by dt, computed once per dt (a 400 Hz loop on 1 kHz physics steps
-        # alternates between two)
-        self._alphas: dict[float, tuple[float, float, float]] = {}
         self.reset()
 
     def reset(self) -> None:
@@ -507,15 +494,9 @@ class RatePid:
             self.error = error = target - measurement
             self.derivative = derivative = 0.0
         else:
-            alphas = self._alphas.get(dt_s)
-            if alphas is None:
-                alphas = (
-                    _lowpass_alpha(dt_s, self._fltt),
-                    _lowpass_alpha(dt_s, self._flte),
-                    _lowpass_alpha(dt_s, self._fltd),
-                )
-                _memo(self._alphas, dt_s, alphas)
-            alpha_t, alpha_e, alpha_d = alphas
+            alpha_t = _lowpass_alpha(dt_s, self._fltt)
+            alpha_e = _lowpass_alpha(dt_s, self._flte)
+            alpha_d = _lowpass_alpha(dt_s, self._fltd)
             last = self.error
             filtered = self.target
             self.target = filtered = filtered + alpha_t * (target - filtered)
@@ -542,7 +523,6 @@ class _Base:
         self._shaper = shaper
         self._gyro_hz = gyro_filter_hz
         self._gyro: Vec3 | None = None
-        self._gyro_alphas: dict[float, float] = {}  # the gyro filter's coefficient by dt (see RatePid)
         self._initialised = False
         self._limit_rp = False
         self._limit_yaw = False
@@ -608,9 +588,7 @@ class _Base:
         if g is None:
             self._gyro = g = omega
         else:
-            a = self._gyro_alphas.get(dt)
-            if a is None:
-                a = _memo(self._gyro_alphas, dt, _lowpass_alpha(dt, self._gyro_hz))
+            a = _lowpass_alpha(dt, self._gyro_hz)
             self._gyro = g = (g[0] + a * (omega[0] - g[0]), g[1] + a * (omega[1] - g[1]), g[2] + a * (omega[2] - g[2]))
         return dt, body, g, q_des, rates
 

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import collections
 import dataclasses
+import functools
 import math
 import operator
 from collections.abc import Callable, Mapping
@@ -211,6 +212,11 @@ class _Setpoint:
     received_s: float
 
 
+@functools.lru_cache(maxsize=64)  # the loops see only a few distinct steps (400 Hz on 1 kHz physics: two)
+def _land_accel_alpha(dt_s: float, cutoff_hz: float) -> float:
+    return 1.0 - math.exp(-2.0 * math.pi * cutoff_hz * dt_s) if dt_s > 0.0 else 0.0
+
+
 class LandDetector:
     """Landed when the throttle is at its floor, the vehicle is not accelerating and not descending (ArduPilot's).
 
@@ -219,7 +225,7 @@ class LandDetector:
     with the motors spooled up.
     """
 
-    __slots__ = ("_accel_filt", "_alphas", "_trigger_s", "landed", "timer_s")
+    __slots__ = ("_accel_filt", "_trigger_s", "landed", "timer_s")
 
     ACCEL_MAX_M_S2 = 1.0
     DESCENT_MAX_M_S = 1.0
@@ -228,8 +234,6 @@ class LandDetector:
     def __init__(self, trigger_s: float) -> None:
         self._trigger_s = trigger_s
         self._accel_filt: Vec3 = (0.0, 0.0, 0.0)
-        # the filter coefficient by step (a 400 Hz loop on 1 kHz physics alternates between two steps)
-        self._alphas: dict[float, float] = {}
         self.landed = True
         self.timer_s = 0.0
 
@@ -244,12 +248,7 @@ class LandDetector:
         accel_ned: Vec3,
         vel_down_m_s: float,
     ) -> None:
-        a = self._alphas.get(dt_s)
-        if a is None:
-            if len(self._alphas) >= 8:  # only a few distinct steps occur
-                self._alphas.clear()
-            a = 1.0 - math.exp(-2.0 * math.pi * self.ACCEL_LPF_HZ * dt_s) if dt_s > 0.0 else 0.0
-            self._alphas[dt_s] = a
+        a = _land_accel_alpha(dt_s, self.ACCEL_LPF_HZ)
         fx, fy, fz = self._accel_filt
         vx, vy, vz = accel_ned
         fx, fy, fz = fx + a * (vx - fx), fy + a * (vy - fy), fz + a * (vz - fz)

@@ -20,6 +20,9 @@ def slot_constructor(cls: type[_C]) -> Callable[..., _C]:
     """A function building `cls` (a frozen, slotted dataclass without defaults or __post_init__) from its fields
     in order: the same object as `cls(*args)`, made by setting its slots directly, which costs about half of
     the generated __init__ (an object.__setattr__ call per field). For the objects the 1 kHz step builds."""
+    params = getattr(cls, "__dataclass_params__", None)
+    if params is None or not params.frozen or "__slots__" not in cls.__dict__ or hasattr(cls, "__post_init__"):
+        raise TypeError(f"slot_constructor({cls.__name__}): needs a frozen, slotted dataclass without __post_init__")
     names = [f.name for f in dataclasses.fields(cls)]  # type: ignore[arg-type]
     ns: dict[str, Any] = {f"_set_{n}": getattr(cls, n).__set__ for n in names}
     ns.update(_new=object.__new__, _cls=cls)

@@ -135,3 +135,36 @@ def test_world_state_is_only_built_when_read() -> None:
         world.step((1000.0,) * 4, 0.0)
     # the 400 Hz main loop (2.5 ms) and the 100 Hz truth rig (10 ms) read it, the other steps do not
     assert 38 <= len(calls) <= 52
+
+
+def test_slot_constructor_builds_the_same_frozen_object_and_refuses_what_it_cannot_build() -> None:
+    import dataclasses
+
+    import pytest
+
+    from sitl.autopilot.types import MixerOutput, new_mixer_output
+    from sitl.physics.types import AttitudeSample, new_attitude_sample, slot_constructor
+
+    args = ((1100.0, 1200.0, 1300.0, 1400.0), (0.1, 0.2, 0.3, 0.4), True, False, True, False)
+    fast, slow = new_mixer_output(*args), MixerOutput(*args)
+    assert type(fast) is MixerOutput and fast == slow and hash(fast) == hash(slow)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        fast.limit_yaw = True  # type: ignore[misc]
+    a = new_attitude_sample(0.5, (1.0, 0.0, 0.0, 0.0), (0.0, 0.1, 0.0))
+    assert a == AttitudeSample(0.5, (1.0, 0.0, 0.0, 0.0), (0.0, 0.1, 0.0))
+
+    @dataclasses.dataclass(frozen=True, slots=True)
+    class Checked:
+        x: float
+
+        def __post_init__(self) -> None:  # a constructor that skips this would skip its checks
+            if self.x < 0:
+                raise ValueError("x < 0")
+
+    @dataclasses.dataclass(slots=True)
+    class Mutable:
+        x: float
+
+    for cls in (Checked, Mutable):
+        with pytest.raises(TypeError, match="frozen, slotted dataclass without __post_init__"):
+            slot_constructor(cls)
