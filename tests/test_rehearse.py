@@ -78,26 +78,15 @@ def test_default_rehearsal_holds_10_n_within_half_a_newton(tmp_path: Path) -> No
         ("--slope-deg", "90"),
         ("--flavor", "px4"),
         ("--thrust-error", "0.15"),
+        # 15 % weaker motors: the least attitude authority at the low collective of a 30 deg slope (seeds 1-4:
+        # 0.17-0.18 N, issue 4 notes)
+        ("--thrust-error", "-0.15"),
     ],
-    ids=["floor", "slope60", "wall", "px4", "thrust+15%"],
+    ids=["floor", "slope60", "wall", "px4", "thrust+15%", "thrust-15%"],
 )
 def test_rehearsal_variants_hold_within_half_a_newton(tmp_path: Path, args: tuple[str, ...]) -> None:
     code, s = rehearse(tmp_path, *args)
     assert_flight_met_limits(code, s)
-
-
-def test_rehearsal_thrust_minus_15_percent_meets_the_limits_or_aborts_safely(tmp_path: Path) -> None:
-    # With 15 % weaker motors the autopilot's attitude authority at the low collective of a 30 deg slope is the
-    # smallest of all cases: seeds 1-4 hold within 0.24-0.26 N (issue 4 notes), but it is the case nearest to a
-    # slip. What must hold every time: the flight meets the limits, or the supervisor catches the loss and lands.
-    code, s = rehearse(tmp_path, "--thrust-error", "-0.15")
-    if s["passed"]:
-        assert_flight_met_limits(code, s)
-        return
-    assert s["contact_lost"] is True, s["failures"]  # the one way it may miss: the tip slipped off
-    assert [a["cause"] for a in s["aborts"]] in ([], ["contact_lost"]), s["aborts"]
-    assert [p["phase"] for p in s["phase_log"]][-3:] == ["return", "land", "done"], s["phase_log"]  # landed
-    assert code == 1 and s["exit_code"] in (0, 3)
 
 
 @pytest.mark.parametrize("mass_error", ["0.2", "-0.2"])
