@@ -4,7 +4,10 @@ Frames: local NED (origin at home on the ground, down = 0 is the ground plane), 
 (w, x, y, z) body -> NED. Per step: the motor lag and the servo advance with their inputs held, the
 environment is evaluated at the vehicle, the rigid body takes one RK4 step (contact forces are evaluated
 inside every stage, stick anchors held), then the contacts are committed, crashes checked and the
-sensors sample. After a crash the state is frozen (time still advances) so callers see it.
+sensors sample. After a crash the state is frozen (time still advances) so callers see it. A step that
+leaves the state exactly as it was (standing on the ground, motors stopped) puts the world at rest: the
+following steps with the same held inputs are not integrated (they would give that state again, bit for bit)
+until an input changes; time, the sensors and the contacts carry on as before.
 
 Forces: gravity, rotor thrusts along -z_B, quadratic drag on the air-relative velocity, the target's
 reaction at the arm tip, the ground at the four feet, the paper's disturbance (optional) and an
@@ -201,6 +204,8 @@ class World:
         self._s: list[float] = [*pos, *v0, *q0, 0.0, 0.0, 0.0]
         self._step_count = 0
         self._step_from: list[float] | None = None  # the state the last step started from (None: no step yet)
+        # the held inputs (`_held`) of a step that left the state unchanged (see `step`); None while moving
+        self._rest_held: tuple[object, ...] | None = None
         self._time_s = 0.0
 
         # per-step held inputs
@@ -536,7 +541,7 @@ class World:
     def _commit_contacts(self) -> None:
         """Evaluate the contacts at the current state, update the stick anchors and record the contact state."""
         tgt = self._target
-        tip = tgt is not None and (self._tip_active or tgt.anchor is not None or self._contact_state.in_contact)
+        tip = self._tip_engaged()
         ground = self._ground_active or self._on_ground
         if not (tip or ground):
             return
@@ -657,13 +662,50 @@ class World:
             self._dist_force = (-m * dp[0], -m * dp[1], -m * dp[2])
             self._dist_torque = (-ixx * da[0], -iyy * da[1], -izz * da[2])
         self._hold_inputs()
-        self._s = self._rk4(s, dt)
+        if self._rest_held is not None:
+            if self._held == self._rest_held:
+                # at rest (see below): this step would reproduce its start bit for bit, so it is not computed
+                self._advance_time()
+                return
+            self._rest_held = None  # an input changed: integrate again
+        new = self._rk4(s, dt)
+        self._s = new
         # the mean acceleration over the step (what an accelerometer integrates) is taken from the two states
         # when state() is built, so it needs no extra derivative evaluation
         self._step_from = s
-        self._commit_contacts()
-        self._check_crash()
+        if new == s:  # a fixed point of the step (e.g. standing on the ground, motors still)
+            feet = self._feet
+            anchors = (feet[0].anchor, feet[1].anchor, feet[2].anchor, feet[3].anchor)
+            tip_free = not self._tip_engaged()
+            self._commit_contacts()
+            self._check_crash()
+            # The step is a function of the state, the held inputs and the stick anchors only: with the state
+            # unchanged, the feet's anchors the same objects and the tip out of play, the next step with the same
+            # held inputs gives exactly this state again (and the same contacts), so the world rests until an
+            # input changes. Any change (motors, servo, wind, a disturbance, the target) wakes it.
+            if (
+                tip_free
+                and not self.crashed
+                and anchors[0] is feet[0].anchor
+                and anchors[1] is feet[1].anchor
+                and anchors[2] is feet[2].anchor
+                and anchors[3] is feet[3].anchor
+            ):
+                self._rest_held = self._held
+        else:
+            self._commit_contacts()
+            self._check_crash()
         self._advance_time()
+
+    def _tip_engaged(self) -> bool:
+        """Whether the tip's contact is evaluated this step (`_commit_contacts`'s test)."""
+        tgt = self._target
+        return tgt is not None and (self._tip_active or tgt.anchor is not None or self._contact_state.in_contact)
+
+    @property
+    def resting(self) -> bool:
+        """True while the world rests: the last step was a fixed point and no held input has changed since."""
+        return self._rest_held is not None
 
     def _advance_time(self) -> None:
         self._step_count += 1

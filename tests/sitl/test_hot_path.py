@@ -168,3 +168,53 @@ def test_slot_constructor_builds_the_same_frozen_object_and_refuses_what_it_cann
     for cls in (Checked, Mutable):
         with pytest.raises(TypeError, match="frozen, slotted dataclass without __post_init__"):
             slot_constructor(cls)
+
+
+def test_world_at_rest_skips_steps_and_gives_exactly_the_integrated_result() -> None:
+    from sitl.physics.world import World, WorldScenario
+
+    preset = load_preset("x680")
+    resting = World(preset, WorldScenario(load_cell_fitted=True), 3)
+    plain = World(preset, WorldScenario(load_cell_fitted=True), 3)
+    rested = 0
+    for i in range(4000):
+        # 1.5 s standing still, the servo moving, a push, the motors spinning up (not lifting off)
+        pwm = 1000.0 + (min(1.0, (i - 3000) / 400.0) * 200.0 if i >= 3000 else 0.0)
+        servo = 0.6 if 1500 <= i < 2100 else 0.0
+        if i in (2500, 2600):
+            for w in (resting, plain):
+                w.set_disturbance((0.4, 0.0, 0.0) if i == 2500 else (0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+        plain._rest_held = None  # the plain world integrates every step
+        resting.step((pwm,) * 4, servo)
+        plain.step((pwm,) * 4, servo)
+        rested += resting.resting
+        assert resting._s == plain._s, i
+        assert resting.state() == plain.state(), i
+        assert resting.attitude_sample() == plain.attitude_sample(), i
+        assert resting.position_sample() == plain.position_sample(), i
+        assert resting.load_cell_sample() == plain.load_cell_sample(), i
+        if i == 1499:
+            assert resting.resting, "standing still with the motors stopped, yet integrating"
+        if i in (1500, 2500, 3300):  # the servo's move, the push, spinning motors
+            assert not resting.resting, f"an input changed at step {i}, yet still resting"
+    assert 1400 < rested < 3000  # the standing time skipped, not the rest of the run
+
+
+def test_world_in_turbulence_or_touching_the_target_never_rests() -> None:
+    from sitl.physics.environment import WindParams
+    from sitl.physics.world import World, WorldScenario
+
+    preset = load_preset("x680")
+    windy = World(preset, WorldScenario(wind=WindParams(mean_ned_m_s=(2.0, 0.0, 0.0), turbulence_std_m_s=0.5)), 3)
+    for _ in range(1000):
+        windy.step((1000.0,) * 4, 0.0)
+        assert not windy.resting
+    # the tip pressed on a floor target with the vehicle on the ground: the tip's anchor is in play
+    from sitl.physics.contact import TargetParams
+
+    floor = WorldScenario(target=TargetParams(point_ned_m=(0.0, 0.0, 0.0), inclination_deg=0.0))
+    touching = World(preset, floor, 3)
+    for _ in range(1000):
+        touching.step((1000.0,) * 4, 1.2)  # arm down onto the floor
+    assert touching.state().contact.in_contact or touching._tip_active
+    assert not touching.resting
