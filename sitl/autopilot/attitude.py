@@ -249,6 +249,12 @@ def _lowpass_alpha(dt_s: float, cutoff_hz: float) -> float:
     return dt_s / (dt_s + rc)
 
 
+@functools.lru_cache(maxsize=64)
+def _pid_alphas(dt_s: float, fltt_hz: float, flte_hz: float, fltd_hz: float) -> tuple[float, float, float]:
+    """A rate PID's target, error and derivative filter coefficients for one step (one cache lookup a step)."""
+    return _lowpass_alpha(dt_s, fltt_hz), _lowpass_alpha(dt_s, flte_hz), _lowpass_alpha(dt_s, fltd_hz)
+
+
 def _finite(values: tuple[float, ...]) -> bool:
     return all(math.isfinite(v) for v in values)
 
@@ -494,9 +500,7 @@ class RatePid:
             self.error = error = target - measurement
             self.derivative = derivative = 0.0
         else:
-            alpha_t = _lowpass_alpha(dt_s, self._fltt)
-            alpha_e = _lowpass_alpha(dt_s, self._flte)
-            alpha_d = _lowpass_alpha(dt_s, self._fltd)
+            alpha_t, alpha_e, alpha_d = _pid_alphas(dt_s, self._fltt, self._flte, self._fltd)
             last = self.error
             filtered = self.target
             self.target = filtered = filtered + alpha_t * (target - filtered)

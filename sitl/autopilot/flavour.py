@@ -24,6 +24,7 @@ import functools
 import math
 import operator
 from collections.abc import Callable, Mapping
+from types import MappingProxyType
 from typing import ClassVar, Protocol
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
@@ -65,7 +66,13 @@ class TickOutput:
     outgoing: list[Outgoing]
     motor_pwm_us: tuple[float, float, float, float]
     servo_angle_cmd_rad: float  # arm servo angle command for the physics (from the servo PWM by the map)
-    servo_pwm_us: dict[int, int]  # servo number -> PWM, as SERVO_OUTPUT_RAW reports (1-4 motors, 9 = arm)
+    aux_servo_pwm_us: Mapping[int, int]  # servos 5-16 -> PWM (9 = arm by default), as they were at this tick
+
+    @property
+    def servo_pwm_us(self) -> dict[int, int]:
+        """Servo number -> PWM as SERVO_OUTPUT_RAW reports it: 1-4 the motors (rounded), then 5-16."""
+        m = self.motor_pwm_us
+        return {1: round(m[0]), 2: round(m[1]), 3: round(m[2]), 4: round(m[3]), **self.aux_servo_pwm_us}
 
 
 class AttitudeController(Protocol):
@@ -341,7 +348,7 @@ class Flavour:
         self._param_cache_key: tuple[ParamTable, int] | None = None
         self._servo_dirty = True  # _servo_pwm changed since the servo outputs were last built
         self._out_motor_pwm: tuple[float, float, float, float] | None = None
-        self._out_servo: dict[int, int] = {}
+        self._out_servo: Mapping[int, int] = MappingProxyType({})
         self._out_angle_rad = 0.0
         self._idle_output: TickOutput | None = None  # the last tick's output when it sent nothing
 
@@ -470,16 +477,15 @@ class Flavour:
         """The tick's TickOutput; the servo map and (when nothing is sent) the object itself are reused while the
         outputs hold, which they do between main-loop runs (the objects are never mutated once returned)."""
         motor = self._motor_pwm
-        if self._servo_dirty or motor != self._out_motor_pwm:
-            servo = {1: round(motor[0]), 2: round(motor[1]), 3: round(motor[2]), 4: round(motor[3])}
-            servo.update(self._servo_pwm)
-            if self._servo_dirty:
-                arm = self.config.arm_servo
-                self._out_angle_rad = arm.angle_rad(self._servo_pwm.get(arm.servo, 0))
-                self._servo_dirty = False
-            self._out_motor_pwm, self._out_servo, self._idle_output = motor, servo, None
-        else:
-            self._out_motor_pwm = motor  # equal values: adopt the new tuple so `tick`'s identity check holds
+        if self._servo_dirty:
+            arm = self.config.arm_servo
+            self._out_angle_rad = arm.angle_rad(self._servo_pwm.get(arm.servo, 0))
+            self._out_servo = MappingProxyType(dict(self._servo_pwm))  # a snapshot: DO_SET_SERVO changes the table
+            self._servo_dirty = False
+            self._idle_output = None
+        if motor != self._out_motor_pwm:
+            self._idle_output = None
+        self._out_motor_pwm = motor  # (equal values: the new tuple is adopted so `tick`'s identity check holds)
         if out:
             return TickOutput(out, motor, self._out_angle_rad, self._out_servo)
         if self._idle_output is None:
