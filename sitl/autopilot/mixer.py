@@ -168,11 +168,19 @@ class QuadXMixer:
         rp2 = roll * r2 + pitch * p2
         rp3 = roll * r3 + pitch * p3
         rp4 = roll * r4 + pitch * p4
-        yaw_allowed = 1.0
-        for out, yf in ((rp1, y1), (rp2, y2), (rp3, y3), (rp4, y4)):
-            room = 1.0 - (best_rpy + out) if yaw * yf > 0.0 else best_rpy + out
-            room = (0.0 if 0.0 > room else room) / abs(yf)
-            yaw_allowed = room if room < yaw_allowed else yaw_allowed
+        # per motor (unrolled): the room its output leaves in the yaw demand's direction, / |yaw factor|
+        room = 1.0 - (best_rpy + rp1) if yaw * y1 > 0.0 else best_rpy + rp1
+        room = (0.0 if 0.0 > room else room) / abs(y1)
+        yaw_allowed = room if room < 1.0 else 1.0
+        room = 1.0 - (best_rpy + rp2) if yaw * y2 > 0.0 else best_rpy + rp2
+        room = (0.0 if 0.0 > room else room) / abs(y2)
+        yaw_allowed = room if room < yaw_allowed else yaw_allowed
+        room = 1.0 - (best_rpy + rp3) if yaw * y3 > 0.0 else best_rpy + rp3
+        room = (0.0 if 0.0 > room else room) / abs(y3)
+        yaw_allowed = room if room < yaw_allowed else yaw_allowed
+        room = 1.0 - (best_rpy + rp4) if yaw * y4 > 0.0 else best_rpy + rp4
+        room = (0.0 if 0.0 > room else room) / abs(y4)
+        yaw_allowed = room if room < yaw_allowed else yaw_allowed
         headroom = p.yaw_headroom * 0.001
         yaw_allowed = headroom if headroom > yaw_allowed else yaw_allowed
         if abs(yaw) > yaw_allowed:
@@ -240,15 +248,23 @@ class QuadXMixer:
         spin_span = p.spin_max - spin_min
         pwm_min = p.pwm_min
         pwm_span = p.pwm_max - pwm_min
-        pwm = []
-        for t in fractions:
-            if expo != 0.0:
-                a = 1.0 - expo
-                t = (-a + math.sqrt(a * a + 4.0 * expo * t)) / (2.0 * expo)
-            pwm.append(pwm_min + pwm_span * (spin_min + spin_span * t))
+        t1, t2, t3, t4 = fractions
+        if expo != 0.0:
+            a = 1.0 - expo
+            aa, e4, e2 = a * a, 4.0 * expo, 2.0 * expo
+            sqrt = math.sqrt
+            t1 = (-a + sqrt(aa + e4 * t1)) / e2
+            t2 = (-a + sqrt(aa + e4 * t2)) / e2
+            t3 = (-a + sqrt(aa + e4 * t3)) / e2
+            t4 = (-a + sqrt(aa + e4 * t4)) / e2
         return new_mixer_output(
-            (pwm[0], pwm[1], pwm[2], pwm[3]),
-            (fractions[0], fractions[1], fractions[2], fractions[3]),
+            (
+                pwm_min + pwm_span * (spin_min + spin_span * t1),
+                pwm_min + pwm_span * (spin_min + spin_span * t2),
+                pwm_min + pwm_span * (spin_min + spin_span * t3),
+                pwm_min + pwm_span * (spin_min + spin_span * t4),
+            ),
+            fractions,
             lim_rp,
             lim_yaw,
             lim_lo,

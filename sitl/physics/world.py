@@ -724,7 +724,11 @@ class World:
         if st is not None:  # already built for this step
             return st
         s = self._s
-        (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = _rotation(s)
+        sn, se, sd, vn, ve, vd, qw, qx, qy, qz, wp, wq, wr = s
+        # _rotation(s), written out (the same arithmetic): this runs at the main loop's 400 Hz
+        r00, r01, r02 = 1.0 - 2.0 * (qy * qy + qz * qz), 2.0 * (qx * qy - qw * qz), 2.0 * (qx * qz + qw * qy)
+        r10, r11, r12 = 2.0 * (qx * qy + qw * qz), 1.0 - 2.0 * (qx * qx + qz * qz), 2.0 * (qy * qz - qw * qx)
+        r20, r21, r22 = 2.0 * (qx * qz - qw * qy), 2.0 * (qy * qz + qw * qx), 1.0 - 2.0 * (qx * qx + qy * qy)
         if self.crashed:
             sf = (0.0, 0.0, -self._g)
         else:
@@ -734,24 +738,24 @@ class World:
                 an, ae, ad = d[3], d[4], d[5]
             else:  # the mean acceleration over the last step
                 dt = self.physics_step_s
-                an, ae, ad = (s[3] - p[3]) / dt, (s[4] - p[4]) / dt, (s[5] - p[5]) / dt
+                an, ae, ad = (vn - p[3]) / dt, (ve - p[4]) / dt, (vd - p[5]) / dt
             ad -= self._g  # specific force = acceleration minus gravity
             sf = (r00 * an + r10 * ae + r20 * ad, r01 * an + r11 * ae + r21 * ad, r02 * an + r12 * ae + r22 * ad)
         rx, ry, rz = self._tip_b
         tip = (
-            s[0] + r00 * rx + r01 * ry + r02 * rz,
-            s[1] + r10 * rx + r11 * ry + r12 * rz,
-            s[2] + r20 * rx + r21 * ry + r22 * rz,
+            sn + r00 * rx + r01 * ry + r02 * rz,
+            se + r10 * rx + r11 * ry + r12 * rz,
+            sd + r20 * rx + r21 * ry + r22 * rz,
         )
         th = self.rotors.thrusts_n
         sv = self.servo
         # positional (in field order): noticeably cheaper than keywords at one state per physics step
         st = new_world_state(
             self._time_s,  # time_s
-            (s[0], s[1], s[2]),  # pos_ned_m
-            (s[3], s[4], s[5]),  # vel_ned_m_s
-            (s[6], s[7], s[8], s[9]),  # q_wxyz
-            (s[10], s[11], s[12]),  # omega_frd_rad_s
+            (sn, se, sd),  # pos_ned_m
+            (vn, ve, vd),  # vel_ned_m_s
+            (qw, qx, qy, qz),  # q_wxyz
+            (wp, wq, wr),  # omega_frd_rad_s
             sf,  # specific_force_frd_m_s2
             (th[0], th[1], th[2], th[3]),  # motor_thrust_n
             sv.angle_rad,  # arm_joint_rad
