@@ -39,6 +39,7 @@ class WorldLike(Protocol):
     def attitude_sample(self) -> Any: ...
     def position_sample(self) -> Any: ...
     def load_cell_sample(self) -> Any: ...
+    def sensor_samples(self) -> tuple[Any, Any, Any]: ...
 
 
 class FlavourLike(Protocol):
@@ -151,9 +152,8 @@ class SitlServer:
         world = self.world
         now = self.sim_time_s
         # the state as a function: the flavour builds it only on the steps that read it
-        out = self.flavour.tick(
-            now, world.state, world.attitude_sample(), world.position_sample(), world.load_cell_sample()
-        )
+        attitude, position, load_cell = world.sensor_samples()
+        out = self.flavour.tick(now, world.state, attitude, position, load_cell)
         if out.outgoing:  # most steps send nothing
             self._send(out.outgoing)
             # A step's frames leave together, as soon as the step has produced them (UDP: one datagram).

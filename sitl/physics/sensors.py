@@ -168,3 +168,8 @@ class Sensors:
 
     def load_cell(self) -> LoadCellSample | None:
         return None if self._load is None else self._load.latest  # type: ignore[return-value]
+
+    def latest(self) -> tuple[AttitudeSample, PositionSample, LoadCellSample | None]:
+        """(attitude(), position(), load_cell()) in one call."""
+        lc = self._load
+        return self._att.latest, self._pos.latest, None if lc is None else lc.latest  # type: ignore[return-value]

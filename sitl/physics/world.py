@@ -772,6 +772,10 @@ class World:
     def attitude_sample(self) -> AttitudeSample:
         return self.sensors.attitude()
 
+    def sensor_samples(self) -> tuple[AttitudeSample, PositionSample, LoadCellSample | None]:
+        """(attitude, position, load cell) samples at once, as the flight controller reads them every step."""
+        return self.sensors.latest()
+
     def position_sample(self) -> PositionSample:
         return self.sensors.position()
 
