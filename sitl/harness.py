@@ -38,7 +38,8 @@ class Sim:
         )
         self.f.add_link(0)
         self.log: list[tuple[float, Outgoing]] = []
-        # False: tick with the state itself; True: with `World.state` (built only when read), as the server does
+        # False: tick with the state itself; True: with `World.state` (built only when read) and `World.imu_truth`,
+        # as the server does
         self.lazy_state = False
         self.last = None
         self.load_cell: LoadCellSample | None = None
@@ -65,8 +66,12 @@ class Sim:
             if q is not None and i % every == 0:
                 self.setpoint(q, thrust)
             w = self.world
-            state = w.state if self.lazy_state else w.state()
-            self.last = self.f.tick(self.t, state, w.attitude_sample(), w.position_sample(), self.load_cell)
+            if self.lazy_state:  # as the server ticks
+                self.last = self.f.tick(
+                    self.t, w.state, w.attitude_sample(), w.position_sample(), self.load_cell, w.imu_truth
+                )
+            else:
+                self.last = self.f.tick(self.t, w.state(), w.attitude_sample(), w.position_sample(), self.load_cell)
             self.log.extend((self.t, o) for o in self.last.outgoing)
             w.step(self.last.motor_pwm_us, self.last.servo_angle_cmd_rad)
         return self.last

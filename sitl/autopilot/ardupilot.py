@@ -51,7 +51,7 @@ from sitl.autopilot.flavour import (
 )
 from sitl.autopilot.params import ARDUPILOT_PARAMS, ParamTable
 from sitl.autopilot.types import AttitudeDemand, new_attitude_demand
-from sitl.physics.types import WorldState
+from sitl.physics.types import Vec3
 
 ARMING_DELAY_S = 2.0  # Copter's ARMING_DELAY_SEC: motors held at MOT_PWM_MIN after arming
 LAND_DETECTOR_TRIGGER_S = 1.0
@@ -372,7 +372,7 @@ class ArduPilotFlavour(Flavour):
             return not self._auto_armed or (self._land.landed and not self._positive_demand())
         return self._land.landed  # STABILIZE (no RC throttle), ALT_HOLD, LAND: nothing lifts off by itself
 
-    def _update(self, dt_s: float, now_s: float, world: WorldState, out: list[Outgoing]) -> None:
+    def _update(self, dt_s: float, now_s: float, accel_ned_m_s2: Vec3, out: list[Outgoing]) -> None:
         pv = self._param_values()
         mode, armed, land = self.mode, self.armed, self._land
         ground = self._ground_handling()
@@ -412,7 +412,7 @@ class ArduPilotFlavour(Flavour):
 
         floor = self._mixer_output is not None and self._mixer_output.limit_throttle_lower
         was_landed = land.landed
-        self._update_land_detector(dt_s, world, spooled_up, floor)
+        self._update_land_detector(dt_s, accel_ned_m_s2, spooled_up, floor)
         if armed and not land.landed:
             self._flight_time_s += dt_s
         if armed and mode == _LAND and land.landed and not was_landed:

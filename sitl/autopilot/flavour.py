@@ -412,12 +412,15 @@ class Flavour:
         attitude: AttitudeSample,
         position: PositionSample,
         load_cell: LoadCellSample | None,
+        imu: Callable[[], tuple[Quat, Vec3]] | None = None,
     ) -> TickOutput:
         """Advance the emulation to `now_s` (called every physics step) and return what it sends and outputs.
 
         `world` is the true state, or a function returning it (e.g. `World.state`): it is then called only on
         the steps that read the state (main-loop runs, ground-truth messages), which the server's hot path
-        uses so that the 1 kHz step does not build a WorldState the 400 Hz loop and the 100 Hz rig never see."""
+        uses so that the 1 kHz step does not build a WorldState the 400 Hz loop and the 100 Hz rig never see.
+        `imu`, when given, returns the true (q_wxyz, specific force FRD) that the main loop's land detector reads
+        (e.g. `World.imu_truth`), so the 400 Hz loop does not build the whole state either."""
         now_us = round(now_s * 1e6)
         if now_us > self._now_us:
             self._now_us = now_us
@@ -429,7 +432,12 @@ class Flavour:
         if next_loop_us is None or now_us >= next_loop_us:
             dt = 0.0 if self._last_tick_s is None else min(max(now_s - self._last_tick_s, 0.0), _TICK_DT_MAX_S)
             self._last_tick_s = now_s
-            self._update(dt, now_s, world() if callable(world) else world, out)
+            if imu is not None:
+                q_true, specific_force = imu()
+            else:
+                st = world() if callable(world) else world
+                q_true, specific_force = st.q_wxyz, st.specific_force_frd_m_s2
+            self._update(dt, now_s, earth_accel_ned(q_true, specific_force), out)
             self._update_battery(dt)
             nxt = now_us if next_loop_us is None else next_loop_us
             while nxt <= now_us:
@@ -494,8 +502,9 @@ class Flavour:
 
     # ---- subclass hooks ------------------------------------------------------------------------------
 
-    def _update(self, dt_s: float, now_s: float, world: WorldState, out: list[Outgoing]) -> None:
-        """Run modes, arming logic, loops and the spool; set _motor_pwm, _motor_fraction, _throttle_applied."""
+    def _update(self, dt_s: float, now_s: float, accel_ned_m_s2: Vec3, out: list[Outgoing]) -> None:
+        """Run modes, arming logic, loops and the spool; set _motor_pwm, _motor_fraction, _throttle_applied.
+        `accel_ned_m_s2`: the true acceleration (NED), what the land detector reads from the estimator."""
         raise NotImplementedError
 
     def _periodic(self, now_s: float, out: list[Outgoing]) -> None:
@@ -613,7 +622,7 @@ class Flavour:
 
     # ---- state shared by the flavours ----------------------------------------------------------------
 
-    def _update_land_detector(self, dt_s: float, world: WorldState, spooled_up: bool, throttle_floor: bool) -> None:
+    def _update_land_detector(self, dt_s: float, accel_ned_m_s2: Vec3, spooled_up: bool, throttle_floor: bool) -> None:
         hover = self._hover_throttle()
         self._land.update(
             dt_s,
@@ -622,7 +631,7 @@ class Flavour:
             self._throttle_applied,
             throttle_floor,
             0.5 * hover,
-            earth_accel_ned(world.q_wxyz, world.specific_force_frd_m_s2),
+            accel_ned_m_s2,
             self._pos.vel_ned_m_s[2],
         )
 

@@ -42,7 +42,7 @@ from sitl.autopilot.flavour import (
 )
 from sitl.autopilot.params import PX4_PARAMS, ParamTable, ParamValue
 from sitl.autopilot.types import AttitudeDemand, AxisDemands
-from sitl.physics.types import WorldState
+from sitl.physics.types import Vec3
 
 # px4_custom_mode.h
 MAIN_MANUAL, MAIN_ALTCTL, MAIN_POSCTL, MAIN_AUTO, MAIN_ACRO, MAIN_OFFBOARD, MAIN_STABILIZED = 1, 2, 3, 4, 5, 6, 7
@@ -361,7 +361,7 @@ class Px4Flavour(Flavour):
 
     # ---- the loop ------------------------------------------------------------------------------------------------
 
-    def _update(self, dt_s: float, now_s: float, world: WorldState, out: list[Outgoing]) -> None:
+    def _update(self, dt_s: float, now_s: float, accel_ned_m_s2: Vec3, out: list[Outgoing]) -> None:
         pv = self._param_values()
         if self.mode == OFFBOARD and self.armed and not self.failsafe:
             last = self._stream_last_s
@@ -387,7 +387,7 @@ class Px4Flavour(Flavour):
                 self._fly(dt_s, demand, spool)
         floor = self._mixer_output is not None and self._mixer_output.limit_throttle_lower
         was_landed = self._land.landed
-        self._update_land_detector(dt_s, world, self._flying, floor)
+        self._update_land_detector(dt_s, accel_ned_m_s2, self._flying, floor)
         if not self._land.landed:
             self._taken_off = True
         self._auto_disarm(dt_s, now_s, was_landed, out, pv)

@@ -38,6 +38,7 @@ from sitl.physics.types import (
     ContactState,
     LoadCellSample,
     PositionSample,
+    Quat,
     Vec3,
     WorldState,
     new_world_state,
@@ -723,24 +724,8 @@ class World:
         st = self._state
         if st is not None:  # already built for this step
             return st
-        s = self._s
-        sn, se, sd, vn, ve, vd, qw, qx, qy, qz, wp, wq, wr = s
-        # _rotation(s), written out (the same arithmetic): this runs at the main loop's 400 Hz
-        r00, r01, r02 = 1.0 - 2.0 * (qy * qy + qz * qz), 2.0 * (qx * qy - qw * qz), 2.0 * (qx * qz + qw * qy)
-        r10, r11, r12 = 2.0 * (qx * qy + qw * qz), 1.0 - 2.0 * (qx * qx + qz * qz), 2.0 * (qy * qz - qw * qx)
-        r20, r21, r22 = 2.0 * (qx * qz - qw * qy), 2.0 * (qy * qz + qw * qx), 1.0 - 2.0 * (qx * qx + qy * qy)
-        if self.crashed:
-            sf = (0.0, 0.0, -self._g)
-        else:
-            p = self._step_from
-            if p is None:  # before the first step
-                d = self._rk4(s, self.physics_step_s, first_only=True)
-                an, ae, ad = d[3], d[4], d[5]
-            else:  # the mean acceleration over the last step
-                dt = self.physics_step_s
-                an, ae, ad = (vn - p[3]) / dt, (ve - p[4]) / dt, (vd - p[5]) / dt
-            ad -= self._g  # specific force = acceleration minus gravity
-            sf = (r00 * an + r10 * ae + r20 * ad, r01 * an + r11 * ae + r21 * ad, r02 * an + r12 * ae + r22 * ad)
+        q, sf, (r00, r01, r02, r10, r11, r12, r20, r21, r22) = self._attitude_and_specific_force()
+        sn, se, sd, vn, ve, vd, _, _, _, _, wp, wq, wr = self._s
         rx, ry, rz = self._tip_b
         tip = (
             sn + r00 * rx + r01 * ry + r02 * rz,
@@ -754,7 +739,7 @@ class World:
             self._time_s,  # time_s
             (sn, se, sd),  # pos_ned_m
             (vn, ve, vd),  # vel_ned_m_s
-            (qw, qx, qy, qz),  # q_wxyz
+            q,  # q_wxyz
             (wp, wq, wr),  # omega_frd_rad_s
             sf,  # specific_force_frd_m_s2
             (th[0], th[1], th[2], th[3]),  # motor_thrust_n
@@ -768,6 +753,37 @@ class World:
         )
         self._state = st
         return st
+
+    def imu_truth(self) -> tuple[Quat, Vec3]:
+        """The true attitude and specific force now: `state()`'s `q_wxyz` and `specific_force_frd_m_s2`, without
+        building the rest of the state (what the emulated autopilot's 400 Hz land detector reads)."""
+        st = self._state
+        if st is not None:
+            return st.q_wxyz, st.specific_force_frd_m_s2
+        q, sf, _ = self._attitude_and_specific_force()
+        return q, sf
+
+    def _attitude_and_specific_force(self) -> tuple[Quat, Vec3, tuple[float, ...]]:
+        """(q_wxyz, specific force FRD, the body -> NED rotation's nine entries row by row) of the current state."""
+        s = self._s
+        qw, qx, qy, qz = s[6], s[7], s[8], s[9]
+        # _rotation(s), written out (the same arithmetic): this runs at the main loop's 400 Hz
+        r00, r01, r02 = 1.0 - 2.0 * (qy * qy + qz * qz), 2.0 * (qx * qy - qw * qz), 2.0 * (qx * qz + qw * qy)
+        r10, r11, r12 = 2.0 * (qx * qy + qw * qz), 1.0 - 2.0 * (qx * qx + qz * qz), 2.0 * (qy * qz - qw * qx)
+        r20, r21, r22 = 2.0 * (qx * qz - qw * qy), 2.0 * (qy * qz + qw * qx), 1.0 - 2.0 * (qx * qx + qy * qy)
+        if self.crashed:
+            sf = (0.0, 0.0, -self._g)
+        else:
+            p = self._step_from
+            if p is None:  # before the first step
+                d = self._rk4(s, self.physics_step_s, first_only=True)
+                an, ae, ad = d[3], d[4], d[5]
+            else:  # the mean acceleration over the last step
+                dt = self.physics_step_s
+                an, ae, ad = (s[3] - p[3]) / dt, (s[4] - p[4]) / dt, (s[5] - p[5]) / dt
+            ad -= self._g  # specific force = acceleration minus gravity
+            sf = (r00 * an + r10 * ae + r20 * ad, r01 * an + r11 * ae + r21 * ad, r02 * an + r12 * ae + r22 * ad)
+        return (qw, qx, qy, qz), sf, (r00, r01, r02, r10, r11, r12, r20, r21, r22)
 
     def attitude_sample(self) -> AttitudeSample:
         return self.sensors.attitude()

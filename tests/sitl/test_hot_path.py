@@ -135,6 +135,24 @@ def test_world_state_is_only_built_when_read() -> None:
         world.step((1000.0,) * 4, 0.0)
     # the 400 Hz main loop (2.5 ms) and the 100 Hz truth rig (10 ms) read it, the other steps do not
     assert 38 <= len(calls) <= 52
+    # with the true attitude and specific force given apart, only the truth rig builds the state
+    calls.clear()
+    for _ in range(100):
+        sim.f.tick(world.time_s, counting, world.attitude_sample(), world.position_sample(), None, world.imu_truth)
+        world.step((1000.0,) * 4, 0.0)
+    assert 9 <= len(calls) <= 11
+
+
+def test_imu_truth_is_the_states_attitude_and_specific_force() -> None:
+    sim = Sim()
+    world = sim.world
+    assert world.imu_truth() == (world.state().q_wxyz, world.state().specific_force_frd_m_s2)  # before a step
+    for i in range(300):
+        world.step((1000.0 + 2.0 * i,) * 4, 0.002 * i)
+        q, sf = world.imu_truth()  # computed before the state of this step exists
+        st = world.state()
+        assert (q, sf) == (st.q_wxyz, st.specific_force_frd_m_s2), i
+        assert world.imu_truth() == (q, sf)  # and read from the state once it does
 
 
 def test_slot_constructor_builds_the_same_frozen_object_and_refuses_what_it_cannot_build() -> None:
