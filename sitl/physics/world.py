@@ -674,28 +674,27 @@ class World:
         # the mean acceleration over the step (what an accelerometer integrates) is taken from the two states
         # when state() is built, so it needs no extra derivative evaluation
         self._step_from = s
-        if new == s:  # a fixed point of the step (e.g. standing on the ground, motors still)
+        fixed = new == s  # a fixed point of the step (e.g. standing on the ground, motors still)
+        if fixed:
             feet = self._feet
             anchors = (feet[0].anchor, feet[1].anchor, feet[2].anchor, feet[3].anchor)
             tip_free = not self._tip_engaged()
-            self._commit_contacts()
-            self._check_crash()
-            # The step is a function of the state, the held inputs and the stick anchors only: with the state
-            # unchanged, the feet's anchors the same objects and the tip out of play, the next step with the same
-            # held inputs gives exactly this state again (and the same contacts), so the world rests until an
-            # input changes. Any change (motors, servo, wind, a disturbance, the target) wakes it.
-            if (
-                tip_free
-                and not self.crashed
-                and anchors[0] is feet[0].anchor
-                and anchors[1] is feet[1].anchor
-                and anchors[2] is feet[2].anchor
-                and anchors[3] is feet[3].anchor
-            ):
-                self._rest_held = self._held
-        else:
-            self._commit_contacts()
-            self._check_crash()
+        self._commit_contacts()
+        self._check_crash()
+        # The step is a function of the state, the held inputs and the stick anchors only: with the state unchanged,
+        # the feet's anchors the same objects and the tip out of play, the next step with the same held inputs gives
+        # exactly this state again (and the same contacts), so the world rests until an input changes. Any change
+        # (motors, servo, wind, a disturbance, the target) wakes it.
+        if (
+            fixed
+            and tip_free
+            and not self.crashed
+            and anchors[0] is feet[0].anchor
+            and anchors[1] is feet[1].anchor
+            and anchors[2] is feet[2].anchor
+            and anchors[3] is feet[3].anchor
+        ):
+            self._rest_held = self._held
         self._advance_time()
 
     def _tip_engaged(self) -> bool:
@@ -724,7 +723,7 @@ class World:
         st = self._state
         if st is not None:  # already built for this step
             return st
-        q, sf, (r00, r01, r02, r10, r11, r12, r20, r21, r22) = self._attitude_and_specific_force()
+        q, sf, ((r00, r01, r02), (r10, r11, r12), (r20, r21, r22)) = self._attitude_and_specific_force()
         sn, se, sd, vn, ve, vd, _, _, _, _, wp, wq, wr = self._s
         rx, ry, rz = self._tip_b
         tip = (
@@ -763,14 +762,11 @@ class World:
         q, sf, _ = self._attitude_and_specific_force()
         return q, sf
 
-    def _attitude_and_specific_force(self) -> tuple[Quat, Vec3, tuple[float, ...]]:
-        """(q_wxyz, specific force FRD, the body -> NED rotation's nine entries row by row) of the current state."""
+    def _attitude_and_specific_force(self) -> tuple[Quat, Vec3, tuple[Vec3, Vec3, Vec3]]:
+        """(q_wxyz, specific force FRD, the body -> NED rotation's rows) of the current state."""
         s = self._s
-        qw, qx, qy, qz = s[6], s[7], s[8], s[9]
-        # _rotation(s), written out (the same arithmetic): this runs at the main loop's 400 Hz
-        r00, r01, r02 = 1.0 - 2.0 * (qy * qy + qz * qz), 2.0 * (qx * qy - qw * qz), 2.0 * (qx * qz + qw * qy)
-        r10, r11, r12 = 2.0 * (qx * qy + qw * qz), 1.0 - 2.0 * (qx * qx + qz * qz), 2.0 * (qy * qz - qw * qx)
-        r20, r21, r22 = 2.0 * (qx * qz - qw * qy), 2.0 * (qy * qz + qw * qx), 1.0 - 2.0 * (qx * qx + qy * qy)
+        rot = _rotation(s)
+        (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = rot
         if self.crashed:
             sf = (0.0, 0.0, -self._g)
         else:
@@ -783,7 +779,7 @@ class World:
                 an, ae, ad = (s[3] - p[3]) / dt, (s[4] - p[4]) / dt, (s[5] - p[5]) / dt
             ad -= self._g  # specific force = acceleration minus gravity
             sf = (r00 * an + r10 * ae + r20 * ad, r01 * an + r11 * ae + r21 * ad, r02 * an + r12 * ae + r22 * ad)
-        return (qw, qx, qy, qz), sf, (r00, r01, r02, r10, r11, r12, r20, r21, r22)
+        return (s[6], s[7], s[8], s[9]), sf, rot
 
     def attitude_sample(self) -> AttitudeSample:
         return self.sensors.attitude()
