@@ -47,6 +47,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     rehearse.add_arguments(r)
     r.set_defaults(func=rehearse.main)
+    from companion import keygen
+
+    k = sub.add_parser(
+        "keygen", help="write a new MAVLink 2 signing key file (mode 0600)", description=keygen.DESCRIPTION
+    )
+    keygen.add_arguments(k)
+    k.set_defaults(func=keygen.main)
     b = sub.add_parser("bench", help="benchmarks that print figures", description=bench.DESCRIPTION)
     bench.add_arguments(b)
     return parser

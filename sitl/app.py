@@ -12,7 +12,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from companion.mavlink.signing import load_signing_key
+from companion.mavlink.signing import SigningKey, load_signing_key
 from sitl.config import DEFAULT_ENDPOINT, FLAVORS, SigningConfig, SitlConfig, load_config
 from sitl.endpoints import parse_endpoint
 from sitl.server import RunSummary, SitlServer
@@ -147,7 +147,8 @@ def build_world_and_flavour(cfg: SitlConfig) -> tuple[Any, Any]:
 
 
 def build_server(cfg: SitlConfig) -> SitlServer:
-    key = load_signing_key(Path(cfg.signing.key_file)) if cfg.signing.key_file is not None else None
+    # one SigningKey for all endpoints: one stream-timestamp table, so a frame replayed across links is old
+    key = SigningKey(load_signing_key(Path(cfg.signing.key_file))) if cfg.signing.key_file is not None else None
     world, flavour = build_world_and_flavour(cfg)
     return SitlServer(world, flavour, cfg.mavlink, cfg.clock, key, cfg.signing.require)
 

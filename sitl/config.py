@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import Any
 
 from companion.control.params import from_mapping
+from companion.mavlink.signing import load_signing_key
 from companion.yamlfile import load_yaml_config
 from sitl.autopilot.flavour import FlavourConfig
 from sitl.endpoints import EndpointSpec, parse_endpoint
@@ -43,6 +44,11 @@ class SigningConfig:
             raise ValueError(f"signing.require = {self.require!r} must be true or false")
         if self.require and self.key_file is None:
             raise ValueError("signing.require is true but signing.key_file is not set")
+        if self.key_file is not None:
+            try:
+                load_signing_key(self.key_file)  # refused at start with one line, not when a link opens
+            except ValueError as exc:
+                raise ValueError(f"signing.key_file: {exc}") from None
 
 
 @dataclasses.dataclass(frozen=True, slots=True)

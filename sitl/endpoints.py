@@ -2,7 +2,9 @@
 
 Framing, CRC and signing are pymavlink's (`mavutil` connections); this module only opens them from
 pymavlink's connection-string syntax, keeps per-link counters, drains them without blocking and
-sends messages from a chosen component id.
+sends messages from a chosen component id. Signing is set up by `companion.mavlink.signing`, as in the
+companion: a signature is verified before its timestamp may count, and the endpoints given one `SigningKey`
+share one stream-timestamp table, so a signed frame replayed on another link is refused as old.
 """
 
 from __future__ import annotations
@@ -15,6 +17,8 @@ import os
 import re
 import select
 from typing import Any
+
+from companion.mavlink.signing import SigningKey, enable_signing
 
 log = logging.getLogger(__name__)
 
@@ -102,9 +106,11 @@ class Endpoint:
         spec: EndpointSpec,
         link: int,
         system_id: int,
-        signing_key: bytes | None = None,
+        signing_key: SigningKey | bytes | None = None,
         require_signing: bool = False,
     ) -> None:
+        """`signing_key`: a `SigningKey` shared by all the server's endpoints (one replay table), or raw key
+        bytes for an endpoint of its own."""
         mavutil = mavlink2()
         self.spec, self.link = spec, link
         self.stats = LinkStats()
@@ -129,12 +135,9 @@ class Endpoint:
             fcntl.fcntl(fd, fcntl.F_SETFL, fcntl.fcntl(fd, fcntl.F_GETFL) | os.O_NONBLOCK)
             self.conn.mav.file = _NonBlockingSerial(self.conn, self.stats)
         if signing_key is not None:
-            self.conn.setup_signing(
-                signing_key,
-                sign_outgoing=True,
-                allow_unsigned_callback=self._allow_unsigned if require_signing else (lambda _mav, _id: True),
-                link_id=link,
-            )
+            key = signing_key if isinstance(signing_key, SigningKey) else SigningKey(signing_key)
+            allow = self._allow_unsigned if require_signing else (lambda _mav, _id: True)
+            enable_signing(self.conn.mav, key, link_id=link, allow_unsigned=allow)
 
     def _allow_unsigned(self, mav: Any, msg_id: int) -> bool:
         name = mav_name(msg_id)

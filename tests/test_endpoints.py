@@ -47,12 +47,14 @@ def test_signing_key_formats(tmp_path):
     (tmp_path / "hex").write_text(raw.hex() + "\n")
     (tmp_path / "pass").write_text("correct horse\n")
     (tmp_path / "empty").write_text("")
+    for f in tmp_path.iterdir():
+        f.chmod(0o600)  # a key file readable by anyone else is refused
     assert load_signing_key(tmp_path / "raw") == raw
     assert load_signing_key(tmp_path / "hex") == raw
     assert len(load_signing_key(tmp_path / "pass")) == 32
     with pytest.raises(ValueError, match="empty"):
         load_signing_key(tmp_path / "empty")
-    with pytest.raises(ValueError, match="missing"):
+    with pytest.raises(ValueError, match="missing does not exist"):
         load_signing_key(tmp_path / "missing")
 
 

@@ -77,7 +77,15 @@ def test_bad_endpoint_names_value_and_forms(text):
 
 @pytest.mark.parametrize(
     ("field", "value"),
-    [("source_system", 0), ("source_system", 256), ("source_component", 1.5), ("heartbeat_hz", 0.0)],
+    [
+        ("source_system", 0),
+        ("source_system", 256),
+        ("source_component", 1.5),
+        ("heartbeat_hz", 0.0),
+        ("autopilot_system", 0),
+        ("autopilot_component", 256),
+        ("autopilot_component", 1.5),
+    ],
 )
 def test_link_config_ranges(field, value):
     with pytest.raises(ValueError, match=field):
@@ -87,6 +95,7 @@ def test_link_config_ranges(field, value):
 def test_link_config_defaults():
     c = LinkConfig("udpin:127.0.0.1:14550")
     assert (c.source_system, c.source_component, c.heartbeat_hz, c.signing_key_file) == (1, 191, 1.0, None)
+    assert (c.autopilot_system, c.autopilot_component) == (1, 1)
 
 
 def test_load_signing_key_forms(tmp_path):
@@ -95,6 +104,8 @@ def test_load_signing_key_forms(tmp_path):
     (tmp_path / "hex").write_text(raw.hex().upper() + "\n")
     (tmp_path / "pass").write_text("correct horse\n")
     (tmp_path / "empty").write_text("  \n")
+    for f in tmp_path.iterdir():
+        f.chmod(0o600)  # a key file readable by anyone else is refused
     assert load_signing_key(tmp_path / "raw") == raw
     assert load_signing_key(tmp_path / "hex") == raw
     import hashlib
@@ -102,7 +113,7 @@ def test_load_signing_key_forms(tmp_path):
     assert load_signing_key(str(tmp_path / "pass")) == hashlib.sha256(b"correct horse").digest()
     with pytest.raises(ValueError, match="empty"):
         load_signing_key(tmp_path / "empty")
-    with pytest.raises(ValueError, match="missing"):
+    with pytest.raises(ValueError, match="missing does not exist"):
         load_signing_key(tmp_path / "missing")
 
 
@@ -337,9 +348,10 @@ def test_own_echo_is_ignored():
     run(main())
 
 
-def test_signing_accepts_unsigned_counts_them_and_rejects_wrong_signatures(tmp_path):
+def test_signing_drops_unsigned_and_wrong_signatures(tmp_path):
     key = bytes(range(1, 33))
     (tmp_path / "key").write_bytes(key)
+    (tmp_path / "key").chmod(0o600)
 
     async def main():
         link, sock = await _raw_peer_and_link({"signing_key_file": str(tmp_path / "key")})
@@ -354,8 +366,8 @@ def test_signing_accepts_unsigned_counts_them_and_rejects_wrong_signatures(tmp_p
         sock.send(frame_bytes(plain_peer, heartbeat()))
         await asyncio.sleep(0.3)
         rx = [f.msg for f in got if f.direction == "rx"]
-        assert sorted(m.get_srcComponent() for m in rx) == [1, 3]
-        assert link.stats.rx_bad_signature == 1 and link.stats.rx_unsigned == 1
+        assert [m.get_srcComponent() for m in rx] == [1]
+        assert link.stats.rx_bad_signature == 1 and link.stats.rx_unsigned_dropped == 1 and link.stats.rx_unsigned == 0
         # what we send is signed with our key: the signed peer's codec verifies it
         link.send(link.mav.heartbeat_encode(18, 8, 0, 0, 4))
         tx = [f for f in got if f.direction == "tx"]
@@ -374,6 +386,7 @@ def test_signing_accepts_unsigned_counts_them_and_rejects_wrong_signatures(tmp_p
 def test_sitl_requiring_signing_accepts_ours_and_ignores_unsigned(tmp_path):
     key = bytes(range(1, 33))
     (tmp_path / "key").write_bytes(key)
+    (tmp_path / "key").chmod(0o600)
     cfg = tmp_path / "sitl.yaml"
     cfg.write_text(f"signing: {{key_file: {tmp_path / 'key'}, require: true}}\n")
     port = free_udp_port()
@@ -384,7 +397,7 @@ def test_sitl_requiring_signing_accepts_ours_and_ignores_unsigned(tmp_path):
                 result = await link.command_long(1, 1, 176, (1, 20))
                 assert result.accepted
             # SITL frames are signed with the same key: none were unsigned or rejected
-            assert link.stats.rx_bad_signature == 0 and link.stats.rx_frames > 0
+            assert link.stats.rx_bad_signature == link.stats.rx_unsigned_dropped == 0 and link.stats.rx_frames > 0
         async with open_link(LinkConfig(f"udpout:127.0.0.1:{port}", source_component=190)) as plain:
             result = await plain.command_long(1, 1, 176, (1, 4), timeout_s=0.3, retries=1)
             assert result.timed_out and result.attempts == 2 and result.result_name == "NO_ACK"

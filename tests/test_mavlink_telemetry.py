@@ -24,6 +24,7 @@ from companion.mavlink.telemetry import (
     Attitude,
     GroundTruth,
     Telemetry,
+    TelemetrySources,
 )
 from sitl.loopback import driving, free_udp_port, sitl_process, until_vehicle_ms
 
@@ -155,6 +156,23 @@ def test_heartbeat_only_from_the_autopilot_component():
     assert st.value.armed and st.value.system_status == 4 and st.t_vehicle_s is None
     tel.update(rx(mavlink.MAVLink_heartbeat_message(2, 3, 89, 20, 3, 3), 3.0))
     assert not tel.latest(VEHICLE_STATUS).value.armed
+
+
+def test_sources_for_link_take_only_the_configured_flight_controller():
+    link = LinkConfig("udpin:127.0.0.1:14550", autopilot_system=7, autopilot_component=3)
+    tel = Telemetry(TelemetrySources.for_link(link, load_cell_component=158))
+    assert (tel.sources.vehicle_system, tel.sources.autopilot_component) == (7, 3)
+    forged = mavlink.MAVLink_heartbeat_message(2, 3, 0, 0, 4, 3)  # as the default 1/1 autopilot would send
+    assert tel.update(rx(forged, 1.0)) is None
+    assert tel.update(rx(attitude(100), 1.0, system=7, component=1)) is None
+    assert tel.latest(VEHICLE_STATUS) is None and tel.latest(ATTITUDE) is None
+    assert tel.update(rx(mavlink.MAVLink_heartbeat_message(2, 3, 209, 4, 4, 3), 2.0, 7, 3)) == VEHICLE_STATUS
+    assert tel.update(rx(attitude(200), 2.0, system=7, component=3)) == ATTITUDE
+    # the load cell and the truth rig are components of the flight controller's system
+    assert tel.update(rx(nvf(200, b"TIPF", 4.0), 2.0, system=7, component=158)) == LOAD_CELL
+    assert tel.update(rx(nvf(200, b"CFN", 9.0), 2.0, system=7, component=25)) == GROUND_TRUTH
+    assert tel.update(rx(nvf(200, b"TIPF", 5.0), 2.0, system=1, component=158)) is None
+    assert tel.latest(LOAD_CELL).value.force_n == pytest.approx(4.0)
 
 
 def nvf(ms: int, name: bytes, value: float):

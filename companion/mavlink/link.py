@@ -4,18 +4,27 @@
         link.add_listener(telemetry.update)
         result = await link.command_long(1, 1, 400, (1.0,))
 
-Transports (pymavlink connection-string syntax): `udpin:HOST:PORT` listens and replies to the last sender,
-`udpout:HOST:PORT` sends to that address and receives its replies, `tcp:HOST:PORT` connects as a TCP
-client, `DEVICE,BAUD` or `DEVICE` opens a serial port (non-blocking, watched with `loop.add_reader`).
+Transports (pymavlink connection-string syntax): `udpin:HOST:PORT` listens and talks to the flight controller
+once it is heard (see below), `udpout:HOST:PORT` sends to that address and receives its replies,
+`tcp:HOST:PORT` connects as a TCP client, `DEVICE,BAUD` or `DEVICE` opens a serial port (non-blocking, watched
+with `loop.add_reader`).
 Receiving never blocks and never polls; sending never waits: a frame the transport cannot take now (no UDP
 peer yet, a full serial buffer, a TCP buffer over `WRITE_BUFFER_LIMIT_BYTES`) is dropped and counted.
 
-Framing, CRC and signing are pymavlink's. Malformed input (garbage, truncated frames, bad CRC, bad
-signatures, unknown message ids) is counted in `link.stats` and skipped, never raised. With a signing key,
-every outgoing frame is signed; incoming frames with a valid signature and unsigned frames are accepted
-(unsigned ones are counted in `stats.rx_unsigned`, so a supervisor can decide), frames with a wrong
-signature or a replayed timestamp are rejected (`stats.rx_bad_signature`). Frames from our own
-system + component (a routing loop echoing us back) are ignored (`stats.rx_echo`).
+Framing, CRC and signing are pymavlink's (set up by `companion.mavlink.signing`, shared with the SITL).
+Malformed input (garbage, truncated frames, bad CRC, bad signatures, unknown message ids) is counted in
+`link.stats` and skipped, never raised. With a signing key, every outgoing frame is signed and every incoming
+frame must be correctly signed to reach a listener, a waiter or the telemetry: a wrong signature or a replayed
+(not newer) timestamp is dropped (`stats.rx_bad_signature`), and so is an unsigned frame
+(`stats.rx_unsigned_dropped`) unless its message is in `UNSIGNED_ALLOWED` (RADIO_STATUS, which a SiK radio
+injects unsigned and which can change no mode, arming state or setpoint; counted in `stats.rx_unsigned`).
+Only a verified frame advances its stream's timestamp, so a forged one cannot make genuine frames "old".
+
+On `udpin` the reply address is locked to the first sender of a valid (and, with a key, correctly signed)
+frame from the flight controller (`LinkConfig.autopilot_system`/`autopilot_component`); until then nothing
+is sent and frames of other components are dropped (`stats.rx_before_peer`), after it datagrams from any
+other address are dropped unread (`stats.rx_refused_sender`; each new address logged once). Frames from our
+own system + component (a routing loop echoing us back) are ignored (`stats.rx_echo`).
 """
 
 from __future__ import annotations
@@ -36,7 +45,7 @@ from typing import Any
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from companion.control.params import param, validate
-from companion.mavlink.signing import load_signing_key
+from companion.mavlink.signing import SigningKey, enable_signing, load_signing_key
 
 log = logging.getLogger(__name__)
 
@@ -48,9 +57,11 @@ DEFAULT_BAUD = 115200  # pymavlink's default for a serial device given without a
 WRITE_BUFFER_LIMIT_BYTES = 65536  # ~0.7 s of a 921600 baud UART: beyond it a frame is stale, drop it
 _SERIAL_READ_BYTES = 4096
 _UDP_READ_BYTES = 65535
-_SIGNING_EPOCH_UNIX_S = 1420070400  # MAVLink 2 signing timestamps count 10 us units since 2015-01-01
 _PARAM_ID_MAX_CHARS = 16
 _MAV_PARAM_TYPE_REAL32 = mavlink.MAV_PARAM_TYPE_REAL32
+# With a key, the only messages taken unsigned: a SiK radio's RADIO_STATUS (link quality; it cannot change a
+# mode, an arming state or a setpoint). Everything else must carry a valid signature.
+UNSIGNED_ALLOWED = frozenset({mavlink.MAVLINK_MSG_ID_RADIO_STATUS})
 
 
 @dataclasses.dataclass(frozen=True, slots=True)
@@ -104,15 +115,22 @@ class LinkConfig:
     source_component: int = param(191, unit="-", min=1, max=255, doc="our component id (ONBOARD_COMPUTER)")
     signing_key_file: str | None = None  # MAVLink 2 signing key file (see signing.py); None = no signing
     heartbeat_hz: float = param(1.0, unit="Hz", min=0.1, max=10.0, doc="rate of our own HEARTBEAT")
+    autopilot_system: int = param(1, unit="-", min=1, max=255, doc="the flight controller's system id")
+    autopilot_component: int = param(1, unit="-", min=1, max=255, doc="the flight controller's component id")
 
     def __post_init__(self) -> None:
         validate(self)
-        for name in ("source_system", "source_component"):
+        for name in ("source_system", "source_component", "autopilot_system", "autopilot_component"):
             v = getattr(self, name)
             if isinstance(v, bool) or not float(v).is_integer():
                 raise ValueError(f"LinkConfig.{name} = {v!r} must be an integer in [1, 255]")
-        if self.signing_key_file is not None and not isinstance(self.signing_key_file, str):
-            raise ValueError(f"LinkConfig.signing_key_file = {self.signing_key_file!r} must be a path or None")
+        if self.signing_key_file is not None:
+            if not isinstance(self.signing_key_file, str):
+                raise ValueError(f"LinkConfig.signing_key_file = {self.signing_key_file!r} must be a path or None")
+            try:
+                load_signing_key(self.signing_key_file)  # refused now, not when the link opens
+            except ValueError as exc:
+                raise ValueError(f"LinkConfig.signing_key_file: {exc}") from None
         parse_endpoint(self.endpoint)
 
     @property
@@ -140,13 +158,16 @@ class LinkStats:
     rx_bytes: int = 0  # every byte received, good or bad
     tx_bytes: int = 0
     rx_bad_crc: int = 0
-    rx_bad_signature: int = 0  # wrong signature or replayed timestamp (only with a key)
+    rx_bad_signature: int = 0  # wrong signature or replayed timestamp, dropped (only with a key)
     rx_bad_prefix: int = 0  # runs of bytes that are not a frame start (garbage)
     rx_truncated: int = 0  # a datagram ended inside a frame
     rx_bad_other: int = 0  # bad length, unknown incompat flags, undecodable payload
     rx_unknown_id: int = 0  # a valid frame of a message id our dialect does not know
-    rx_unsigned: int = 0  # unsigned frames accepted while a key is set
+    rx_unsigned: int = 0  # unsigned frames accepted while a key is set (UNSIGNED_ALLOWED only)
+    rx_unsigned_dropped: int = 0  # unsigned frames dropped while a key is set
     rx_echo: int = 0  # our own frames coming back
+    rx_before_peer: int = 0  # udpin: frames of other components dropped before the flight controller was heard
+    rx_refused_sender: int = 0  # udpin: datagrams dropped from an address other than the flight controller's
     tx_dropped: int = 0  # frames the transport could not take (no peer, full buffer, closed)
     listener_errors: int = 0
     rx_by_type: collections.Counter[str] = dataclasses.field(default_factory=collections.Counter)
@@ -186,10 +207,6 @@ class CommandResult:
         return f"command {self.command}: {self.result_name} after {self.attempts} attempt(s){reasons}"
 
 
-def _signing_timestamp_now() -> int:
-    return int(max(time.time() - _SIGNING_EPOCH_UNIX_S, 0.0) * 100_000)
-
-
 def _param_id(msg: Message) -> str:
     pid = msg.param_id
     return pid.decode("ascii", errors="replace") if isinstance(pid, (bytes, bytearray)) else str(pid)
@@ -224,15 +241,10 @@ class MavlinkLink:
         self.mav = mavlink.MAVLink(_MavFile(self), config.source_system, config.source_component)
         self.mav.robust_parsing = True  # bad frames come back as BAD_DATA objects instead of exceptions
         self.mav.set_send_callback(self._on_sent)
-        self._signing_key: bytes | None = None
+        self._signed = config.signing_key_file is not None
         if config.signing_key_file is not None:
-            self._signing_key = load_signing_key(config.signing_key_file)
-            s = self.mav.signing
-            s.secret_key = self._signing_key
-            s.sign_outgoing = True
-            s.allow_unsigned_callback = self._allow_unsigned
-            s.link_id = 0
-            s.timestamp = _signing_timestamp_now()
+            key = SigningKey(load_signing_key(config.signing_key_file))
+            enable_signing(self.mav, key, link_id=0, allow_unsigned=self._allow_unsigned)
         self._badsig_seen = 0
         self._listeners: list[Callable[[Frame], None]] = []
         self._waiters: list[tuple[Callable[[Message], bool], asyncio.Future[Message | None]]] = []
@@ -240,7 +252,9 @@ class MavlinkLink:
         self._transport: Any = None  # asyncio transport (UDP, TCP) or None for serial
         self._serial: Any = None
         self._serial_fd = -1
-        self._udp_peer: tuple[Any, ...] | None = None
+        self._udp_peer: tuple[Any, ...] | None = None  # udpin: locked to the flight controller's address
+        self._rx_addr: tuple[Any, ...] | None = None  # udpin: sender of the datagram being parsed
+        self._refused_addrs: set[tuple[Any, ...]] = set()
         self._pending_drop = False  # the frame being sent was dropped by the transport
         self._closed = True
         self._heartbeat_task: asyncio.Task[None] | None = None
@@ -422,7 +436,10 @@ class MavlinkLink:
 
     def _on_datagram(self, data: bytes, addr: tuple[Any, ...]) -> None:
         if self.endpoint.kind == "udpin":
-            self._udp_peer = addr  # reply to the last sender, as pymavlink's udpin does
+            if self._udp_peer is not None and addr != self._udp_peer:
+                self._refuse(addr, self._udp_peer, len(data))
+                return  # unread: not even its signing timestamps reach the codec
+            self._rx_addr = addr
         self._on_bytes(data)
         # a datagram holds whole frames: a frame cut at its end can never be completed
         if self.mav.buf_len() > 0:
@@ -441,6 +458,32 @@ class MavlinkLink:
             self._serial_gone("end of file")  # readable at EOF forever: stop watching, or the loop would spin
             return
         self._on_bytes(data)
+
+    def _refuse(self, addr: tuple[Any, ...], peer: tuple[Any, ...], n_bytes: int) -> None:
+        self.stats.rx_bytes += n_bytes
+        self.stats.rx_refused_sender += 1
+        if addr not in self._refused_addrs:
+            self._refused_addrs.add(addr)
+            log.warning(
+                "MAVLink %s: refusing datagrams from %s:%s (the flight controller is at %s:%s)",
+                self.endpoint,
+                addr[0],
+                addr[1],
+                peer[0],
+                peer[1],
+            )
+
+    def _lock_peer(self, addr: tuple[Any, ...]) -> None:
+        self._udp_peer = addr
+        c = self.config
+        log.info(
+            "MAVLink %s: flight controller %d/%d heard at %s:%s; talking only to that address from now on",
+            self.endpoint,
+            c.autopilot_system,
+            c.autopilot_component,
+            addr[0],
+            addr[1],
+        )
 
     def _serial_gone(self, why: str) -> None:
         log.warning("serial %s: read failed (%s); no longer receiving", self.endpoint, why)
@@ -470,13 +513,22 @@ class MavlinkLink:
             self._on_message(msg, t)
 
     def _allow_unsigned(self, mav: Any, msg_id: int) -> bool:
-        # pymavlink asks the same question for a frame with a bad signature (right after counting it in
-        # badsig_count) and for an unsigned frame: accept only the unsigned ones
+        # pymavlink asks the same question for a frame whose signature failed (right after counting it in
+        # badsig_count) and for an unsigned frame. Refused ones come back as BAD_DATA "Invalid signature",
+        # counted here and not again in _on_message.
         s = mav.signing
         if s.badsig_count != self._badsig_seen:
             self._badsig_seen = s.badsig_count
+            self.stats.rx_bad_signature += 1
             return False
-        return True
+        if msg_id in UNSIGNED_ALLOWED:
+            return True
+        self.stats.rx_unsigned_dropped += 1
+        return False
+
+    def _from_autopilot(self, msg: Message) -> bool:
+        c = self.config
+        return msg.get_srcSystem() == c.autopilot_system and msg.get_srcComponent() == c.autopilot_component
 
     def _on_message(self, msg: Message, t: float) -> None:
         st = self.stats
@@ -486,7 +538,7 @@ class MavlinkLink:
             if "CRC" in reason:
                 st.rx_bad_crc += 1
             elif "signature" in reason:
-                st.rx_bad_signature += 1
+                pass  # counted by _allow_unsigned, which refused it
             elif "prefix" in reason:
                 st.rx_bad_prefix += 1
             else:
@@ -498,7 +550,12 @@ class MavlinkLink:
         if msg.get_srcSystem() == self.config.source_system and msg.get_srcComponent() == self.config.source_component:
             st.rx_echo += 1
             return
-        if self._signing_key is not None and not msg.get_signed():
+        if self.endpoint.kind == "udpin" and self._udp_peer is None:
+            if not self._from_autopilot(msg) or self._rx_addr is None:
+                st.rx_before_peer += 1
+                return
+            self._lock_peer(self._rx_addr)
+        if self._signed and not msg.get_signed():
             st.rx_unsigned += 1
         st.rx_frames += 1
         st.rx_by_type[mtype] += 1

@@ -22,7 +22,7 @@ import math
 from collections.abc import Callable
 from typing import Any, Generic, TypeVar
 
-from companion.mavlink.link import Frame
+from companion.mavlink.link import Frame, LinkConfig
 
 Vec3 = tuple[float, float, float]
 T = TypeVar("T")
@@ -155,6 +155,16 @@ class TelemetrySources:
             v = getattr(self, f.name)
             if isinstance(v, bool) or not isinstance(v, int) or not 1 <= v <= 255:
                 raise ValueError(f"TelemetrySources.{f.name} = {v!r} must be an integer in [1, 255]")
+
+    @classmethod
+    def for_link(
+        cls, link: LinkConfig, load_cell_component: int = 158, ground_truth_component: int = 25
+    ) -> TelemetrySources:
+        """The sources of the vehicle whose flight controller the link is configured for
+        (`autopilot_system`/`autopilot_component`); the load cell and the truth rig are components of that
+        same system."""
+        system, component = int(link.autopilot_system), int(link.autopilot_component)
+        return cls(system, component, load_cell_component, ground_truth_component)
 
 
 def _first_non_finite(names: tuple[str, ...], values: tuple[float, ...]) -> str | None:
