@@ -17,10 +17,11 @@ from companion.control.flight import FLIGHT_POSITION_GAINS, FLIGHT_RBF, FlightCo
 from companion.control.frames import Vec3, mission_to_ned
 from companion.control.model import RbfParams, SlidingModeGains
 from companion.control.params import from_mapping, param, validate
-from companion.control.thrust_model import HoverCalibrationParams, ThrustModelParams
+from companion.control.thrust_model import HoverCalibrationParams, ThrustModel, ThrustModelParams
+from companion.feasibility import FlightEnvelope, violations
 from companion.log.writer import LogParams
 from companion.mavlink.link import LinkConfig
-from companion.mission import MissionParams
+from companion.mission import Geometry, MissionParams
 from companion.safety import SafetyLimits
 from companion.servo import ServoConfig
 from companion.yamlfile import load_yaml_config
@@ -123,6 +124,14 @@ class ControlConfig:
         doc="trigger attitude: no sample this long (wall time) -> run the cycle anyway, on stale data",
     )
     tilt_max_deg: float = param(40.0, unit="deg", min=5.0, max=70.0, doc="largest commanded tilt of the thrust")
+    attitude_time_constant_s: float = param(
+        0.16,
+        unit="s",
+        min=0.02,
+        max=1.0,
+        doc="the autopilot's attitude loop as a first-order lag (ArduPilot ATC_INPUT_TC 0.15 s, PX4 1 / MC_PITCH_P "
+        "= 0.15 s): bounds the force rate a mission may ask (companion/feasibility.py)",
+    )
     force_trim_gain_1_s: float = param(
         4.0, unit="1/s", min=0.0, max=20.0, doc="integral gain of the force trim on the measured force error"
     )
@@ -184,6 +193,10 @@ class LoadCellConfig:
 class LogConfig:
     dir: str = "runs"  # flight logs go to DIR/<UTC timestamp>/flight.mcap unless --log names a file
     writer: LogParams = dataclasses.field(default_factory=LogParams)
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.dir, str) or not self.dir:
+            raise ValueError(f"log.dir = {self.dir!r} must be a directory path")
 
 
 @dataclasses.dataclass(frozen=True, slots=True)
@@ -252,28 +265,29 @@ def config_from_mapping(raw: Any) -> CompanionConfig:
     return config
 
 
-def _cross_check(c: CompanionConfig) -> None:
-    """Checks that involve two sections."""
+def flight_envelope(c: CompanionConfig) -> FlightEnvelope:
+    """The limits a mission must fit in (companion/feasibility.py), from the config's sections."""
+    model = ThrustModel.for_mass(c.thrust_model, c.vehicle.mass_kg)
     s = c.servo
-    lo, hi = min(s.angle_min_rad, s.angle_max_rad), max(s.angle_min_rad, s.angle_max_rad)
-    from companion.mission import Geometry, Mission
+    return FlightEnvelope(
+        tilt_command_max_deg=c.control.tilt_max_deg,
+        tilt_abort_deg=c.safety.tilt_max_deg,
+        thrust_low_n=model.thrust_n(c.thrust_model.throttle_min),
+        thrust_high_n=min(c.vehicle.thrust_max_n, model.thrust_n(c.thrust_model.throttle_max)),
+        collective_min_weight_fraction=1.0 / c.flight_params().contact_lateral_filter_full,
+        attitude_time_constant_s=c.control.attitude_time_constant_s,
+        joint_min_rad=min(s.angle_min_rad, s.angle_max_rad),
+        joint_max_rad=max(s.angle_min_rad, s.angle_max_rad),
+    )
 
+
+def _cross_check(c: CompanionConfig) -> None:
+    """Checks that involve two sections; the mission must be one the loop can fly (companion/feasibility.py)."""
     geometry = Geometry(c.target.normal_m, c.vehicle.arm_length_m, c.vehicle.arm_base_offset_m, c.vehicle.weight_n)
-    pose = geometry.arm_joint_rad(c.mission.force_n)
-    for what, angle in (("the contact pose", pose), ("mission.stow_joint_rad", c.mission.stow_joint_rad)):
-        if not lo - 1e-9 <= angle <= hi + 1e-9:
-            raise ConfigError(
-                f"servo: {what} needs a joint angle of {math.degrees(angle):.1f} deg (target inclined "
-                f"{c.target.inclination_deg:g} deg, force {c.mission.force_n:g} N), outside servo.angle_min_rad.."
-                f"angle_max_rad = {math.degrees(lo):.1f}..{math.degrees(hi):.1f} deg"
-            )
-    Mission(c.mission, geometry)  # the force must be formable on this surface
-    tz = c.vehicle.weight_n - c.mission.force_n * c.target.normal_m[2]
-    if tz <= 0.1 * c.vehicle.weight_n:
-        raise ConfigError(
-            f"mission.force_n = {c.mission.force_n:g} N cannot be formed on a surface inclined "
-            f"{c.target.inclination_deg:g} deg by a {c.vehicle.mass_kg:g} kg vehicle (it would lift it off)"
-        )
+    problems = violations(geometry, c.mission, flight_envelope(c))
+    if problems:
+        more = f" (and {len(problems) - 1} more)" if len(problems) > 1 else ""
+        raise ConfigError(problems[0] + more)
     if c.mission.force_n >= c.safety.force_max_n:
         raise ConfigError(
             f"mission.force_n = {c.mission.force_n:g} N must be below safety.force_max_n = {c.safety.force_max_n:g} N"

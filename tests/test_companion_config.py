@@ -196,12 +196,15 @@ def test_force_at_or_above_the_safety_limit():
 
 
 def test_force_that_would_lift_the_vehicle_off_a_floor():
-    # 17 N up against a 17.65 N weight leaves 0.65 N of thrust, under the 10 % floor (1.77 N)
-    with pytest.raises(ConfigError, match=r"mission\.force_n = 17 N cannot be formed .* inclined 0 deg .* 1\.8 kg"):
+    # 17 N up against a 17.65 N weight leaves 0.65 N of thrust, under the loop's 10 % floor (1.77 N)
+    with pytest.raises(ConfigError, match=r"mission\.force_n = 17 N cannot be formed .* inclined 0 deg .* 17\.65 N"):
         config_from_mapping(cfg(target={"inclination_deg": 0.0}, mission={"force_n": 17.0}))
-    # 15 N leaves 2.65 N: allowed
-    ok = config_from_mapping(cfg(target={"inclination_deg": 0.0}, mission={"force_n": 15.0}))
-    assert ok.mission.force_n == 15.0
+    # 15 N leaves 2.65 N: no lift-off, but too little collective for attitude authority (under 40 % of the weight;
+    # companion/feasibility.py)
+    with pytest.raises(ConfigError, match=r"mission\.force_n = 15 N leaves 2\.7 N of collective, below the 7\.1 N"):
+        config_from_mapping(cfg(target={"inclination_deg": 0.0}, mission={"force_n": 15.0}))
+    ok = config_from_mapping(cfg(target={"inclination_deg": 0.0}, mission={"force_n": 10.0}))
+    assert ok.mission.force_n == 10.0
     # a heavier vehicle can push 17 N
     heavy = config_from_mapping(cfg(target={"inclination_deg": 0.0}, mission={"force_n": 17.0}, vehicle={"mass_kg": 3}))
     assert heavy.vehicle.mass_kg == 3
