@@ -50,7 +50,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--signing-key",
         type=Path,
         metavar="FILE",
-        help="MAVLink 2 signing key: 32 bytes, 64 hex digits or a passphrase",
+        help="MAVLink 2 signing key file (`uam keygen FILE` writes one): 32 bytes, 64 hex digits or a passphrase, "
+        "readable by its owner only",
     )
     p.add_argument(
         "--require-signing",
