@@ -288,6 +288,11 @@ def _cross_check(c: CompanionConfig) -> None:
     if problems:
         more = f" (and {len(problems) - 1} more)" if len(problems) > 1 else ""
         raise ConfigError(problems[0] + more)
+    if c.mission.calibrate_timeout_s < c.hover_calibration.window_s:
+        raise ConfigError(
+            f"mission.calibrate_timeout_s = {c.mission.calibrate_timeout_s:g} s is shorter than the steady hover "
+            f"hover_calibration.window_s = {c.hover_calibration.window_s:g} s it waits for: it could never calibrate"
+        )
     if c.mission.force_n >= c.safety.force_max_n:
         raise ConfigError(
             f"mission.force_n = {c.mission.force_n:g} N must be below safety.force_max_n = {c.safety.force_max_n:g} N"

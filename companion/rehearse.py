@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
+import dataclasses
 import datetime
 import json
 import logging
@@ -28,7 +29,12 @@ from typing import Any
 
 import yaml
 
+from companion.config import ConfigError, ControlConfig, TargetConfig, config_from_mapping
+from companion.control.params import param, validate
+from companion.mission import MissionParams
+from companion.yamlfile import parse_yaml, yaml_error_line
 from sitl.loopback import free_udp_port, stop_process
+from sitl.physics.world import WorldScenario
 
 DESCRIPTION = (
     "Rehearse a contact flight: start `uam sitl` (x680, ArduPilot, 30 deg slope, friction, fan gusts) and the "
@@ -37,9 +43,60 @@ DESCRIPTION = (
     "against the simulator's ground truth. Exit status 0 when the flight met its limits, 1 when not."
 )
 
+LOCKSTEP_IDLE_SPEEDUP = 4.0  # sim time per wall time in lockstep while no setpoints flow (sitl/server.py)
 HOLD_LIMIT_N = 0.5  # issue 4: in the hold phase the true force stays within 0.5 N of the target
 CONTACT_PHASES = ("contact", "ramp", "hold", "release")
 SCORED_PHASES = ("ramp", "hold", "release")
+# mission phases that end a flight early, reported among the aborts: the mission's own aborts (a hover
+# calibration or a waypoint not done in time), refusals, the autopilot or a pilot taking the vehicle, a silent link
+ABORT_PHASES = ("abort", "failed", "pilot", "link_lost")
+
+
+EXIT_REFUSED = 2  # a flag or a configuration refused: nothing was started
+
+
+class RehearsalError(ValueError):
+    """A rehearsal that cannot start: a flag out of range or a configuration the companion or SITL would refuse."""
+
+
+def _same_as(cls: type, name: str, default: float) -> Any:
+    """A flag declared with the range of the config parameter it sets (declared once, there)."""
+    field = next(f for f in dataclasses.fields(cls) if f.name == name)
+    return dataclasses.field(default=default, metadata=field.metadata)
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class RehearsalFlags:
+    """The numeric flags, with the ranges of the parameters they set; `validate` names flag, value and range."""
+
+    slope_deg: float = _same_as(TargetConfig, "inclination_deg", 30.0)
+    force_n: float = _same_as(MissionParams, "force_n", 10.0)
+    ramp_s: float = _same_as(MissionParams, "ramp_s", 5.0)
+    hold_s: float = _same_as(MissionParams, "hold_s", 5.0)
+    wind_m_s: float = param(0.0, unit="m/s", min=0.0, max=20.0, doc="mean wind from the east")
+    gust_m_s: float = param(0.0, unit="m/s", min=0.0, max=20.0, doc="largest random gust")
+    friction: float = param(0.5, unit="-", min=0.0, max=2.0, doc="Coulomb friction coefficient of the tip")
+    mass_error: float = _same_as(WorldScenario, "mass_error_fraction", 0.0)
+    thrust_error: float = _same_as(WorldScenario, "thrust_error_fraction", 0.0)
+    rate_hz: float = _same_as(ControlConfig, "rate_hz", 100.0)
+    seed: int = param(1, unit="-", min=0, doc="random seed of the simulation")
+    speedup: float = param(1.0, unit="x", min=0.0, min_exclusive=True, max=1000.0, doc="paced: times real time")
+    timeout_s: float = param(240.0, unit="s", min=0.0, min_exclusive=True, max=86400.0, doc="wall-time limit")
+    companion_port: int = param(1, unit="-", min=1, max=65535, doc="fixed companion loopback port")
+    gcs_port: int = param(1, unit="-", min=1, max=65535, doc="fixed ground-station loopback port")
+
+    def __post_init__(self) -> None:
+        validate(self, "")
+
+
+def check_flags(args: argparse.Namespace) -> None:
+    """Raise RehearsalError naming the flag, its value and the allowed range, for the first numeric flag out of it."""
+    given = {f.name: getattr(args, f.name) for f in dataclasses.fields(RehearsalFlags)}
+    try:
+        RehearsalFlags(**{k: v for k, v in given.items() if v is not None})
+    except ValueError as exc:
+        name, _, rest = str(exc).partition(" ")
+        raise RehearsalError(f"--{name.replace('_', '-')} {rest}") from None
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -93,7 +150,9 @@ def build_configs(
     args: argparse.Namespace, companion_port: int, gcs_port: int
 ) -> tuple[dict[str, Any], dict[str, Any]]:
     lockstep = args.speedup is None and not args.realtime
-    speedup = 1.0 if args.realtime else (args.speedup if args.speedup is not None else 1.0)
+    # lockstep: the pace of the simulation while the companion sends no setpoints (before it takes the vehicle,
+    # while the autopilot lands it): faster than real time, as the lockstep flight itself is
+    speedup = 1.0 if args.realtime else (args.speedup if args.speedup is not None else LOCKSTEP_IDLE_SPEEDUP)
     point = target_point_ned(args.slope_deg)
     servo_map = {"angle_at_min_rad": -math.pi / 2.0, "angle_at_max_rad": math.pi / 2.0}
     gcs = f"udpout:127.0.0.1:{gcs_port}" if args.flavor == "ardupilot" else f"udpin:127.0.0.1:{gcs_port}"
@@ -130,13 +189,40 @@ def build_configs(
         # lockstep: a reading is as old in wall time as the simulation's last pause; paced: as on the vehicle
         "load_cell": {"enabled": bool(args.load_cell), "max_age_s": 1.0 if lockstep else 0.1},
         # in lockstep the simulation may pause while a process waits for the CPU: wall-time ages say nothing
-        "safety": {"telemetry_stale_wall_s": 5.0 if lockstep else 0.3},
+        "safety": {
+            "telemetry_stale_wall_s": 5.0 if lockstep else 0.3,
+            "setpoint_gap_max_s": 5.0 if lockstep else 0.25,
+        },
     }
-    if args.sitl_extra:
-        sitl = _merge(sitl, yaml.safe_load(args.sitl_extra))
-    if args.companion_extra:
-        companion = _merge(companion, yaml.safe_load(args.companion_extra))
+    for name, extra in (("--sitl-extra", args.sitl_extra), ("--companion-extra", args.companion_extra)):
+        if not extra:
+            continue
+        try:
+            parsed = parse_yaml(extra)
+        except yaml.YAMLError as exc:
+            raise RehearsalError(f"{name} is not valid YAML: {yaml_error_line(exc)}") from None
+        if not isinstance(parsed, dict):
+            raise RehearsalError(f"{name} must be a YAML mapping")
+        if name == "--sitl-extra":
+            sitl = _merge(sitl, parsed)
+        else:
+            companion = _merge(companion, parsed)
     return sitl, companion
+
+
+def check_configs(sitl_cfg: dict[str, Any], comp_cfg: dict[str, Any]) -> None:
+    """Refuse up front what the SITL or the companion would refuse at start (the companion's refusal includes a
+    mission the loop cannot fly, companion/feasibility.py), so a bad rehearsal ends at once with the reason."""
+    from sitl.config import config_from_mapping as sitl_config_from_mapping
+
+    try:
+        config_from_mapping(comp_cfg)
+    except ConfigError as exc:
+        raise RehearsalError(f"the companion would refuse its config: {exc}") from None
+    try:
+        sitl_config_from_mapping(sitl_cfg)
+    except ValueError as exc:
+        raise RehearsalError(f"the SITL would refuse its config: {' '.join(str(exc).split())}") from None
 
 
 @contextlib.contextmanager
@@ -251,18 +337,30 @@ def _percentile(values: list[float], q: float) -> float | None:
     return s[k]
 
 
+def _mission_aborts(ended: list[dict[str, Any]], safety: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The mission's own ends among `ended` (phase changes into ABORT_PHASES) as aborts, cause = the phase: a
+    supervisor's abort is already in `safety` (its SAFETY_EVENT; the phase change quotes it), so it is left out."""
+    quoted = [f"{a['cause']}: {a['message']}" for a in safety]
+    return [
+        {"t_s": e["t_s"], "cause": e["phase"], "message": e["why"]}
+        for e in ended
+        if not any(q in e["why"] for q in quoted)
+    ]
+
+
 def summarize(log_path: Path, args: argparse.Namespace, exit_code: int | None) -> dict[str, Any]:
     """Score a flight log against the ground truth it carries (SITL component 25, logged by the companion)."""
     from companion.log.reader import read_log_report
     from companion.log.topics import CONTROL_CYCLE, MAVLINK_RX, MISSION_PHASE, SAFETY_EVENT, SERVO_COMMAND, TIMING_CYCLE
 
-    records, truncated = read_log_report(
-        log_path, topics=[CONTROL_CYCLE, MISSION_PHASE, SAFETY_EVENT, TIMING_CYCLE, SERVO_COMMAND, MAVLINK_RX]
-    )
+    topics = [CONTROL_CYCLE, MISSION_PHASE, SAFETY_EVENT, TIMING_CYCLE, SERVO_COMMAND, MAVLINK_RX]
+    # no log: the companion was stopped (or failed) before it opened one; the summary says what it can
+    records, truncated = read_log_report(log_path, topics) if log_path.is_file() else ([], False)
     errors: dict[str, list[float]] = {p: [] for p in SCORED_PHASES}
     contact_lost_at: float | None = None
     phases: list[dict[str, Any]] = []
     aborts: list[dict[str, Any]] = []
+    ended: list[dict[str, Any]] = []  # phase changes into ABORT_PHASES
     tilt_max = 0.0
     compute: list[float] = []
     latency: list[float] = []
@@ -287,6 +385,8 @@ def summarize(log_path: Path, args: argparse.Namespace, exit_code: int | None) -
                 t_last = p["t_vehicle_s"]
         elif r.topic == MISSION_PHASE:
             phases.append({"t_s": round(p["t_vehicle_s"], 3), "phase": p["phase"], "why": p.get("why", "")})
+            if p["phase"] in ABORT_PHASES:
+                ended.append(phases[-1])
         elif r.topic == SAFETY_EVENT:
             aborts.append({"t_s": round(p["t_vehicle_s"], 3), "cause": p["cause"], "message": p["message"]})
         elif r.topic == TIMING_CYCLE:
@@ -302,6 +402,7 @@ def summarize(log_path: Path, args: argparse.Namespace, exit_code: int | None) -
             done = [pwm for t, pwm in servo_cmds if t <= t_rx - 0.05]
             if done and float(p["fields"]["servo9_raw"]) > 0.0:  # 0 = output not driven yet
                 servo_errors.append(abs(float(p["fields"]["servo9_raw"]) - done[-1]))
+    aborts += _mission_aborts(ended, aborts)
     phase_stats = {}
     for ph, errs in errors.items():
         if errs:
@@ -325,7 +426,9 @@ def summarize(log_path: Path, args: argparse.Namespace, exit_code: int | None) -
     if contact_lost_at is not None:
         failures.append(f"contact lost at t = {contact_lost_at:.2f} s")
     if aborts:
-        failures.append(f"aborted: {aborts[0]['cause']}")
+        first = aborts[0]
+        mission_end = first["cause"] in ABORT_PHASES  # its message says where and why ("abort in calibrate: ...")
+        failures.append(f"ended early: {first['message']}" if mission_end else f"aborted: {first['cause']}")
     span = (t_last - t_first) if (t_first is not None and t_last is not None) else 0.0
     warnings = []
     if not args.load_cell:
@@ -373,16 +476,45 @@ def _progress(log_file: Path, seen: int, tty: bool) -> int:
     return len(data)
 
 
+def last_error_line(log_file: Path) -> str | None:
+    """A process's own reason for ending, from its log: the last line of its last traceback, else its last ERROR
+    (or CRITICAL) line, else its last line; None for an empty or missing log."""
+    try:
+        lines = [ln.strip(" |+-\t") for ln in log_file.read_text(errors="replace").splitlines()]
+    except OSError:
+        return None
+    lines = [ln for ln in lines if ln]
+    if not lines:
+        return None
+    if any(ln.startswith("Traceback (most recent call last)") for ln in lines):
+        # the exception line: the last "Name: message" or bare "Name" after the last traceback header
+        tail = lines[max(i for i, ln in enumerate(lines) if ln.startswith("Traceback (most recent call last)")) :]
+        for ln in reversed(tail):
+            head = ln.split(":", 1)[0]
+            if head.replace(".", "").isidentifier() and (head.endswith(("Error", "Exception", "Exit", "Interrupt"))):
+                return ln
+    errors = [ln for ln in lines if ln.startswith(("ERROR", "CRITICAL", "uam fly:", "uam sitl:"))]
+    return errors[-1] if errors else lines[-1]
+
+
+def _child_failure(name: str, code: int | None, log_file: Path) -> str:
+    reason = last_error_line(log_file)
+    return f"{name} exited with status {code}" + (f": {reason}" if reason else "")
+
+
 def run(args: argparse.Namespace) -> dict[str, Any]:
-    stamp = datetime.datetime.now(datetime.UTC).strftime("%Y%m%dT%H%M%SZ")
-    out = args.out if args.out is not None else Path("runs") / stamp
-    out.mkdir(parents=True, exist_ok=True)
-    log_path = out / "flight.mcap"
-    if log_path.exists():
-        raise SystemExit(f"uam rehearse: {log_path} exists; choose another --out")
+    """Fly one rehearsal; raises RehearsalError (before anything starts) for a flag or config that is refused."""
+    check_flags(args)
     companion_port = args.companion_port if args.companion_port is not None else free_udp_port()
     gcs_port = args.gcs_port if args.gcs_port is not None else free_udp_port()
     sitl_cfg, comp_cfg = build_configs(args, companion_port, gcs_port)
+    check_configs(sitl_cfg, comp_cfg)
+    stamp = datetime.datetime.now(datetime.UTC).strftime("%Y%m%dT%H%M%SZ")
+    out = args.out if args.out is not None else Path("runs") / stamp
+    log_path = out / "flight.mcap"
+    if log_path.exists():
+        raise RehearsalError(f"{log_path} exists; choose another --out")
+    out.mkdir(parents=True, exist_ok=True)
     (out / "sitl.yaml").write_text(yaml.safe_dump(sitl_cfg, sort_keys=False))
     (out / "companion.yaml").write_text(yaml.safe_dump(comp_cfg, sort_keys=False))
     py = sys.executable
@@ -390,6 +522,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     wall0 = time.monotonic()
     gcs = None
     code: int | None = None
+    sitl_code: int | None = None
     with _process([py, "-m", "companion.cli", "sitl", "--config", str(out / "sitl.yaml")], out / "sitl.log") as sitl:
         if not args.no_gcs:
             url = f"udpin://127.0.0.1:{gcs_port}" if args.flavor == "ardupilot" else f"udpout://127.0.0.1:{gcs_port}"
@@ -408,15 +541,24 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             if not args.json:
                 _progress(out / "companion.log", seen, tty)
             code = comp.poll()
+            sitl_code = sitl.poll()  # None: still running, as it should be until the companion is done
         if gcs is not None:
             gcs.stop()
     summary = summarize(log_path, args, code)
     summary["wall_time_s"] = round(time.monotonic() - wall0, 2)
     summary["run_dir"] = str(out)
     summary["ground_station"] = gcs.report() if gcs is not None else None
-    if code is None:
+    failures = summary["failures"]
+    if code not in (0, 3) or sitl_code is not None:  # 3: aborted safely, its cause is in the aborts
+        failures[:] = [f for f in failures if not f.startswith("the companion exited with status")]
+    if code not in (None, 0, 3):
+        failures.insert(0, _child_failure("the companion", code, out / "companion.log"))
+    if sitl_code is not None:
         summary["passed"] = False
-        summary["failures"].insert(0, f"the flight did not finish within {args.timeout_s:g} s of wall time")
+        failures.insert(0, _child_failure("the SITL", sitl_code, out / "sitl.log") + " before the flight ended")
+    elif code is None:
+        summary["passed"] = False
+        failures.insert(0, f"the flight did not finish within {args.timeout_s:g} s of wall time")
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     return summary
 
@@ -452,7 +594,11 @@ def _print(summary: dict[str, Any]) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
-    summary = run(args)
+    try:
+        summary = run(args)
+    except RehearsalError as exc:
+        print(f"uam rehearse: {exc}", file=sys.stderr)
+        return EXIT_REFUSED
     if args.json:
         print(json.dumps(summary, indent=2))
     else:

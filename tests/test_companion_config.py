@@ -210,6 +210,17 @@ def test_force_that_would_lift_the_vehicle_off_a_floor():
     assert heavy.vehicle.mass_kg == 3
 
 
+def test_a_calibration_that_could_never_finish():
+    with pytest.raises(ConfigError, match=r"mission\.calibrate_timeout_s = 2 s is shorter .*hover_calibration\.window_s = 3 s"):
+        config_from_mapping(cfg(mission={"calibrate_timeout_s": 2.0}, hover_calibration={"window_s": 3.0}))
+    assert config_from_mapping(cfg(mission={"calibrate_timeout_s": 2.0})).mission.calibrate_timeout_s == 2.0
+
+
+def test_log_dir_must_be_a_path():
+    with pytest.raises(ConfigError, match=r"^log: log\.dir = 5 must be a directory path"):
+        config_from_mapping(cfg(log={"dir": 5}))
+
+
 def test_attitude_rate_below_the_control_rate():
     with pytest.raises(ConfigError, match=r"autopilot\.attitude_rate_hz = 50 is below control\.rate_hz = 100"):
         config_from_mapping(cfg(autopilot={"attitude_rate_hz": 50.0}))

@@ -7,6 +7,7 @@ and with +-20 % mass error when the load cell is on."""
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -17,7 +18,7 @@ import pytest
 HOLD_LIMIT_N = 0.5
 
 
-def rehearse(tmp_path: Path, *args: str, gcs: bool = False) -> tuple[int, dict[str, Any]]:
+def rehearse(tmp_path: Path, *args: str, gcs: bool = False, flown: bool = True) -> tuple[int, dict[str, Any]]:
     out = tmp_path / "run"
     gcs_args = [] if gcs else ["--no-gcs"]
     proc = subprocess.run(
@@ -32,7 +33,8 @@ def rehearse(tmp_path: Path, *args: str, gcs: bool = False) -> tuple[int, dict[s
         raise AssertionError(
             f"no JSON summary (exit {proc.returncode}): {proc.stdout[-2000:]} {proc.stderr[-2000:]}"
         ) from None
-    assert (out / "flight.mcap").is_file() and (out / "sitl.yaml").is_file() and (out / "companion.yaml").is_file()
+    assert (out / "sitl.yaml").is_file() and (out / "companion.yaml").is_file()
+    assert (out / "flight.mcap").is_file() or not flown
     assert json.loads((out / "summary.json").read_text())["passed"] == summary["passed"]
     return proc.returncode, summary
 
@@ -119,3 +121,101 @@ def test_target_retreat_in_hold_is_a_contact_loss_abort(tmp_path: Path) -> None:
     phases = [p["phase"] for p in s["phase_log"]]
     assert phases[phases.index("hold") + 1] == "abort"
     assert phases[-3:] == ["return", "land", "done"]  # backed off, returned and landed: a safe end
+
+
+# ---- issue 10: refusals up front, child failures, mission aborts ----------------------------------------
+
+
+def refused_by_subprocess(*args: str) -> str:
+    """Run `uam rehearse ARGS`; assert it refused at once (exit 2, one line on stderr, nothing started)."""
+    proc = subprocess.run(
+        [sys.executable, "-m", "companion.cli", "rehearse", "--no-gcs", "--out", "/nonexistent/never", *args],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    lines = proc.stderr.strip().splitlines()
+    assert proc.returncode == 2 and len(lines) == 1 and proc.stdout == "", (proc.returncode, proc.stdout, proc.stderr)
+    assert lines[0].startswith("uam rehearse: ") and "Traceback" not in lines[0], lines[0]
+    return lines[0]
+
+
+def refused(capsys: pytest.CaptureFixture[str], *args: str) -> str:
+    """`uam rehearse ARGS` in this process (the same path less the interpreter start): exit 2, one line."""
+    from companion.cli import main
+
+    assert main(["rehearse", "--no-gcs", "--out", "/nonexistent/never", *args]) == 2
+    out, err = capsys.readouterr()
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and out == "", (out, err)
+    assert lines[0].startswith("uam rehearse: "), lines[0]
+    return lines[0]
+
+
+@pytest.mark.parametrize(
+    ("args", "pattern"),
+    [
+        (("--force-n", "-5"), r"--force-n = -5\.0 is out of range; allowed: \(0, 60\] \(N\)"),
+        (("--slope-deg", "120"), r"--slope-deg = 120\.0 is out of range; allowed: \[0, 90\]"),
+        (("--rate-hz", "0"), r"--rate-hz = 0\.0 is out of range; allowed: \[50, 250\] \(Hz\)"),
+        (("--rate-hz", "1000"), r"--rate-hz = 1000\.0 is out of range"),
+        (("--rate-hz", "49.9"), r"--rate-hz = 49\.9 is out of range"),
+        (("--rate-hz", "250.1"), r"--rate-hz = 250\.1 is out of range"),
+        (("--timeout-s", "-1"), r"--timeout-s = -1\.0 is out of range"),
+        (("--mass-error", "5"), r"--mass-error = 5\.0 is out of range; allowed: \[-0\.5, 1\]"),
+        (("--wind-m-s", "nan"), r"--wind-m-s = nan is not finite"),
+        (("--gust-m-s", "inf"), r"--gust-m-s = inf is not finite"),
+        (("--thrust-error", "-0.9"), r"--thrust-error = -0\.9 is out of range"),
+        (("--friction", "-0.1"), r"--friction = -0\.1 is out of range"),
+        (("--ramp-s", "nan"), r"--ramp-s = nan is not finite"),
+        (("--hold-s", "-1"), r"--hold-s = -1\.0 is out of range"),
+        (("--speedup", "0"), r"--speedup = 0\.0 is out of range"),
+        (("--seed", "-1"), r"--seed = -1 is out of range"),
+        # issue 10 A: accepted before, ended in a tilt abort with the rotor on the target
+        (("--ramp-s", "0.5"), r"the companion would refuse its config: mission\.ramp_s = 0\.5 s is too fast"),
+        (("--slope-deg", "60", "--force-n", "12"), r"mission\.force_n = 12 N needs 41\.7 deg of tilt"),
+        (("--companion-extra", "{log: {dir: 5}}"), r"the companion would refuse its config: log: log\.dir = 5"),
+        (("--companion-extra", "[1"), r"--companion-extra is not valid YAML: expected"),
+        (("--sitl-extra", "{seed: -3}"), r"the SITL would refuse its config: seed = -3"),
+    ],
+)
+def test_rehearsal_flags_are_refused_up_front(
+    capsys: pytest.CaptureFixture[str], args: tuple[str, ...], pattern: str
+) -> None:
+    assert re.search(pattern, refused(capsys, *args))
+
+
+@pytest.mark.parametrize(
+    ("args", "pattern"),
+    [
+        (("--rate-hz", "1000"), r"^uam rehearse: --rate-hz = 1000\.0 is out of range"),  # a traceback before
+        (("--mass-error", "5"), r"^uam rehearse: --mass-error = 5\.0 is out of range"),  # "did not finish" before
+        (("--ramp-s", "0.5"), r"^uam rehearse: the companion would refuse its config: mission\.ramp_s = 0\.5 s"),
+    ],
+)
+def test_rehearsal_refusals_by_subprocess(args: tuple[str, ...], pattern: str) -> None:
+    assert re.search(pattern, refused_by_subprocess(*args))
+
+
+def test_a_child_that_fails_is_reported_with_its_own_reason(tmp_path: Path) -> None:
+    # the SITL refuses a preset it cannot find: its own last error line, not "did not finish within 240 s"
+    code, s = rehearse(tmp_path, "--sitl-extra", "{vehicle: /nonexistent/preset.yaml}", flown=False)
+    assert code == 1 and s["passed"] is False
+    first = s["failures"][0]
+    assert first.startswith("the SITL exited with status "), s["failures"]
+    assert "/nonexistent/preset.yaml" in first and "did not finish" not in first, s["failures"]
+    assert s["wall_time_s"] < 30.0
+
+
+def test_a_hover_calibration_timeout_is_among_the_aborts(tmp_path: Path) -> None:
+    # 8 m/s of wind tilts the hovering vehicle past the calibration's 5 deg: no steady hover within the (shortened)
+    # calibrate timeout, so the mission aborts in CALIBRATE (a phase change, no SAFETY_EVENT): the summary names it
+    code, s = rehearse(tmp_path, "--wind-m-s", "8", "--companion-extra", "{mission: {calibrate_timeout_s: 2.5}}")
+    assert code == 1 and s["passed"] is False
+    assert s["aborts"] == [
+        {"t_s": s["aborts"][0]["t_s"], "cause": "abort", "message": "abort in calibrate: hover calibration not done "
+         "within 2.5 s"}
+    ]  # fmt: skip
+    assert "ended early: abort in calibrate: hover calibration not done within 2.5 s" in s["failures"], s["failures"]
+    phases = [p["phase"] for p in s["phase_log"]]
+    assert phases[phases.index("calibrate") + 1] == "abort" and phases[-1] == "done", phases
