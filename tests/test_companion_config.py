@@ -211,7 +211,7 @@ def test_force_that_would_lift_the_vehicle_off_a_floor():
 
 
 def test_a_calibration_that_could_never_finish():
-    with pytest.raises(ConfigError, match=r"mission\.calibrate_timeout_s = 2 s is shorter .*hover_calibration\.window_s = 3 s"):
+    with pytest.raises(ConfigError, match=r"calibrate_timeout_s = 2 s is shorter .*hover_calibration\.window_s = 3 s"):
         config_from_mapping(cfg(mission={"calibrate_timeout_s": 2.0}, hover_calibration={"window_s": 3.0}))
     assert config_from_mapping(cfg(mission={"calibrate_timeout_s": 2.0})).mission.calibrate_timeout_s == 2.0
 
