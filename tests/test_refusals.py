@@ -189,20 +189,38 @@ BAD_FILES: dict[str, tuple[bytes, str]] = {
 }
 
 
+def assert_refused_in_one_line(path: Path, code: int, out: str, err: str, pattern: str) -> None:
+    lines = err.strip().splitlines()
+    assert code == 2 and len(lines) == 1 and out == "", (code, out, err)
+    assert lines[0].startswith(f"uam fly: config file {path}")
+    assert re.search(pattern, lines[0]), lines[0]
+
+
 @pytest.mark.parametrize("check", [True, False], ids=["check", "run"])
 @pytest.mark.parametrize("name", sorted(BAD_FILES))
-def test_fly_refuses_a_bad_file_with_one_line_and_exit_2(tmp_path, name, check):
+def test_fly_refuses_a_bad_file_with_one_line_and_exit_2(tmp_path, capsys, name, check):
+    # in this process (the CLI's path less the interpreter start); by subprocess below
+    from companion.cli import main
+
+    body, pattern = BAD_FILES[name]
+    path = tmp_path / "companion.yaml"
+    path.write_bytes(body)
+    log = tmp_path / "flight.mcap"
+    code = main(["fly", "--config", str(path), *(["--check"] if check else ["--log", str(log)])])
+    out, err = capsys.readouterr()
+    assert_refused_in_one_line(path, code, out, err, pattern)
+    assert not log.exists() and not log.parent.joinpath("runs").exists()  # nothing flown, nothing logged
+
+
+@pytest.mark.parametrize(("name", "check"), [("latin1", False), ("duplicate", True), ("log_dir_number", False)])
+def test_fly_refuses_a_bad_file_by_subprocess(tmp_path, name, check):
     body, pattern = BAD_FILES[name]
     path = tmp_path / "companion.yaml"
     path.write_bytes(body)
     log = tmp_path / "flight.mcap"
     proc = fly(path, *(["--check"] if check else ["--log", str(log)]))
-    assert proc.returncode == 2, proc.stderr
-    lines = proc.stderr.strip().splitlines()
-    assert len(lines) == 1 and proc.stdout == "", proc.stderr
-    assert lines[0].startswith(f"uam fly: config file {path}")
-    assert re.search(pattern, lines[0]), lines[0]
-    assert not log.exists()  # nothing flown, nothing logged
+    assert_refused_in_one_line(path, proc.returncode, proc.stdout, proc.stderr, pattern)
+    assert not log.exists()
 
 
 def test_yaml_merge_keys_may_still_be_overridden():
