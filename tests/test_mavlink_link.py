@@ -44,6 +44,11 @@ def heartbeat(system_status: int = 3):
     return mavlink.MAVLink_heartbeat_message(2, 3, 81, 0, system_status, 3)
 
 
+async def sitl_answering(link) -> None:
+    """Wait for the SITL's first HEARTBEAT: on a loaded machine it starts later than its start-up sleep."""
+    assert await link.wait_for(lambda m: m.get_type() == "HEARTBEAT", 30.0) is not None
+
+
 def run(coro):
     return asyncio.run(asyncio.wait_for(coro, 60.0))
 
@@ -128,6 +133,7 @@ def test_udpout_heartbeat_commands_streams_and_listeners():
         async with open_link(LinkConfig(f"udpout:127.0.0.1:{port}")) as link:
             link.add_listener(frames.append)
             async with driving(link):
+                await sitl_answering(link)
                 result = await link.command_long(1, 1, 511, (30, 10000))  # ATTITUDE at 100 Hz
                 assert result.accepted and result.attempts == 1 and result.result == 0
                 att = await link.wait_for(lambda m: m.get_type() == "ATTITUDE", 5.0)
@@ -176,10 +182,18 @@ def test_udpin_drops_before_a_peer_then_replies_to_the_sender():
     run(main())
 
 
+def _accepts_tcp(port: int) -> bool:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        return s.connect_ex(("127.0.0.1", port)) == 0
+
+
 def test_tcp_client_to_sitl():
     port = free_tcp_port()
 
     async def main():
+        deadline = time.monotonic() + 30.0
+        while not _accepts_tcp(port) and time.monotonic() < deadline:  # the SITL may start slowly on a loaded machine
+            await asyncio.sleep(0.1)
         async with open_link(LinkConfig(f"tcp:127.0.0.1:{port}")) as link:
             async with driving(link):
                 result = await link.command_long(1, 1, 511, (30, 10000))
@@ -394,6 +408,7 @@ def test_sitl_requiring_signing_accepts_ours_and_ignores_unsigned(tmp_path):
     async def main():
         async with open_link(LinkConfig(f"udpout:127.0.0.1:{port}", signing_key_file=str(tmp_path / "key"))) as link:
             async with driving(link):
+                await sitl_answering(link)
                 result = await link.command_long(1, 1, 176, (1, 20))
                 assert result.accepted
             # SITL frames are signed with the same key: none were unsigned or rejected
@@ -490,6 +505,7 @@ def test_param_read_and_set_against_sitl():
     async def main():
         async with open_link(LinkConfig(f"udpout:127.0.0.1:{port}")) as link:
             async with driving(link):
+                await sitl_answering(link)
                 assert await link.param_read("GUID_OPTIONS") == 0.0
                 assert await link.param_read("MOT_THST_HOVER") == pytest.approx(0.39, abs=1e-6)
                 assert await link.param_set("GUID_OPTIONS", 8, mavlink.MAV_PARAM_TYPE_INT32) == 8.0
@@ -508,6 +524,7 @@ def test_px4_bytewise_parameters():
     async def main():
         async with open_link(LinkConfig(f"udpout:127.0.0.1:{port}")) as link:
             async with driving(link):
+                await sitl_answering(link)
                 value = await link.param_read("COM_OBL_RC_ACT", bytewise=True)
                 assert value is not None and float(value).is_integer() and 0 <= value <= 7
                 assert await link.param_set("COM_OBL_RC_ACT", 4, mavlink.MAV_PARAM_TYPE_INT32, bytewise=True) == 4.0
