@@ -8,9 +8,21 @@
 The loop runs on each ATTITUDE sample (or on a timer with `control.trigger: fixed`); when no sample arrives
 within `control.deadline_periods` periods it runs anyway on what it has, so a stalled stream is seen as stale
 telemetry, not as a frozen loop. Autopilot procedures (streams, preflight, mode, arming, landing) run as their
-own task and never block the loop. SIGINT/SIGTERM (or COMMAND_LONG MAV_CMD_DO_PAUSE_CONTINUE with param1 = 0,
-or MAV_CMD_USER_1, addressed to the companion) is an operator abort: release, back off, hover, land; a second
-signal ends the program at once (the flight controller's own setpoint timeout then takes over).
+own task and never block the loop.
+
+Setpoints go out only while the companion owns the vehicle (`MissionOutput.stream`, the rule is in
+companion/mission.py): a mode change, a disarm or a restart in the air never makes it send zero or reduced thrust
+to a vehicle someone else is flying; it stops sending and waits for the landing.
+
+Endings, each bounded in wall time:
+- COMMAND_LONG MAV_CMD_DO_PAUSE_CONTINUE with param1 = 0, or MAV_CMD_USER_1, addressed to the companion: an
+  operator abort (release, back off, hover, return, land), flown to its end.
+- SIGINT / SIGTERM in flight: the same abort, for at most `SIGNAL_EXIT_S` of wall time; then the companion stops
+  sending (the autopilot's own setpoint timeout takes over: ArduPilot GUID_TIMEOUT levels and holds altitude,
+  PX4 COM_OF_LOSS_T hands over to its offboard-loss action) and exits 3. A second signal, or a signal when the
+  companion is not flying, ends it at once.
+- No frame from the autopilot for `mission.link_lost_exit_s` of wall time: exit 5 (EXIT_LINK_LOST) with the log
+  closed; the autopilot's failsafe has the vehicle.
 """
 
 from __future__ import annotations
@@ -48,9 +60,24 @@ from companion.log.topics import (
 )
 from companion.log.writer import FlightLog, config_metadata
 from companion.mavlink import telemetry as tm
-from companion.mavlink.autopilot import AutopilotError, detect_flavour, make_autopilot, wait_for_autopilot
+from companion.mavlink.autopilot import (
+    AutopilotError,
+    FlavourSettings,
+    detect_flavour,
+    make_autopilot,
+    wait_for_autopilot,
+)
 from companion.mavlink.link import Frame, MavlinkLink, open_link
-from companion.mission import CONTACT_PHASES, FLYING_PHASES, Action, Geometry, Mission, MissionInputs, Phase
+from companion.mission import (
+    CONTACT_PHASES,
+    END_PHASES,
+    FLYING_PHASES,
+    Action,
+    Geometry,
+    Mission,
+    MissionInputs,
+    Phase,
+)
 from companion.safety import SafetyInputs, SafetySupervisor
 from companion.servo import ArmServo, ServoBackend, make_backend
 
@@ -67,9 +94,11 @@ TRACKED_PHASES = frozenset(
     {Phase.APPROACH, Phase.CONTACT, Phase.RAMP, Phase.HOLD, Phase.RELEASE, Phase.RETRACT, Phase.HOVER}
 )
 
-EXIT_DONE = 0  # mission flown to the end
-EXIT_ABORTED = 3  # the mission was aborted (safety or operator) but ended in a safe state
+EXIT_DONE = 0  # mission flown to the end (operator flow: the pilot took the vehicle back after the task)
+EXIT_ABORTED = 3  # aborted (safety, operator, signal) or handed over to the autopilot / pilot: ended safely
 EXIT_FAILED = 4  # refused before flying (preflight, arming) or ended without a safe state
+EXIT_LINK_LOST = 5  # the autopilot fell silent: the companion gave up; the autopilot's failsafe has the vehicle
+SIGNAL_EXIT_S = 4.0  # wall time from the first SIGINT / SIGTERM in flight to the exit (the issue's bound: 5 s)
 
 
 @dataclasses.dataclass
@@ -77,8 +106,7 @@ class CycleStats:
     """Timing figures of the run (for the summary and `uam bench companion`)."""
 
     cycles: int = 0
-    overruns: int = 0
-    overruns_in_row: int = 0
+    overruns: int = 0  # cycles longer than the period (counted and logged; not an abort: see safety.py)
     deadline_cycles: int = 0  # cycles run on the deadline (no new attitude sample)
     compute_s: list[float] = dataclasses.field(default_factory=list)
     latency_s: list[float] = dataclasses.field(default_factory=list)
@@ -103,9 +131,11 @@ class CompanionApp:
         self.calibration: HoverCalibration | None = None
         self.supervisor = SafetySupervisor(c.safety)
         self.servo = ArmServo(c.servo)
+        # vehicle telemetry from the configured flight controller only (the link drops unsigned frames with a key)
         self.telemetry = tm.Telemetry(
-            tm.TelemetrySources(load_cell_component=c.load_cell.component, ground_truth_component=25)
+            tm.TelemetrySources.for_link(c.link, load_cell_component=c.load_cell.component, ground_truth_component=25)
         )
+        self._fc = (c.link.autopilot_system, c.link.autopilot_component)
         self.stats = CycleStats()
         self.flavour: str | None = None
         self.autopilot: Any = None
@@ -120,6 +150,9 @@ class CompanionApp:
         self._thrust_applied_n: float | None = None
         self._last_output: FlightOutput | None = None
         self._setpoints_since: float | None = None  # monotonic time the setpoint stream started
+        self._last_setpoint_s: float | None = None  # monotonic time of the last setpoint sent
+        self._last_fc_rx_s: float | None = None  # monotonic time of the last frame from the autopilot
+        self._signal_deadline_s: float | None = None  # first signal in flight: stop by then
         self._rejected_seen = 0
         self._last_phase: Phase | None = None
         self._link: MavlinkLink | None = None
@@ -162,11 +195,19 @@ class CompanionApp:
         return code
 
     def _exit_code(self) -> int:
-        if self.mission.phase == Phase.FAILED:
+        m = self.mission
+        if m.phase == Phase.FAILED:
             return EXIT_FAILED
-        if self.mission.abort_cause is not None:
-            return EXIT_ABORTED if self.mission.phase == Phase.DONE else EXIT_FAILED
-        return EXIT_DONE if self.mission.phase == Phase.DONE else EXIT_FAILED
+        if m.phase == Phase.LINK_LOST:
+            return EXIT_LINK_LOST
+        clean = m.abort_cause is None and self.operator_abort is None
+        if m.phase == Phase.DONE:
+            return EXIT_DONE if clean else EXIT_ABORTED
+        if self._signals:
+            # stopped by a signal: in flight after the bounded abort (the autopilot's setpoint timeout has it),
+            # or while not flying (waiting, handed over, landing under the autopilot)
+            return EXIT_DONE if clean and m.completed else EXIT_ABORTED
+        return EXIT_FAILED
 
     def _install_signals(self) -> None:
         loop = asyncio.get_running_loop()
@@ -185,9 +226,13 @@ class CompanionApp:
         name = signal.Signals(sig).name
         if self._signals == 1 and self.mission.phase in FLYING_PHASES:
             self.operator_abort = f"operator: {name}"
-            log.warning("%s: aborting (a second signal exits at once)", name)
+            self._signal_deadline_s = asyncio.get_running_loop().time() + SIGNAL_EXIT_S
+            self._event(
+                LogLevel.WARNING,
+                f"{name}: aborting; exit in {SIGNAL_EXIT_S:g} s at the latest (a second signal exits at once)",
+            )
         else:
-            log.warning("%s: exiting", name)
+            self._event(LogLevel.WARNING, f"{name}: exiting")
             self._stop.set()
 
     # ---- receive edge -------------------------------------------------------------------------------------
@@ -198,14 +243,16 @@ class CompanionApp:
             flog.mavlink(frame.direction, frame.msg, frame.raw, frame.t_mono_s)  # type: ignore[arg-type]
         if frame.direction != "rx":
             return
+        msg = frame.msg
+        if (msg.get_srcSystem(), msg.get_srcComponent()) == self._fc:
+            self._last_fc_rx_s = frame.t_mono_s
         kind = self.telemetry.update(frame)
         if kind == tm.ATTITUDE:
             self._attitude_event.set()
-        msg = frame.msg
         mtype = msg.get_type()
         if mtype == "COMMAND_LONG":
             self._operator_command(msg)
-        elif mtype == "EXTENDED_SYS_STATE" and msg.get_srcSystem() == 1 and msg.get_srcComponent() == 1:
+        elif mtype == "EXTENDED_SYS_STATE" and (msg.get_srcSystem(), msg.get_srcComponent()) == self._fc:
             self._landed_state = int(msg.landed_state)
 
     def _operator_command(self, msg: Any) -> None:
@@ -247,7 +294,7 @@ class CompanionApp:
         link, c = self._link, self.config
         assert link is not None
         try:
-            status = await wait_for_autopilot(link, self.telemetry, c.autopilot.link_timeout_s)
+            status = await wait_for_autopilot(link, self.telemetry, c.autopilot.link_timeout_s, target=self._fc)
             if status is None:
                 self.failure = f"no autopilot HEARTBEAT within {c.autopilot.link_timeout_s:g} s"
                 return
@@ -257,7 +304,9 @@ class CompanionApp:
                 log.warning(
                     "autopilot announces %s, config says %s: flying as %s", detected, self.flavour, self.flavour
                 )
-            self.autopilot = make_autopilot(self.flavour)
+            self.autopilot = make_autopilot(
+                self.flavour, FlavourSettings(target_system=self._fc[0], target_component=self._fc[1])
+            )
             self._event(LogLevel.INFO, f"autopilot: {self.flavour} (HEARTBEAT autopilot {status.autopilot})")
             refused = await self.autopilot.request_streams(
                 link,
@@ -300,6 +349,17 @@ class CompanionApp:
             except AutopilotError as exc:
                 self.failure = f"{action.value}: {exc}"
 
+    def _signal_deadline_passed(self, now: float) -> bool:
+        deadline = self._signal_deadline_s
+        if deadline is None or now < deadline:
+            return False
+        self._event(
+            LogLevel.WARNING,
+            f"signal: {SIGNAL_EXIT_S:g} s passed in {self.mission.phase.value}: stopping the setpoints and exiting "
+            "(the autopilot's setpoint timeout takes over)",
+        )
+        return True
+
     def _setpoints_flowing_s(self) -> float:
         if self._setpoints_since is None:
             return 0.0
@@ -336,7 +396,7 @@ class CompanionApp:
             t0 = time.perf_counter()
             done = self._cycle(fresh)
             self._note_timing(time.perf_counter() - t0, period, fresh)
-            if done:
+            if done or self._signal_deadline_passed(loop.time()):
                 self._stop.set()
             # let the log thread and the procedures run between cycles
             await asyncio.sleep(0)
@@ -350,9 +410,6 @@ class CompanionApp:
             st.deadline_cycles += 1
         if cycle_s > period_s:
             st.overruns += 1
-            st.overruns_in_row += 1
-        else:
-            st.overruns_in_row = 0
 
     def _vehicle_state(self) -> tuple[VehicleState | None, float | None, Any, Any]:
         """Mission-frame state from the latest attitude and position, or None when either is missing."""
@@ -430,6 +487,15 @@ class CompanionApp:
             else math.acos(max(-1.0, min(1.0, math.cos(state.euler_rad[0]) * math.cos(state.euler_rad[1]))))
         )
         pos_err = None
+        lim = c.safety
+        # older than the supervisor's limits: not a state to fly on (the mission sees no position; an abort without
+        # one hands over to the autopilot's land after blind_handover_s)
+        stale = any(
+            _age(a, "vehicle") >= lim.telemetry_stale_s or _age(a, "wall") >= lim.telemetry_stale_wall_s
+            for a in (att_age, pos_age)
+        )
+        streaming = self._last_setpoint_s is not None
+        gap_s = now - self._last_setpoint_s if self._last_setpoint_s is not None else 0.0
         out_prev = self._last_output
         # tracking is judged where it matters, near the target (take-off, transits and the return may lag)
         if out_prev is not None and phase in TRACKED_PHASES:
@@ -449,11 +515,9 @@ class CompanionApp:
                 position_age_vehicle_s=_age(pos_age, "vehicle"),
                 position_age_wall_s=_age(pos_age, "wall"),
                 non_finite=non_finite,
-                overrun=self.stats.overruns_in_row > 0,
-                normal_travel_m=self._normal_travel(state, phase),
                 operator_abort=self.operator_abort,
-                attitude_mode=attitude_mode,
-                armed=armed,
+                setpoint_gap_s=gap_s if streaming else 0.0,
+                normal_travel_m=self._normal_travel(state, phase),
             )
         )
         if verdict is not None and self.supervisor.tripped_now:
@@ -471,8 +535,8 @@ class CompanionApp:
             preflight_ok=self.preflight_ok,
             armed=armed,
             attitude_mode=attitude_mode,
-            pos_m=None if state is None else state.pos_m,
-            vel_m_s=None if state is None else state.vel_m_s,
+            pos_m=None if state is None or stale else state.pos_m,
+            vel_m_s=None if state is None or stale else state.vel_m_s,
             force_n=fused,
             hover_calibrated=calibrated,
             abort=None if verdict is None else f"{verdict.cause.value}: {verdict.message}",
@@ -480,8 +544,12 @@ class CompanionApp:
             force_scale=self._cell_ratio,
             # the operator flow engages only in the air: the autopilot's landed state says so (unknown = no)
             airborne=self._landed_state == MAV_LANDED_STATE_IN_AIR,
+            wall_s=now,
+            link_silent_s=0.0 if self._last_fc_rx_s is None else max(0.0, now - self._last_fc_rx_s),
         )
         mo = self.mission.step(inp)
+        if mo.message is not None and mo.phase == self._last_phase:
+            self._event(LogLevel.WARNING, f"{mo.phase.value}: {mo.message}")  # a notice, no phase change
         if mo.phase != self._last_phase:
             why = mo.message or ""
             flog.write(
@@ -494,7 +562,9 @@ class CompanionApp:
                 },
             )
             self._event(
-                LogLevel.WARNING if mo.phase in (Phase.ABORT, Phase.FAILED) else LogLevel.INFO,
+                LogLevel.WARNING
+                if mo.phase in (Phase.ABORT, Phase.FAILED, Phase.PILOT, Phase.LINK_LOST)
+                else LogLevel.INFO,
                 f"phase {mo.phase.value}: {why}",
             )
             self._last_phase = mo.phase
@@ -555,16 +625,17 @@ class CompanionApp:
             elif isinstance(res, HoverCalibrationRefused):
                 self.failure = f"hover calibration refused: {res.reason}"
 
-        # send: one setpoint per cycle (the lockstep SITL advances one period per setpoint)
+        # send: one setpoint per cycle while the companion owns the vehicle (the lockstep SITL advances one period
+        # per setpoint); never otherwise: someone else flies it, or nobody has handed it over
         boot_ms = int(t_s * 1000.0)
         throttle = min(1.0, max(0.0, throttle))
-        if self.autopilot is not None:
-            sp = self.autopilot.attitude_target(link, boot_ms, q, throttle, rates)
-        else:  # before the flavour is known: the same message, rates ignored
-            sp = link.mav.set_attitude_target_encode(boot_ms, 1, 1, 7, list(q), 0.0, 0.0, 0.0, throttle)
-        link.send(sp)
-        if self._setpoints_since is None:
-            self._setpoints_since = now
+        if mo.stream and self.autopilot is not None:
+            link.send(self.autopilot.attitude_target(link, boot_ms, q, throttle, rates))
+            if self._setpoints_since is None:
+                self._setpoints_since = now
+            self._last_setpoint_s = now
+        else:
+            self._setpoints_since = self._last_setpoint_s = None
         t_sent = asyncio.get_running_loop().time()
         compute_s = time.perf_counter() - t_compute0
         latency = (t_sent - att.t_mono_s) if (att is not None and fresh) else None
@@ -572,10 +643,14 @@ class CompanionApp:
         if latency is not None:
             self.stats.latency_s.append(latency)
 
-        # servo
-        sc = self.servo.command(t_s, mo.arm_joint_rad)  # vehicle time: rate limits repeat run after run
-        self.servo_angle_rad = sc.angle_rad
-        if sc.send:
+        # servo: moved while the companion flies, or stowed on the ground; held where it is otherwise (handed over,
+        # or found armed at start: the arm is not ours to move)
+        sc = None
+        on_ground = status is not None and not armed  # known to be disarmed (no status yet: unknown)
+        if mo.stream or (on_ground and mo.phase != Phase.PILOT and mo.phase not in END_PHASES):
+            sc = self.servo.command(t_s, mo.arm_joint_rad)  # vehicle time: rate limits repeat run after run
+            self.servo_angle_rad = sc.angle_rad
+        if sc is not None and sc.send:
             self._servo_backend.write(sc.pwm_us)
             flog.write(
                 SERVO_COMMAND,
@@ -609,6 +684,7 @@ class CompanionApp:
             "armed": armed,
             "attitude_mode": attitude_mode,
             "arm_target_rad": mo.arm_joint_rad,
+            "setpoint_sent": bool(mo.stream and self.autopilot is not None),
         }
         if state is not None:
             rec.update(pos_m=state.pos_m, vel_m_s=state.vel_m_s, euler_rad=state.euler_rad)
@@ -668,7 +744,7 @@ class CompanionApp:
                 "overruns": self.stats.overruns,
             },
         )
-        return mo.phase in (Phase.DONE, Phase.FAILED)
+        return mo.phase in END_PHASES
 
     def _normal_travel(self, state: VehicleState | None, phase: Phase) -> float | None:
         """In contact: how far the centre is past its contact reference along -n (m; > 0 = into the surface)."""
@@ -715,7 +791,9 @@ class CompanionApp:
             if link is None:
                 return
             link.send(
-                link.mav.command_long_encode(1, 1, MAV_CMD_DO_SET_SERVO, 0, float(servo), float(pwm), 0, 0, 0, 0, 0)
+                link.mav.command_long_encode(
+                    *self._fc, MAV_CMD_DO_SET_SERVO, 0, float(servo), float(pwm), 0, 0, 0, 0, 0
+                )
             )
 
         return make_backend(self.config.servo, send_command)

@@ -6,12 +6,33 @@
     -> LAND -> DONE (RETURN flies level, at the current height, back above the take-off point: the ground below
     a slope or beside a wall is no place to land)
     any phase before take-off -> FAILED (nothing flown)
+    any flying phase, the autopilot out of the attitude mode or disarmed -> PILOT -> DONE (handed over)
+    the link silent for `link_lost_exit_s` after it was up -> LINK_LOST (the autopilot's failsafe has it)
 
 Without `takeoff` (an operator flies the vehicle up and engages), ARM waits for the vehicle to be armed, airborne
 and in the attitude mode instead of asking for it. `Mission.step` is handed the time (vehicle time, s) and the
-measurements, and returns the phase, the loop's reference and at most one action for the app to carry out
-(arm, land); it touches no clock, bus or file. Positions are in the mission frame (SPEC section 1): origin at
-the contact point, x towards the target, z up; `normal` is the target's outward unit normal.
+measurements, and returns the phase, the loop's reference, whether the companion owns the vehicle (`stream`:
+send setpoints) and at most one action for the app to carry out (arm, land); it touches no clock, bus or file.
+
+Who owns the vehicle (the rule every phase follows):
+- The companion sends setpoints only while it owns the vehicle: from the moment it asks the autopilot for the
+  attitude mode itself (take-off flow: ARM, on the ground), or from a hand-over it saw happen after it started
+  (operator flow: the pilot switches an armed, airborne vehicle into GUIDED_NOGPS / OFFBOARD).
+- A mode change is never a reason to cut thrust. When the autopilot leaves the attitude mode (a pilot, the
+  autopilot's own failsafe, a ground station's command) or disarms while the companion flies, the autopilot or
+  the pilot owns the vehicle: the mission enters PILOT: no reference, no setpoints, the arm held where it is,
+  and it ends (DONE) once the vehicle is landed and disarmed, or after `pilot_wait_s`. It never re-takes the
+  vehicle. After a completed task (operator flow, hovering at the end) that hand-back is the normal end.
+- A companion that starts and finds the vehicle already armed (restarted after a crash in the air) takes
+  nothing over: in the operator flow it waits for a fresh hand-over (the attitude mode left and entered again
+  while it watches) or for landing; in the take-off flow it goes to PILOT and ends once the vehicle is down.
+
+Every wait is bounded on wall time as well as on vehicle time (`MissionInputs.wall_s`): vehicle time stops with
+the link, and a wait that runs on it alone would never end. A wall-time bound fires at `WALL_TIMEOUT_FACTOR`
+times the vehicle-time one, so a simulation running slower than real time does not trip it.
+
+Positions are in the mission frame (SPEC section 1): origin at the contact point, x towards the target, z up;
+`normal` is the target's outward unit normal.
 """
 
 from __future__ import annotations
@@ -23,6 +44,10 @@ import math
 from companion.control.flight import FlightReference
 from companion.control.frames import Vec3
 from companion.control.params import param, validate
+
+# a wait's wall-time bound is this many times its vehicle-time bound (a lockstep simulation may run slower than
+# real time; the wall bound exists for when vehicle time stops, not to race it)
+WALL_TIMEOUT_FACTOR = 2.0
 
 
 class Phase(enum.Enum):
@@ -44,6 +69,8 @@ class Phase(enum.Enum):
     DONE = "done"
     ABORT = "abort"
     FAILED = "failed"
+    PILOT = "pilot"  # the autopilot / pilot owns the vehicle: the companion sends nothing, waits for the landing
+    LINK_LOST = "link_lost"  # no frame from the autopilot for link_lost_exit_s: its own failsafe has the vehicle
 
 
 # Phases in which the loop is force-controlled along the normal.
@@ -62,6 +89,10 @@ FLYING_PHASES = frozenset(
         *CONTACT_PHASES,
     }
 )
+
+
+# Phases in which the program is over.
+END_PHASES = frozenset({Phase.DONE, Phase.FAILED, Phase.LINK_LOST})
 
 
 class Action(enum.Enum):
@@ -110,6 +141,26 @@ class MissionParams:
     abort_release_s: float = param(0.5, unit="s", min=0.05, max=5.0, doc="abort: force to 0 over this")
     land_timeout_s: float = param(30.0, unit="s", min=5.0, max=600.0, doc="not disarmed after landing by then: fail")
     link_timeout_s: float = param(30.0, unit="s", min=1.0, max=600.0, doc="no autopilot heartbeat by then: fail")
+    abort_timeout_s: float = param(
+        40.0, unit="s", min=5.0, max=600.0, doc="abort not on its way home by then: hand over to the autopilot's land"
+    )
+    blind_handover_s: float = param(
+        1.0,
+        unit="s",
+        min=0.1,
+        max=10.0,
+        doc="aborting without a valid position this long: hand over to the autopilot's land (it has its own sensors)",
+    )
+    pilot_wait_s: float = param(
+        120.0, unit="s", min=1.0, max=3600.0, doc="after a hand-over: end when landed and disarmed, or after this"
+    )
+    link_lost_exit_s: float = param(
+        10.0,
+        unit="s",
+        min=1.0,
+        max=600.0,
+        doc="no frame from the autopilot for this long (wall time) once the link was up: end (its failsafe flies)",
+    )
 
     def __post_init__(self) -> None:
         validate(self)
@@ -184,6 +235,8 @@ class MissionInputs:
     abort: str | None = None  # the supervisor's (or operator's) cause, if any
     failure: str | None = None  # a refused step (preflight, arming) the app ran into
     airborne: bool = True  # the autopilot's landed state (operator flow: wait for airborne)
+    wall_s: float | None = None  # a monotonic wall clock (s): every wait is bounded on it too; None = vehicle only
+    link_silent_s: float = 0.0  # wall time since the last frame from the autopilot (0 while it talks)
     # measured normal force per commanded newton (the load cell's ratio, FlightController.step's force_scale;
     # 1 = none): the contact centre takes the pitch of the force the loop will command (see _contact)
     force_scale: float = 1.0
@@ -196,7 +249,8 @@ class MissionOutput:
     arm_joint_rad: float  # joint angle to command (stowed, or the contact pose)
     action: Action | None
     force_ref_n: float  # the profile's force (0 out of contact)
-    message: str | None  # why the phase changed, on the cycle it changed
+    message: str | None  # why the phase changed, on the cycle it changed (or a notice to log once)
+    stream: bool = False  # the companion owns the vehicle: send this cycle's setpoint (see the module docstring)
 
 
 def _quintic(x: float) -> tuple[float, float, float]:
@@ -255,6 +309,8 @@ class Mission:
         self._stow = params.stow_joint_rad
         self.phase = Phase.WAIT_LINK
         self.phase_since_s: float | None = None
+        self._phase_since_wall_s: float | None = None
+        self._wall_s: float | None = None
         self._segment: Segment | None = None
         self._hold_m: Vec3 | None = None  # where the vehicle holds (operator flow: where it was engaged)
         self._tip_m: Vec3 | None = None  # where the tip touched the target
@@ -267,16 +323,31 @@ class Mission:
         self._scale = 1.0  # measured force per commanded newton, from the inputs
         self.abort_cause: str | None = None
         self.failure: str | None = None
+        self.completed = False  # the task (contact, hold, release, retract) was flown to its end
+        self.handed_over: str | None = None  # why the companion stopped flying (PILOT): a mode change, disarm
+        self._outside_seen = False  # saw the vehicle disarmed or out of the attitude mode since the start
+        self._passive_noted = False
+        self._blind_since_s: float | None = None
+        self._link_was_up = False
 
     # ---- helpers -------------------------------------------------------------------------------------
 
     def _enter(self, phase: Phase, t_s: float) -> None:
         self.phase, self.phase_since_s = phase, t_s
+        self._phase_since_wall_s = self._wall_s
         self._settled_since_s = None
         self._action_sent = False
 
     def _elapsed(self, t_s: float) -> float:
         return 0.0 if self.phase_since_s is None else t_s - self.phase_since_s
+
+    def _waited(self, t_s: float, limit_s: float) -> bool:
+        """The phase has lasted longer than `limit_s` of vehicle time, or WALL_TIMEOUT_FACTOR times that of wall
+        time (vehicle time stops with the link: a wait on it alone could last for ever)."""
+        if self._elapsed(t_s) > limit_s:
+            return True
+        w0, w = self._phase_since_wall_s, self._wall_s
+        return w0 is not None and w is not None and w - w0 > WALL_TIMEOUT_FACTOR * limit_s
 
     def _free(self, pos: Vec3, vel: Vec3 = _ZERO, acc: Vec3 = _ZERO) -> FlightReference:
         return FlightReference(pos, vel, acc, self.geometry.normal)
@@ -327,7 +398,27 @@ class Mission:
         return self._segment is not None and t_s > self._segment.end_s + self.params.arrive_timeout_s
 
     def _out(self, ref: FlightReference | None, arm: float, action: Action | None, msg: str | None) -> MissionOutput:
-        return MissionOutput(self.phase, ref, arm, action, self._force_ref_n, msg)
+        ph = self.phase
+        # owned: flying, or in the take-off flow from the moment the companion asked for the attitude mode itself
+        # (PX4 needs the stream before OFFBOARD; on the ground, disarmed, it holds level with zero thrust)
+        stream = ph in FLYING_PHASES or (ph == Phase.ARM and self.params.takeoff and self._action_sent)
+        return MissionOutput(ph, ref, arm, action, self._force_ref_n, msg, stream)
+
+    def _hand_over(self, inp: MissionInputs, why: str) -> MissionOutput:
+        """The autopilot or the pilot owns the vehicle now: stop flying it (PILOT)."""
+        before = self.phase
+        self.handed_over = f"{why} ({before.value})"
+        if not self.completed and self.abort_cause is None:
+            self.abort_cause = f"handed over: {self.handed_over}"
+        self._enter(Phase.PILOT, inp.t_s)
+        self._force_ref_n = 0.0
+        return self._out(None, self._stow, None, f"{why} in {before.value}: the autopilot has the vehicle")
+
+    def _handover_land(self, inp: MissionInputs, why: str) -> MissionOutput:
+        """Give the vehicle to the autopilot's own land mode (it has its own sensors and timeouts)."""
+        self._force_ref_n = 0.0
+        self._enter(Phase.LAND, inp.t_s)
+        return self._out(None, self._stow, Action.LAND, f"{why}: handing over to the autopilot's land mode")
 
     def _start_abort(self, inp: MissionInputs, cause: str) -> MissionOutput:
         self.abort_cause = cause
@@ -356,6 +447,18 @@ class Mission:
         # hover_after_s and land (when land_after), or hover until stopped.
         p = self.params
         seg = self._segment
+        if inp.pos_m is None:
+            if self._blind_since_s is None:
+                self._blind_since_s = inp.t_s if self._wall_s is None else self._wall_s
+            now = inp.t_s if self._wall_s is None else self._wall_s
+            if now - self._blind_since_s >= p.blind_handover_s:
+                return self._handover_land(inp, f"no valid position for {p.blind_handover_s:g} s in the abort")
+        else:
+            self._blind_since_s = None
+        # without land_after the abort ends hovering for the pilot to take over; bounded all the same
+        limit = p.abort_timeout_s + (0.0 if p.land_after else p.pilot_wait_s)
+        if self._waited(inp.t_s, limit):
+            return self._handover_land(inp, f"abort not handed on within {limit:g} s")
         if (
             p.land_after
             and inp.armed
@@ -381,21 +484,35 @@ class Mission:
         if not (math.isfinite(inp.force_scale) and inp.force_scale > 0.0):
             raise ValueError(f"MissionInputs.force_scale = {inp.force_scale!r} must be finite and > 0")
         self._scale = inp.force_scale
+        if inp.wall_s is not None and not math.isfinite(inp.wall_s):
+            raise ValueError(f"MissionInputs.wall_s = {inp.wall_s!r} must be finite or None")
+        self._wall_s = inp.wall_s
         if self.phase_since_s is None:
             self.phase_since_s = t
-        if self.phase in (Phase.DONE, Phase.FAILED):
+        if self._phase_since_wall_s is None:
+            self._phase_since_wall_s = inp.wall_s
+        if self.phase in END_PHASES:
             return self._out(None, self._stow, None, None)
-        if (
-            self.abort_cause is not None
-            and self.phase not in (Phase.LAND,)
-            and (not inp.armed or not inp.attitude_mode)
-        ):
-            # already aborted and the flight controller has the vehicle (disarmed, or its own failsafe / a pilot
-            # took it out of the attitude mode): nothing left for the companion to fly
-            why = "disarmed" if not inp.armed else "the autopilot left the attitude mode"
-            self.failure = f"{why} during the abort ({self.phase.value}): the flight controller has the vehicle"
-            self._enter(Phase.FAILED, t)
+        if inp.link_up:
+            self._link_was_up = True
+        if self._link_was_up and inp.link_silent_s >= p.link_lost_exit_s:
+            before = self.phase
+            self.failure = (
+                f"no frame from the autopilot for {inp.link_silent_s:.1f} s (limit {p.link_lost_exit_s:g} s) in "
+                f"{before.value}: its own failsafe has the vehicle"
+            )
+            self._enter(Phase.LINK_LOST, t)
             return self._out(None, self._stow, None, self.failure)
+        if self.phase == Phase.PILOT:
+            if not inp.armed and not inp.airborne:
+                self._enter(Phase.DONE, t)
+                return self._out(None, self._stow, None, "landed and disarmed by the autopilot / pilot")
+            if self._waited(t, p.pilot_wait_s):
+                self._enter(Phase.DONE, t)
+                return self._out(None, self._stow, None, f"the pilot has the vehicle (waited {p.pilot_wait_s:g} s)")
+            return self._out(None, self._stow, None, None)
+        if self.phase in FLYING_PHASES and (not inp.armed or not inp.attitude_mode):
+            return self._hand_over(inp, "disarmed" if not inp.armed else "the autopilot left the attitude mode")
         if self.phase == Phase.ABORT:
             return self._abort_output(inp, None)
         if self.abort_cause is None:  # once aborted (now landing), later causes change nothing
@@ -409,7 +526,7 @@ class Mission:
             if inp.link_up:
                 self._enter(Phase.PREFLIGHT, t)
                 return self._out(None, self._stow, None, "autopilot heartbeat received")
-            if self._elapsed(t) > p.link_timeout_s:
+            if self._waited(t, p.link_timeout_s):
                 return self._start_abort(inp, f"no autopilot heartbeat within {p.link_timeout_s:g} s")
             return self._out(None, self._stow, None, None)
 
@@ -419,8 +536,26 @@ class Mission:
                 return self._out(None, self._stow, None, "preflight checks passed")
             return self._out(None, self._stow, None, None)
 
+        if ph in (Phase.PREFLIGHT, Phase.ARM) and inp.link_up and (not inp.armed or not inp.attitude_mode):
+            self._outside_seen = True  # a later arming / attitude mode is one this companion saw happen
+
         if ph == Phase.ARM:
             ready = inp.armed and inp.attitude_mode and inp.pos_m is not None
+            if p.takeoff and inp.armed and not self._action_sent:
+                # armed before this companion asked for it (restarted in the air?): take nothing over
+                self.abort_cause = "the vehicle was already armed when the companion started"
+                return self._hand_over(inp, "found armed at start")
+            if not p.takeoff and ready and inp.airborne and not self._outside_seen:
+                if self._passive_noted:
+                    return self._out(None, self._stow, None, None)
+                self._passive_noted = True
+                return self._out(
+                    None,
+                    self._stow,
+                    None,
+                    "the vehicle is already armed in the attitude mode: staying passive until a fresh hand-over "
+                    "(the attitude mode left and entered again) or the landing",
+                )
             if p.takeoff and ready:
                 self._enter(Phase.TAKEOFF, t)
                 assert inp.pos_m is not None
@@ -444,16 +579,12 @@ class Mission:
             if not inp.armed:
                 self._enter(Phase.DONE, t)
                 return self._out(None, self._stow, None, "landed and disarmed")
-            if self._elapsed(t) > p.land_timeout_s:
+            if self._waited(t, p.land_timeout_s):
                 self.failure = f"not landed and disarmed within {p.land_timeout_s:g} s"
                 self._enter(Phase.FAILED, t)
                 return self._out(None, self._stow, None, self.failure)
             return self._out(None, self._stow, None, None)
 
-        if not inp.armed:
-            return self._start_abort(inp, f"disarmed in flight ({ph.value})")
-        if not inp.attitude_mode:
-            return self._start_abort(inp, f"the autopilot left the attitude mode ({ph.value})")
         if inp.pos_m is None:
             return self._start_abort(inp, f"no valid position ({ph.value})")
 
@@ -471,7 +602,7 @@ class Mission:
                 self._enter(Phase.GOTO_STANDOFF, t)
                 self._move(inp, self._standoff(), p.transit_speed_m_s)
                 return self._out(self._follow(t), self._pose, None, "hover calibrated: to the standoff point")
-            if self._elapsed(t) > p.calibrate_timeout_s:
+            if self._waited(t, p.calibrate_timeout_s):
                 return self._start_abort(inp, f"hover calibration not done within {p.calibrate_timeout_s:g} s")
             return self._out(self._follow(t), self._stow, None, None)
 
@@ -547,6 +678,7 @@ class Mission:
             return self._out(self._follow(t), self._pose, None, None)
 
         if ph == Phase.HOVER:
+            self.completed = True
             if p.land_after and self._elapsed(t) >= p.hover_after_s:
                 return self._start_return(inp, "returning to land")
             return self._out(self._follow(t), self._stow, None, None)

@@ -1,21 +1,33 @@
 """The safety supervisor: one pure check per control cycle, latching the first abort cause.
 
 Every limit fires when the value reaches it (>=), so a limit of 20 N aborts at 20.0 N. NaN in any
-numeric input is a fault (NON_FINITE_TELEMETRY), never "fine". Debounced checks (contact loss, loop
-overruns in a row) use the times and counts given; time is an input (`SafetyInputs.t_s`, the control
-cycle's timestamp).
+numeric input is a fault (NON_FINITE_TELEMETRY), never "fine". The debounced check (contact loss) uses the
+times given; time is an input (`SafetyInputs.t_s`, the control cycle's timestamp).
 
 Which checks apply when:
 - always: operator abort, link lost, non-finite inputs, force limit on the load cell, tilt limit, position
-  error (when tracked), loop overruns in a row;
+  error (when tracked);
 - contact phases only (`in_contact_phase`): force limit on the estimate. The estimate balances thrust,
   weight and contact force in quasi-static contact (SPEC section 3); in free flight (a climb, a gust) it
   reads the vehicle's acceleration as force and would abort for nothing;
-- airborne only: telemetry stale (before take-off the companion waits for the link instead), autopilot
-  left the attitude mode, disarmed in flight;
+- airborne only: telemetry stale (before take-off the companion waits for the link instead), setpoint gap;
 - hold only: contact lost.
 When several fire in one cycle the first in `_PRIORITY` is reported: causes that make other measurements
 untrustworthy come first.
+
+What is NOT an abort cause, on purpose:
+- The autopilot leaving the attitude mode (GUIDED_NOGPS / OFFBOARD) or disarming. Whatever the cause (a pilot
+  switching modes, the autopilot's own failsafe, a command from a ground station), the autopilot or the pilot
+  now owns the vehicle: an abort would have the companion fly (or cut thrust) against them. The mission hands
+  the vehicle over instead (`Phase.PILOT` in companion/mission.py): no more setpoints, the arm held still,
+  the end once the vehicle is landed and disarmed. The companion never sends zero or reduced thrust to an
+  armed vehicle in the air because of a mode change.
+- A slow control cycle (an overrun). A late setpoint costs nothing until the autopilot's own setpoint timeout
+  (ArduPilot `GUID_TIMEOUT`, PX4 `COM_OF_LOSS_T`) nears: the autopilot holds the last attitude target and
+  thrust meanwhile, and the attitude loop runs on the autopilot. What endangers the flight is a *gap* in the
+  setpoint stream that approaches that timeout, so the check is on the wall time since the last setpoint
+  (`setpoint_gap_max_s`, well below the autopilot's timeout), not on a count of slow cycles: a busy host
+  that makes cycles late but keeps the stream flowing ends no flight.
 """
 
 from __future__ import annotations
@@ -36,11 +48,9 @@ class AbortCause(enum.Enum):
     TELEMETRY_STALE = "telemetry_stale"
     NON_FINITE_TELEMETRY = "non_finite_telemetry"
     CONTACT_LOST = "contact_lost"
-    LOOP_OVERRUNS = "loop_overruns"
+    SETPOINT_GAP = "setpoint_gap"  # the setpoint stream paused long enough to near the autopilot's timeout
     OPERATOR = "operator"
     LINK_LOST = "link_lost"
-    AUTOPILOT_MODE = "autopilot_mode"  # the autopilot left the attitude mode (e.g. its own failsafe)
-    DISARMED_IN_FLIGHT = "disarmed_in_flight"
 
 
 @dataclasses.dataclass(frozen=True, slots=True)
@@ -67,13 +77,17 @@ class SafetyLimits:
         max=1.0,
         doc="in contact, the centre this far past its contact reference along -n = the surface is gone",
     )
-    overruns_in_row_max: int = param(5, unit="cycles", min=1, max=10000, doc="deadline overruns in a row")
+    setpoint_gap_max_s: float = param(
+        0.25,
+        unit="s",
+        min=0.02,
+        max=10.0,
+        doc="wall time without a setpoint sent while flying (keep it well below the autopilot's setpoint "
+        "timeout, GUID_TIMEOUT / COM_OF_LOSS_T; a lockstep simulation may pause: set it longer there)",
+    )
 
     def __post_init__(self) -> None:
         validate(self)
-        v = self.overruns_in_row_max
-        if isinstance(v, bool) or not float(v).is_integer():
-            raise ValueError(f"SafetyLimits.overruns_in_row_max = {v!r} must be an integer")
         if self.contact_loss_force_n >= self.force_max_n:
             raise ValueError(
                 f"SafetyLimits.contact_loss_force_n = {self.contact_loss_force_n!r} must be below force_max_n = "
@@ -102,10 +116,8 @@ class SafetyInputs:
     position_age_vehicle_s: float
     position_age_wall_s: float
     non_finite: bool  # a telemetry message was rejected as non-finite since the last cycle
-    overrun: bool  # this cycle overran its deadline
     operator_abort: str | None  # reason given by the operator (signal, MAVLink command), None = none
-    attitude_mode: bool  # the autopilot is in the attitude-setpoint mode (GUIDED_NOGPS / OFFBOARD)
-    armed: bool
+    setpoint_gap_s: float = 0.0  # wall time since the previous setpoint was sent (0 = none sent yet)
     normal_travel_m: float | None = None  # in contact: how far the centre went past its reference along -n
     link_lost: bool = False  # the transport failed (serial port gone, socket error): added beyond the brief
 
@@ -122,13 +134,11 @@ _PRIORITY: tuple[AbortCause, ...] = (
     AbortCause.LINK_LOST,
     AbortCause.NON_FINITE_TELEMETRY,
     AbortCause.TELEMETRY_STALE,
-    AbortCause.DISARMED_IN_FLIGHT,
-    AbortCause.AUTOPILOT_MODE,
+    AbortCause.SETPOINT_GAP,
     AbortCause.FORCE_LIMIT,
     AbortCause.TILT_LIMIT,
     AbortCause.POSITION_ERROR,
     AbortCause.CONTACT_LOST,
-    AbortCause.LOOP_OVERRUNS,
 )
 
 _AGE_FIELDS = ("attitude_age_vehicle_s", "attitude_age_wall_s", "position_age_vehicle_s", "position_age_wall_s")
@@ -136,7 +146,8 @@ _AGE_FIELDS = ("attitude_age_vehicle_s", "attitude_age_wall_s", "position_age_ve
 
 def _nan_fields(inputs: SafetyInputs) -> list[str]:
     names = []
-    for name in ("t_s", "force_estimate_n", "load_cell_force_n", "tilt_rad", "position_error_m", *_AGE_FIELDS):
+    names_checked = ("t_s", "force_estimate_n", "load_cell_force_n", "tilt_rad", "position_error_m", "setpoint_gap_s")
+    for name in (*names_checked, *_AGE_FIELDS):
         v = getattr(inputs, name)
         if v is not None and math.isnan(v):
             names.append(name)
@@ -150,28 +161,22 @@ class SafetySupervisor:
     `tripped_now` is True only on the step that produced it (the caller logs one event).
     """
 
-    __slots__ = ("_below_since_s", "_overruns_in_row", "_verdict", "limits", "tripped_now")
+    __slots__ = ("_below_since_s", "_verdict", "limits", "tripped_now")
 
     def __init__(self, limits: SafetyLimits) -> None:
         self.limits = limits
         self._verdict: SafetyVerdict | None = None
         self._below_since_s: float | None = None
-        self._overruns_in_row = 0
         self.tripped_now = False
 
     @property
     def verdict(self) -> SafetyVerdict | None:
         return self._verdict
 
-    @property
-    def overruns_in_row(self) -> int:
-        return self._overruns_in_row
-
     def reset(self) -> None:
         """Clear the latch and the debounce state (a new mission)."""
         self._verdict = None
         self._below_since_s = None
-        self._overruns_in_row = 0
         self.tripped_now = False
 
     def step(self, inputs: SafetyInputs) -> SafetyVerdict | None:
@@ -200,12 +205,6 @@ class SafetySupervisor:
         elif i.non_finite:
             found[AbortCause.NON_FINITE_TELEMETRY] = "a telemetry message with non-finite values was rejected"
 
-        # Debounce state is updated every cycle, whatever else fires.
-        self._overruns_in_row = self._overruns_in_row + 1 if i.overrun else 0
-        if self._overruns_in_row >= lim.overruns_in_row_max:
-            found[AbortCause.LOOP_OVERRUNS] = (
-                f"{self._overruns_in_row} loop overruns in a row (limit {lim.overruns_in_row_max})"
-            )
         estimate = i.force_estimate_n if i.in_contact_phase else None
         forces = [f for f in (estimate, i.load_cell_force_n) if f is not None and not math.isnan(f)]
         force = max(forces) if forces else None
@@ -237,10 +236,11 @@ class SafetySupervisor:
                     f"telemetry stale: {what} (limits: vehicle time {lim.telemetry_stale_s:g} s, "
                     f"wall time {lim.telemetry_stale_wall_s:g} s)"
                 )
-            if not i.armed:
-                found[AbortCause.DISARMED_IN_FLIGHT] = "the autopilot reports disarmed while airborne"
-            elif not i.attitude_mode:
-                found[AbortCause.AUTOPILOT_MODE] = "the autopilot left the attitude-setpoint mode"
+            if i.setpoint_gap_s >= lim.setpoint_gap_max_s:
+                found[AbortCause.SETPOINT_GAP] = (
+                    f"no setpoint sent for {i.setpoint_gap_s:.3f} s of wall time (limit {lim.setpoint_gap_max_s:g} s, "
+                    "below the autopilot's setpoint timeout)"
+                )
         return found
 
     def _update_contact(self, i: SafetyInputs, force: float | None, found: dict[AbortCause, str]) -> None:

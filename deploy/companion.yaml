@@ -93,7 +93,7 @@ safety:
   telemetry_stale_wall_s: 0.3
   contact_loss_s: 0.2
   contact_loss_force_n: 2.0
-  overruns_in_row_max: 5
+  setpoint_gap_max_s: 0.25        # wall time without a setpoint while flying; keep below GUID_TIMEOUT / COM_OF_LOSS_T
 
 log:
   dir: /var/lib/uam/runs          # one folder per flight: <UTC time>/flight.mcap (opens in Foxglove)

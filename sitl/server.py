@@ -4,8 +4,10 @@ Time is simulation time everywhere (message time fields, timeouts). It advances 
 - paced: simulation time runs at `speedup` times wall time (1 = real time);
 - lockstep: one control period of simulation time per SET_ATTITUDE_TARGET received, so a client that
   answers every telemetry sample with one setpoint gets identical results run after run; if no setpoint
-  arrives for `lockstep_guard_s` of wall time the clock advances one period anyway (no deadlock while a
-  client starts, stalls or dies).
+  arrives for `lockstep_guard_s` of wall time the clock advances one period anyway and then runs paced at
+  `speedup` times wall time until setpoints flow again: a client that is not flying the
+  vehicle (not yet handed it, or handed it back to the autopilot or a pilot) sends none, and the autopilot
+  flies on in real time meanwhile (no deadlock while a client starts, stalls, waits or dies).
 
 Garbage bytes, truncated frames, bad CRCs, unknown or unsigned messages are counted per link and logged
 in a summary; they never stop the physics. Each poll reads a bounded number of messages per link, so a
@@ -263,7 +265,8 @@ class SitlServer:
                     guard_deadline = time.monotonic() + clock.lockstep_guard_s
                 elif time.monotonic() >= guard_deadline:
                     self.advance(clock.control_period_s)
-                    guard_deadline = time.monotonic() + clock.lockstep_guard_s
+                    # no setpoints: paced from here (the guard's first wait is paid once per pause)
+                    guard_deadline = max(guard_deadline + clock.control_period_s / clock.speedup, time.monotonic())
             else:
                 target = (time.monotonic() - wall0) * clock.speedup
                 behind = target - self.sim_time_s

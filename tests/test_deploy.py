@@ -129,7 +129,7 @@ def test_unit_parses_with_expected_keys():
     assert svc["User"] == "uam"
     assert set(svc["SupplementaryGroups"].split()) == {"dialout", "i2c", "gpio"}
     assert svc["KillSignal"] == "SIGINT"
-    assert float(svc["TimeoutStopSec"]) >= 15
+    assert 5 < float(svc["TimeoutStopSec"]) <= 30  # the app ends within 5 s of SIGINT (app.SIGNAL_EXIT_S)
     assert svc["CPUSchedulingPolicy"] in {"fifo", "rr"} and 1 <= int(svc["CPUSchedulingPriority"]) < 50
     assert svc["StandardOutput"] == "journal" and svc["StandardError"] == "journal"
     assert "WatchdogSec" not in svc  # the app does not notify systemd

@@ -536,18 +536,26 @@ def test_operator_abort_over_mavlink(tmp_path: Path) -> None:
 # ---- 4. operator abort by signal ---------------------------------------------------------------------------------
 
 
-def test_sigint_mid_hold_aborts_and_lands(tmp_path: Path) -> None:
+def test_sigint_mid_hold_aborts_and_exits_within_5_s(tmp_path: Path) -> None:
+    """The signal starts the operator abort (release, back off) and ends the program within 5 s of wall time,
+    leaving the vehicle to the autopilot's setpoint timeout (the issue's bound on every ending)."""
     with _flight(tmp_path) as (comp, log_path):
         _wait_for_line(tmp_path / "companion.log", "phase hold", comp, FLIGHT_TIMEOUT_S)
         comp.send_signal(signal.SIGINT)
+        t0 = time.monotonic()
         code = comp.wait(timeout=FLIGHT_TIMEOUT_S)
+        waited = time.monotonic() - t0
     assert code == 3
+    assert waited <= 5.0, f"exited {waited:.1f} s after SIGINT"
     records, truncated = _records(log_path)
     assert not truncated
     hold_t = [p["t_vehicle_s"] for p in _topic(records, MISSION_PHASE) if p["phase"] == "hold"]
     _assert_abort_after_hold(records, "operator", hold_t[0])
     assert "SIGINT" in _topic(records, SAFETY_EVENT)[0]["message"]
-    assert _after(_phases(records), "abort")[-3:] == ["return", "land", "done"]
+    assert _phases(records)[-1] == "abort"
+    # the force was released and the vehicle backing off when it stopped: the last setpoints are out of contact
+    cycles = _topic(records, CONTROL_CYCLE)
+    assert cycles[-1]["force_ref_n"] == 0.0
 
 
 # ---- 5. excess force ---------------------------------------------------------------------------------------------
@@ -555,8 +563,8 @@ def test_sigint_mid_hold_aborts_and_lands(tmp_path: Path) -> None:
 
 def test_excess_force_on_the_load_cell_aborts(tmp_path: Path) -> None:
     """The real mass is 20 % above the configured one and the load cell is on: until the fusion has learned the
-    ratio the vehicle pushes 1.2 x what it estimates. A 1 s ramp to 10 N outruns the fusion (1.5 s time constant),
-    so the cell reads ~12 N against an 11 N limit."""
+    ratio the vehicle pushes 1.2 x what it estimates. A 1.4 s ramp to 10 N (about the fastest the feasibility check
+    accepts here) outruns the fusion (1.5 s time constant), so the cell reads more than an 11 N limit."""
     out = tmp_path / "run"
     summary, code = _rehearse(
         out,
@@ -564,7 +572,7 @@ def test_excess_force_on_the_load_cell_aborts(tmp_path: Path) -> None:
         "--mass-error",
         "0.2",
         "--ramp-s",
-        "1",
+        "1.4",
         "--companion-extra",
         "{safety: {force_max_n: 11.0}}",
     )

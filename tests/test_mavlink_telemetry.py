@@ -243,13 +243,13 @@ def test_load_cell_and_ground_truth_from_the_sitl():
         run(main())
 
 
-CAPTURE = Path(__file__).resolve().parents[1].parent / "shared" / "reference" / "ardupilot-guided-nogps.tlog"
+CAPTURE = Path(__file__).resolve().parent / "data" / "reference" / "ardupilot-guided-nogps.tlog"
 
 
 def capture_frames() -> list[bytes]:
     """The raw frames of the reference tlog (8-byte big-endian us timestamp + frame, repeated)."""
     if not CAPTURE.is_file():
-        pytest.fail(f"reference capture {CAPTURE} not present (it ships in shared/reference/ beside the repo)")
+        pytest.fail(f"reference capture {CAPTURE} not present (it ships in tests/data/reference/)")
     data = CAPTURE.read_bytes()
     out, i = [], 0
     while i < len(data):

@@ -423,26 +423,48 @@ def test_later_causes_after_an_abort_change_nothing():
     assert sum(o.phase == Phase.ABORT and o.message is not None for _, _, o in v.trace) == 1
 
 
-def test_an_attitude_mode_loss_aborts_once():
+def test_an_attitude_mode_loss_hands_the_vehicle_over_and_streams_nothing_after():
     v = FakeVehicle(fast_params(), geometry(30.0))
     v.run_to(Phase.GOTO_STANDOFF)
+    assert v.out.stream
     v.attitude_mode = False  # e.g. the autopilot's own failsafe, or the pilot taking over
-    for _ in range(round(60.0 / DT)):
-        v.step()
-    assert v.mission.abort_cause == "the autopilot left the attitude mode (goto_standoff)"
-    assert v.phases().count(Phase.ABORT) == 1
+    first = v.step()
+    assert first.phase == Phase.PILOT and first.reference is None and not first.stream and first.action is None
+    assert first.message == "the autopilot left the attitude mode in goto_standoff: the autopilot has the vehicle"
+    v.attitude_mode = True  # even back in the attitude mode: the companion never re-takes the vehicle
+    for _ in range(round(30.0 / DT)):
+        out = v.step()
+        assert out.phase == Phase.PILOT and out.reference is None and not out.stream and out.action is None
+    assert v.mission.abort_cause == "handed over: the autopilot left the attitude mode (goto_standoff)"
+    assert Phase.ABORT not in v.phases()
+    v.armed = v.airborne = False  # the pilot landed it
+    out = v.step()
+    assert out.phase == Phase.DONE and out.message == "landed and disarmed by the autopilot / pilot"
 
 
-def test_a_disarm_during_the_abort_ends_the_mission():
+def test_a_disarm_during_the_abort_hands_over_and_ends_once_landed():
     v = FakeVehicle(fast_params(), geometry(30.0))
     v.run_to(Phase.HOLD)
     v.abort = "operator"
     v.step()
     v.abort = None
     v.armed = False
-    for _ in range(round(60.0 / DT)):
-        v.step()
-    assert v.mission.phase in (Phase.DONE, Phase.FAILED)
+    out = v.step()
+    assert out.phase == Phase.PILOT and not out.stream
+    assert v.mission.abort_cause == "operator"  # the first cause is kept
+    v.airborne = False
+    assert v.step().phase == Phase.DONE
+
+
+def test_pilot_phase_ends_after_the_bounded_wait_if_the_vehicle_stays_up():
+    v = FakeVehicle(fast_params(pilot_wait_s=3.0), geometry(30.0))
+    v.run_to(Phase.HOLD)
+    v.attitude_mode = False
+    v.step()
+    t0 = v.t_s
+    out = v.run_to(Phase.DONE, max_s=100.0)
+    assert v.trace[-1][0] - t0 == pytest.approx(3.0, abs=2 * DT)
+    assert out.message == "the pilot has the vehicle (waited 3 s)"
 
 
 @pytest.mark.parametrize("phase", [Phase.WAIT_LINK, Phase.PREFLIGHT, Phase.ARM])
@@ -488,30 +510,31 @@ def test_preflight_waits_for_the_checks_and_a_position():
     assert v.step().phase == Phase.ARM
 
 
-def test_disarm_in_flight_ends_the_mission():
-    # Disarmed, nothing can be flown: the cause is kept and the mission ends in FAILED (no landing requested).
+def test_disarm_in_flight_hands_over():
+    # Disarmed, nothing can be flown: the cause is kept, no setpoint and no landing request.
     v = FakeVehicle(fast_params(), geometry(30.0))
     v.run_to(Phase.GOTO_STANDOFF)
     v.armed = False
     out = v.step()
-    assert out.phase == Phase.FAILED
-    assert v.mission.abort_cause == "disarmed in flight (goto_standoff)"
-    assert out.message == "failed in goto_standoff: disarmed in flight (goto_standoff)"
-    assert out.reference is None
+    assert out.phase == Phase.PILOT and not out.stream and out.reference is None
+    assert v.mission.abort_cause == "handed over: disarmed (goto_standoff)"
+    assert out.message == "disarmed in goto_standoff: the autopilot has the vehicle"
     assert [o.action for _, _, o in v.trace if o.action is not None] == [Action.ARM]
 
 
-@pytest.mark.parametrize("phase", [Phase.TAKEOFF, Phase.APPROACH, Phase.RAMP])
-def test_leaving_the_attitude_mode_aborts(phase):
+@pytest.mark.parametrize("phase", [Phase.TAKEOFF, Phase.APPROACH, Phase.RAMP, Phase.ABORT, Phase.RETURN])
+def test_leaving_the_attitude_mode_hands_over_in_every_flying_phase(phase):
     v = FakeVehicle(fast_params(), geometry(30.0))
+    if phase in (Phase.ABORT, Phase.RETURN):
+        v.run_to(Phase.HOLD)
+        v.abort = "operator"
     v.run_to(phase)
     v.step()
     v.attitude_mode = False
     out = v.step()
-    assert out.phase == Phase.ABORT
-    assert out.message == f"abort in {phase.value}: the autopilot left the attitude mode ({phase.value})"
-    assert out.reference is not None  # the abort manoeuvre is still flown
-    assert out.reference.in_contact == (phase == Phase.RAMP)
+    assert out.phase == Phase.PILOT
+    assert out.message == f"the autopilot left the attitude mode in {phase.value}: the autopilot has the vehicle"
+    assert out.reference is None and not out.stream and out.action is None
 
 
 def test_lost_position_in_flight_aborts():
@@ -575,6 +598,104 @@ def test_arm_is_requested_once_even_if_arming_is_slow():
     v.attitude_mode = True
     assert v.step().phase == Phase.TAKEOFF
     assert [o.action for _, _, o in v.trace].count(Action.ARM) == 1
+
+
+def test_the_take_off_flow_streams_from_its_own_arm_request_only():
+    v = FakeVehicle(fast_params(), geometry(30.0))
+    v.run_to(Phase.TAKEOFF)
+    before = [o for _, _, o in v.trace if o.phase in (Phase.WAIT_LINK, Phase.PREFLIGHT)]
+    assert before and not any(o.stream for o in before)
+    arm = [o for _, _, o in v.trace if o.phase == Phase.ARM]
+    assert not arm[0].stream and arm[1].action == Action.ARM and all(o.stream for o in arm[1:])
+    assert v.out.stream
+
+
+def test_a_companion_started_with_the_vehicle_armed_takes_nothing_over_in_the_take_off_flow():
+    v = FakeVehicle(fast_params(), geometry(30.0))
+    v.armed = v.attitude_mode = v.airborne = True  # restarted in the air
+    out = v.run_to(Phase.PILOT, max_s=5.0)
+    assert out.message == "found armed at start in arm: the autopilot has the vehicle"
+    for _ in range(200):
+        out = v.step()
+        assert out.phase == Phase.PILOT and not out.stream and out.reference is None
+    assert all(o.action is None and not o.stream for _, _, o in v.trace)
+    v.armed = v.airborne = False
+    assert v.step().phase == Phase.DONE
+    assert v.mission.abort_cause == "the vehicle was already armed when the companion started"
+
+
+def test_the_operator_flow_engages_only_on_a_hand_over_it_saw():
+    p = fast_params(takeoff=False)
+    v = FakeVehicle(p, geometry(30.0), home=(-1.0, 0.0, 0.8), takeoff=False)  # armed, airborne, attitude mode
+    v.run_to(Phase.ARM)
+    notices = []
+    for _ in range(300):
+        out = v.step()
+        assert out.phase == Phase.ARM and not out.stream and out.reference is None and out.action is None
+        if out.message:
+            notices.append(out.message)
+    assert len(notices) == 1 and "staying passive until a fresh hand-over" in notices[0]
+    v.attitude_mode = False  # the pilot takes it out of the attitude mode ...
+    assert v.step().phase == Phase.ARM
+    v.attitude_mode = True  # ... and hands it over again: that one counts
+    out = v.step()
+    assert out.phase == Phase.CALIBRATE and out.stream
+
+
+def test_the_operator_flow_after_a_completed_task_ends_cleanly_when_the_pilot_takes_over():
+    p = fast_params(takeoff=False, land_after=False)
+    v = FakeVehicle(p, geometry(30.0), home=(-1.0, 0.0, 0.8), takeoff=False)
+    v.armed = v.attitude_mode = v.airborne = False
+    v.run_to(Phase.ARM)
+    v.step()
+    v.armed = v.attitude_mode = v.airborne = True
+    v.run_to(Phase.HOVER)
+    for _ in range(50):
+        v.step()
+    v.attitude_mode = False  # LOITER
+    assert v.step().phase == Phase.PILOT
+    v.armed = v.airborne = False
+    assert v.step().phase == Phase.DONE
+    assert v.mission.completed and v.mission.abort_cause is None
+
+
+def test_waits_are_bounded_on_wall_time_when_vehicle_time_stops():
+    p = fast_params(land_timeout_s=5.0)
+    v = FakeVehicle(p, geometry(30.0))
+    v.disarm_after_land_s = None
+    v.run_to(Phase.LAND)
+    m, t = v.mission, v.t_s
+
+    def frozen(wall_s: float) -> MissionOutput:  # the link died: the same vehicle time, wall time runs on
+        return m.step(dataclasses.replace(v.inputs(), t_s=t, wall_s=wall_s))
+
+    assert frozen(100.0).phase == Phase.LAND
+    assert frozen(100.0 + 2.0 * 5.0 - 0.1).phase == Phase.LAND
+    out = frozen(100.0 + 2.0 * 5.0 + 0.1)
+    assert out.phase == Phase.FAILED and out.message == "not landed and disarmed within 5 s"
+
+
+def test_a_silent_link_ends_the_mission_in_link_lost():
+    v = FakeVehicle(fast_params(link_lost_exit_s=4.0), geometry(30.0))
+    v.run_to(Phase.HOLD)
+    inp = dataclasses.replace(v.inputs(), link_silent_s=3.9)
+    assert v.mission.step(inp).phase == Phase.HOLD
+    out = v.mission.step(dataclasses.replace(inp, link_silent_s=4.0))
+    assert out.phase == Phase.LINK_LOST and not out.stream
+    assert "no frame from the autopilot for 4.0 s (limit 4 s) in hold" in out.message
+
+
+def test_an_abort_without_a_position_hands_over_to_the_autopilots_land():
+    v = FakeVehicle(fast_params(blind_handover_s=1.0), geometry(30.0))
+    v.run_to(Phase.HOLD)
+    v.abort = "telemetry_stale: ..."
+    v.step()
+    v.pos = None  # type: ignore[assignment]
+    t0 = v.t_s
+    out = v.run_to(Phase.LAND, max_s=100.0)
+    assert v.trace[-1][0] - t0 == pytest.approx(1.0, abs=2 * DT)
+    assert out.action == Action.LAND and not out.stream
+    assert out.message == "no valid position for 1 s in the abort: handing over to the autopilot's land mode"
 
 
 def test_land_timeout_fails():

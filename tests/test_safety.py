@@ -27,10 +27,8 @@ def ok(**kw) -> SafetyInputs:
         position_age_vehicle_s=0.02,
         position_age_wall_s=0.02,
         non_finite=False,
-        overrun=False,
         operator_abort=None,
-        attitude_mode=True,
-        armed=True,
+        setpoint_gap_s=0.01,
     )
     return dataclasses.replace(base, **kw)
 
@@ -42,7 +40,7 @@ def step(**kw) -> SafetyVerdict | None:
 def test_defaults_are_the_briefs():
     assert (LIMITS.force_max_n, LIMITS.tilt_max_deg, LIMITS.position_error_max_m) == (20.0, 45.0, 0.5)
     assert (LIMITS.telemetry_stale_s, LIMITS.contact_loss_s, LIMITS.contact_loss_force_n) == (0.3, 0.2, 2.0)
-    assert LIMITS.overruns_in_row_max == 5
+    assert LIMITS.setpoint_gap_max_s == 0.25
 
 
 def test_healthy_is_fine():
@@ -95,7 +93,7 @@ def test_position_error_untracked_is_not_checked():
 
 
 def test_stale_only_matters_airborne():
-    grounded = dict(airborne=False, in_hold=False, in_contact_phase=False, attitude_mode=False, armed=False)
+    grounded = dict(airborne=False, in_hold=False, in_contact_phase=False)
     assert step(attitude_age_wall_s=math.inf, **grounded) is None
     assert step(attitude_age_wall_s=math.inf).cause is AbortCause.TELEMETRY_STALE
 
@@ -106,17 +104,16 @@ def test_stale_only_matters_airborne():
         (dict(operator_abort="SIGTERM"), AbortCause.OPERATOR),
         (dict(link_lost=True), AbortCause.LINK_LOST),
         (dict(non_finite=True), AbortCause.NON_FINITE_TELEMETRY),
-        (dict(attitude_mode=False), AbortCause.AUTOPILOT_MODE),
-        (dict(armed=False), AbortCause.DISARMED_IN_FLIGHT),
-        (dict(armed=False, attitude_mode=False), AbortCause.DISARMED_IN_FLIGHT),
     ],
 )
 def test_flag_causes(kw, cause):
     assert step(**kw).cause is cause
 
 
-def test_mode_and_arming_not_checked_on_the_ground():
-    assert step(airborne=False, in_hold=False, armed=False, attitude_mode=False) is None
+def test_a_mode_change_or_a_disarm_is_not_an_abort_cause():
+    # the rule (safety.py docstring): the autopilot or the pilot owns the vehicle then; the mission hands over
+    assert not {"AUTOPILOT_MODE", "DISARMED_IN_FLIGHT"} & {c.name for c in AbortCause}
+    assert not {"armed", "attitude_mode"} & {f.name for f in dataclasses.fields(SafetyInputs)}
 
 
 def test_priority_when_several_fire():
@@ -181,16 +178,15 @@ def test_contact_loss_uses_load_cell_and_missing_force_counts_as_lost():
     assert v.cause is AbortCause.CONTACT_LOST and "no force measurement" in v.message
 
 
-def test_overruns_in_a_row():
+def test_late_cycles_are_harmless_until_the_setpoint_gap_nears_the_autopilots_timeout():
     sup = SafetySupervisor(LIMITS)
-    for k in range(4):
-        assert sup.step(ok(t_s=k * 0.01, overrun=True)) is None
-    assert sup.step(ok(t_s=0.04, overrun=False)) is None  # the run is broken: count restarts
-    assert sup.overruns_in_row == 0
-    for k in range(4):
-        assert sup.step(ok(t_s=0.05 + k * 0.01, overrun=True)) is None
-    v = sup.step(ok(t_s=0.09, overrun=True))
-    assert v.cause is AbortCause.LOOP_OVERRUNS and "5 loop overruns" in v.message
+    # a busy host: every cycle late, gaps of up to 0.2 s between setpoints: no abort
+    for k in range(200):
+        assert sup.step(ok(t_s=k * 0.01, setpoint_gap_s=0.2 if k % 10 == 0 else 0.03)) is None
+    v = sup.step(ok(t_s=2.0, setpoint_gap_s=0.25))
+    assert v.cause is AbortCause.SETPOINT_GAP and "no setpoint sent for 0.250 s" in v.message
+    # on the ground (nothing flown) a gap means nothing
+    assert step(airborne=False, in_hold=False, in_contact_phase=False, setpoint_gap_s=5.0) is None
 
 
 def test_latches_first_abort_without_new_events():
@@ -209,8 +205,8 @@ def test_latches_first_abort_without_new_events():
 def test_limits_validated():
     with pytest.raises(ValueError, match="force_max_n"):
         SafetyLimits(force_max_n=-1.0)
-    with pytest.raises(ValueError, match="overruns_in_row_max"):
-        SafetyLimits(overruns_in_row_max=2.5)
+    with pytest.raises(ValueError, match="setpoint_gap_max_s"):
+        SafetyLimits(setpoint_gap_max_s=0.0)
     with pytest.raises(ValueError, match="contact_loss_force_n"):
         SafetyLimits(force_max_n=5.0, contact_loss_force_n=6.0)
     with pytest.raises(ValueError, match="unknown key"):

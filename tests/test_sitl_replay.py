@@ -28,8 +28,8 @@ from sitl.physics.contact import TargetParams
 from sitl.physics.world import WorldScenario
 from sitl.replay import Capture, ReplayResult, TimedMessage, load_capture, replay
 
-# shared/ sits beside the repository (as for CI's fresh clone)
-CAPTURE = Path(__file__).resolve().parents[1].parent / "shared" / "reference" / "ardupilot-guided-nogps.tlog"
+# the reference capture ships with the tests (a copy of the real ArduPilot flight; its notes beside it)
+CAPTURE = Path(__file__).resolve().parent / "data" / "reference" / "ardupilot-guided-nogps.tlog"
 ARMING_SETTLE_S = 23.57
 POSITION_SOURCE_DELAY_S = 20.02
 LAND_COMMAND_S = 94.519  # capture time of DO_SET_MODE 9
@@ -100,7 +100,7 @@ def is_disarm_text(m: TimedMessage) -> bool:
 @pytest.fixture(scope="module")
 def capture() -> Capture:
     if not CAPTURE.is_file():
-        pytest.fail(f"reference capture {CAPTURE} not present (it ships in shared/reference/ beside the repo)")
+        pytest.fail(f"reference capture {CAPTURE} not present (it ships in tests/data/reference/)")
     return load_capture(CAPTURE)
 
 

@@ -3,7 +3,7 @@
 Both flavours have one interface (`Autopilot`): preflight checks, stream requests, entering the attitude
 mode, arming, disarming, landing, recognising the attitude mode in a HEARTBEAT and encoding
 SET_ATTITUDE_TARGET. Every number comes from the reference capture of ArduCopter 4.7
-(`shared/reference/ardupilot-guided-nogps.md`) and from PX4's own definitions (px4_custom_mode.h,
+(`tests/data/reference/ardupilot-guided-nogps.md`) and from PX4's own definitions (px4_custom_mode.h,
 Commander), as the SITL's flavour emulation (`sitl/autopilot/ardupilot.py`, `px4.py`) uses them.
 
 ArduPilot: GUIDED_NOGPS is custom mode 20, entered with MAV_CMD_DO_SET_MODE (176) p1 = 1

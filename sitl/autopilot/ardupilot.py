@@ -1,4 +1,4 @@
-"""ArduCopter 4.7 as the reference capture shows it on the wire (`../shared/reference/ardupilot-guided-nogps.md`).
+"""ArduCopter 4.7 as the reference capture shows it on the wire (`tests/data/reference/ardupilot-guided-nogps.md`).
 
 HEARTBEAT: type 2 (quadrotor), autopilot 3 (ArduPilotMega), custom_mode = the mode number. base_mode =
 CUSTOM_MODE_ENABLED | STABILIZE_ENABLED | MANUAL_INPUT_ENABLED (81), + GUIDED_ENABLED (8) while the

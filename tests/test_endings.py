@@ -1,0 +1,243 @@
+"""How a flight ends when it leaves the rehearsed path (issue 10): a mode change by a third party, a companion
+restarted in the air, the flight-controller link dying, a signal while the link is dead, a busy host.
+
+Each test runs the real processes over loopback UDP: `uam sitl` (lockstep unless said otherwise) and `uam fly`
+with the configs `uam rehearse` builds, and a ground station of our own (pymavlink) where a third party acts.
+What the companion sent is read back from its MCAP log with the mcap library.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+import yaml
+from pymavlink import mavutil
+
+from companion import rehearse
+from companion.log.reader import LogRecord, read_log_report
+from companion.log.topics import CONTROL_CYCLE, MAVLINK_TX, MISSION_PHASE
+from sitl.loopback import free_udp_port, stop_process
+
+PY = sys.executable
+FLIGHT_TIMEOUT_S = 150.0  # wall time of one whole flight: ~10-20 s here, generous for a loaded CI machine
+MAV_CMD_NAV_LAND = 21
+
+
+def _args(argv: list[str]) -> argparse.Namespace:
+    p = argparse.ArgumentParser()
+    rehearse.add_arguments(p)
+    return p.parse_args(["--no-gcs", *argv])
+
+
+class Rig:
+    """The SITL and one (or, after a restart, another) companion, started as `uam rehearse` starts them."""
+
+    def __init__(self, out: Path, argv: list[str], stack: contextlib.ExitStack) -> None:
+        self.out, self.stack = out, stack
+        out.mkdir(parents=True, exist_ok=True)
+        self.args = _args(argv)
+        self.sitl_port, self.gcs_port = free_udp_port(), free_udp_port()
+        sitl_cfg, comp_cfg = rehearse.build_configs(self.args, self.sitl_port, self.gcs_port)
+        (out / "sitl.yaml").write_text(yaml.safe_dump(sitl_cfg, sort_keys=False))
+        (out / "companion.yaml").write_text(yaml.safe_dump(comp_cfg, sort_keys=False))
+        self.sitl = stack.enter_context(
+            rehearse._process([PY, "-m", "companion.cli", "sitl", "--config", str(out / "sitl.yaml")], out / "sitl.log")
+        )
+        self.runs = 0
+
+    def companion(self) -> tuple[subprocess.Popen[bytes], Path, Path]:
+        self.runs += 1
+        log_path = self.out / f"flight{self.runs}.mcap"
+        text = self.out / f"companion{self.runs}.log"
+        cmd = [PY, "-m", "companion.cli", "fly", "--config", str(self.out / "companion.yaml"), "--log", str(log_path)]
+        proc = self.stack.enter_context(rehearse._process(cmd, text))
+        return proc, log_path, text
+
+    def ground_station(self) -> Any:
+        """A pymavlink ground station (255/190) on the SITL's GCS endpoint."""
+        if self.args.flavor == "ardupilot":  # the SITL sends to the GCS port
+            conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{self.gcs_port}", source_system=255)
+        else:  # the SITL listens there
+            conn = mavutil.mavlink_connection(f"udpout:127.0.0.1:{self.gcs_port}", source_system=255)
+        self.stack.callback(conn.close)
+        conn.mav.heartbeat_send(6, 8, 0, 0, 4)
+        return conn
+
+
+@contextlib.contextmanager
+def _rig(out: Path, *argv: str) -> Iterator[Rig]:
+    with contextlib.ExitStack() as stack:
+        yield Rig(out, list(argv), stack)
+
+
+def _wait_for_line(path: Path, text: str, proc: subprocess.Popen[bytes], timeout_s: float = FLIGHT_TIMEOUT_S) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if path.exists() and text in path.read_text(errors="replace"):
+            return
+        if proc.poll() is not None:
+            break
+        time.sleep(0.05)
+    tail = path.read_text(errors="replace")[-3000:] if path.exists() else "(no log)"
+    pytest.fail(f"{text!r} not seen in {path} (process status {proc.poll()}):\n{tail}")
+
+
+def _command(conn: Any, command: int, timeout_s: float = 10.0) -> Any:
+    """COMMAND_LONG to the flight controller (1/1) until it ACKs (the GCS may not be heard at once)."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        conn.mav.heartbeat_send(6, 8, 0, 0, 4)
+        conn.mav.command_long_send(1, 1, command, 0, 0, 0, 0, 0, 0, 0, 0)
+        ack = conn.recv_match(type="COMMAND_ACK", blocking=True, timeout=0.5)
+        if ack is not None and ack.command == command:
+            return ack
+    pytest.fail(f"no COMMAND_ACK for {command} within {timeout_s} s")
+
+
+def _records(path: Path) -> tuple[list[LogRecord], bool]:
+    return read_log_report(path)
+
+
+def _phases(records: list[LogRecord]) -> list[dict[str, Any]]:
+    return [r.payload for r in records if r.topic == MISSION_PHASE]
+
+
+def _setpoints(records: list[LogRecord]) -> list[dict[str, Any]]:
+    return [r.payload for r in records if r.topic == MAVLINK_TX and r.payload["type"] == "SET_ATTITUDE_TARGET"]
+
+
+def _exit_within(proc: subprocess.Popen[bytes], t0: float, timeout_s: float) -> tuple[int, float]:
+    try:
+        code = proc.wait(timeout=timeout_s + 30.0)
+    except subprocess.TimeoutExpired:
+        pytest.fail(f"the companion did not exit within {timeout_s + 30.0:g} s")
+    return code, time.monotonic() - t0
+
+
+# ---- a mode change by a third party ------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("flavor", ["ardupilot", "px4"])
+def test_a_ground_stations_land_command_mid_hold_stops_the_setpoints_without_cutting_thrust(
+    tmp_path: Path, flavor: str
+) -> None:
+    with _rig(tmp_path, "--flavor", flavor) as rig:
+        gcs = rig.ground_station()
+        comp, log_path, text = rig.companion()
+        _wait_for_line(text, "phase hold", comp)
+        ack = _command(gcs, MAV_CMD_NAV_LAND)
+        assert ack.result == 0
+        code, _ = _exit_within(comp, time.monotonic(), FLIGHT_TIMEOUT_S)
+    assert code == 3
+    records, truncated = _records(log_path)
+    assert not truncated
+    phases = _phases(records)
+    names = [p["phase"] for p in phases]
+    assert names[names.index("hold") :] == ["hold", "pilot", "done"], names
+    pilot = next(p for p in phases if p["phase"] == "pilot")
+    assert "the autopilot left the attitude mode in hold" in pilot["why"]
+    assert phases[-1]["why"] == "landed and disarmed by the autopilot / pilot"
+    sps = _setpoints(records)
+    handed_t = pilot["t_vehicle_s"]
+    after = [s for s in sps if s["fields"]["time_boot_ms"] / 1e3 > handed_t + 1e-6]
+    assert after == [], f"{len(after)} setpoints sent after the hand-over"
+    # up to the hand-over, in the air: never a cut of thrust (pressing down on the slope the collective is about
+    # half the hover's); the last setpoint sent is as high as the hold's
+    cycles = [r.payload for r in records if r.topic == CONTROL_CYCLE]
+    hold = [c["throttle"] for c in cycles if c["phase"] == "hold"]
+    assert hold and min(hold) > 0.5 * sorted(hold)[len(hold) // 2]
+    assert sps and sps[-1]["fields"]["thrust"] >= min(hold) - 1e-9
+    assert not any(c["setpoint_sent"] for c in cycles if c["phase"] in ("pilot", "done"))
+
+
+# ---- a companion restarted in the air ----------------------------------------------------------------------------
+
+
+def test_a_companion_restarted_in_the_air_stays_passive_and_sends_no_setpoint(tmp_path: Path) -> None:
+    with _rig(tmp_path) as rig:
+        gcs = rig.ground_station()
+        first, _, text1 = rig.companion()
+        _wait_for_line(text1, "phase goto_standoff", first)
+        first.kill()  # a crash in the air: the vehicle stays armed in GUIDED_NOGPS
+        first.wait(timeout=10.0)
+        second, log2, text2 = rig.companion()
+        _wait_for_line(text2, "phase pilot", second, 60.0)
+        time.sleep(2.0)  # it watches a while: nothing goes out
+        assert second.poll() is None
+        _command(gcs, MAV_CMD_NAV_LAND)  # the pilot lands it
+        code, _ = _exit_within(second, time.monotonic(), FLIGHT_TIMEOUT_S)
+    assert code == 3
+    assert "found armed at start" in text2.read_text()
+    records, truncated = _records(log2)
+    assert not truncated
+    assert _setpoints(records) == []
+    assert [p["phase"] for p in _phases(records)][-2:] == ["pilot", "done"]
+    servo = [
+        r
+        for r in records
+        if r.topic == MAVLINK_TX and r.payload["type"] == "COMMAND_LONG" and r.payload["fields"]["command"] == 183
+    ]
+    assert servo == [], "the arm is not the restarted companion's to move (no DO_SET_SERVO)"
+
+
+# ---- the flight-controller link dies -----------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("clock", ["lockstep", "paced"])
+def test_link_death_ends_the_companion_within_15_s_with_a_complete_log(tmp_path: Path, clock: str) -> None:
+    argv = [] if clock == "lockstep" else ["--speedup", "4"]
+    with _rig(tmp_path, *argv) as rig:
+        comp, log_path, text = rig.companion()
+        _wait_for_line(text, "phase hold", comp)
+        rig.sitl.kill()
+        t0 = time.monotonic()
+        code, waited = _exit_within(comp, t0, 15.0)
+    assert waited <= 15.0, f"exited {waited:.1f} s after the link died"
+    assert code == 5
+    records, truncated = _records(log_path)
+    assert not truncated
+    names = [p["phase"] for p in _phases(records)]
+    assert names[-1] == "link_lost", names
+    assert "abort" in names[names.index("hold") :]
+    assert "no frame from the autopilot" in text.read_text()
+
+
+def test_sigterm_with_the_link_dead_ends_the_companion_within_5_s(tmp_path: Path) -> None:
+    with _rig(tmp_path) as rig:
+        comp, log_path, text = rig.companion()
+        _wait_for_line(text, "phase hold", comp)
+        rig.sitl.kill()
+        time.sleep(1.0)
+        comp.terminate()
+        code, waited = _exit_within(comp, time.monotonic(), 5.0)
+    assert waited <= 5.0, f"exited {waited:.1f} s after SIGTERM"
+    assert code == 3
+    _, truncated = _records(log_path)
+    assert not truncated
+    assert "SIGTERM: aborting" in text.read_text()
+
+
+# ---- a busy host ---------------------------------------------------------------------------------------------------
+
+
+def test_a_busy_host_does_not_end_a_good_flight(tmp_path: Path) -> None:
+    """Two CPU-bound processes beside the rehearsal on a 2-core machine: cycles come late, the flight holds."""
+    busy = [subprocess.Popen([PY, "-c", "while True: pass"]) for _ in range(2)]
+    try:
+        cmd = [PY, "-m", "companion.cli", "rehearse", "--out", str(tmp_path / "run"), "--no-gcs", "--json"]
+        proc = subprocess.run(cmd, capture_output=True, timeout=FLIGHT_TIMEOUT_S * 2, check=False)
+    finally:
+        for b in busy:
+            stop_process(b, 2.0)
+    summary = json.loads(proc.stdout)
+    assert summary["passed"], summary["failures"]
+    assert summary["aborts"] == []
