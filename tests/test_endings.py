@@ -20,12 +20,12 @@ from typing import Any
 
 import pytest
 import yaml
-from pymavlink import mavutil
 
 from companion import rehearse
 from companion.log.reader import LogRecord, read_log_report
 from companion.log.topics import CONTROL_CYCLE, MAVLINK_TX, MISSION_PHASE
-from sitl.loopback import free_udp_port, stop_process
+from companion.mavlink.signing import load_signing_key, write_new_key
+from sitl.loopback import free_udp_port, mavlink2, stop_process
 
 PY = sys.executable
 FLIGHT_TIMEOUT_S = 150.0  # wall time of one whole flight: ~10-20 s here, generous for a loaded CI machine
@@ -41,12 +41,18 @@ def _args(argv: list[str]) -> argparse.Namespace:
 class Rig:
     """The SITL and one (or, after a restart, another) companion, started as `uam rehearse` starts them."""
 
-    def __init__(self, out: Path, argv: list[str], stack: contextlib.ExitStack) -> None:
+    def __init__(self, out: Path, argv: list[str], stack: contextlib.ExitStack, signed: bool = False) -> None:
         self.out, self.stack = out, stack
         out.mkdir(parents=True, exist_ok=True)
         self.args = _args(argv)
         self.sitl_port, self.gcs_port = free_udp_port(), free_udp_port()
         sitl_cfg, comp_cfg = rehearse.build_configs(self.args, self.sitl_port, self.gcs_port)
+        self.key: bytes | None = None
+        if signed:  # one key for the vehicle's links: the SITL requires it, the companion and the GCS sign
+            key_file = out / "vehicle.key"
+            self.key = load_signing_key(write_new_key(key_file))
+            sitl_cfg["signing"] = {"key_file": str(key_file), "require": True}
+            comp_cfg["link"]["signing_key_file"] = str(key_file)
         (out / "sitl.yaml").write_text(yaml.safe_dump(sitl_cfg, sort_keys=False))
         (out / "companion.yaml").write_text(yaml.safe_dump(comp_cfg, sort_keys=False))
         self.sitl = stack.enter_context(
@@ -63,20 +69,23 @@ class Rig:
         return proc, log_path, text
 
     def ground_station(self) -> Any:
-        """A pymavlink ground station (255/190) on the SITL's GCS endpoint."""
+        """A pymavlink ground station (255/190, MAVLink 2) on the SITL's GCS endpoint."""
+        mavutil = mavlink2()
         if self.args.flavor == "ardupilot":  # the SITL sends to the GCS port
             conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{self.gcs_port}", source_system=255)
         else:  # the SITL listens there
             conn = mavutil.mavlink_connection(f"udpout:127.0.0.1:{self.gcs_port}", source_system=255)
         self.stack.callback(conn.close)
+        if self.key is not None:
+            conn.setup_signing(self.key, sign_outgoing=True)
         conn.mav.heartbeat_send(6, 8, 0, 0, 4)
         return conn
 
 
 @contextlib.contextmanager
-def _rig(out: Path, *argv: str) -> Iterator[Rig]:
+def _rig(out: Path, *argv: str, signed: bool = False) -> Iterator[Rig]:
     with contextlib.ExitStack() as stack:
-        yield Rig(out, list(argv), stack)
+        yield Rig(out, list(argv), stack, signed)
 
 
 def _wait_for_line(path: Path, text: str, proc: subprocess.Popen[bytes], timeout_s: float = FLIGHT_TIMEOUT_S) -> None:
@@ -127,10 +136,12 @@ def _exit_within(proc: subprocess.Popen[bytes], t0: float, timeout_s: float) -> 
 
 
 @pytest.mark.parametrize("flavor", ["ardupilot", "px4"])
-def test_a_ground_stations_land_command_mid_hold_stops_the_setpoints_without_cutting_thrust(
+def test_a_ground_stations_signed_land_command_mid_hold_stops_the_setpoints_without_cutting_thrust(
     tmp_path: Path, flavor: str
 ) -> None:
-    with _rig(tmp_path, "--flavor", flavor) as rig:
+    """A third party (a ground station with the vehicle's key, so the SITL, which requires signing, obeys it)
+    switches the autopilot to LAND mid-hold: the companion stops sending at once and waits for the landing."""
+    with _rig(tmp_path, "--flavor", flavor, signed=True) as rig:
         gcs = rig.ground_station()
         comp, log_path, text = rig.companion()
         _wait_for_line(text, "phase hold", comp)
