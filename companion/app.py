@@ -62,6 +62,7 @@ from companion.log.writer import FlightLog, config_metadata
 from companion.mavlink import telemetry as tm
 from companion.mavlink.autopilot import (
     AutopilotError,
+    CommandRefused,
     FlavourSettings,
     detect_flavour,
     make_autopilot,
@@ -98,6 +99,7 @@ EXIT_DONE = 0  # mission flown to the end (operator flow: the pilot took the veh
 EXIT_ABORTED = 3  # aborted (safety, operator, signal) or handed over to the autopilot / pilot: ended safely
 EXIT_FAILED = 4  # refused before flying (preflight, arming) or ended without a safe state
 EXIT_LINK_LOST = 5  # the autopilot fell silent: the companion gave up; the autopilot's failsafe has the vehicle
+ARM_RETRY_FIRST_S, ARM_RETRY_MAX_S = 1.0, 8.0  # back-off between refused arming attempts (doubling)
 SIGNAL_EXIT_S = 4.0  # wall time from the first SIGINT / SIGTERM in flight to the exit (the issue's bound: 5 s)
 
 
@@ -338,16 +340,31 @@ class CompanionApp:
             action = get.result()
             try:
                 if action == Action.ARM:
-                    await self._wait_setpoints_flowing()
-                    await self.autopilot.enter_attitude_mode(link, self.telemetry, self._setpoints_flowing_s)
-                    await self.autopilot.arm(link, self.telemetry)
-                    self._event(LogLevel.INFO, "armed in the attitude mode")
+                    await self._arm_with_retries(link)
                 elif action == Action.LAND:
                     result = await self.autopilot.land(link)
                     if not result.accepted:
                         self._event(LogLevel.ERROR, f"land refused: {result.describe()}")
             except AutopilotError as exc:
                 self.failure = f"{action.value}: {exc}"
+
+    async def _arm_with_retries(self, link: MavlinkLink) -> None:
+        """Attitude mode, then arming; a refusal (ArduPilot refuses its first ~15 s after boot, pre-arm checks) is
+        retried with back-off, its reason logged, for as long as the mission waits in ARM (its arm_timeout_s
+        bounds it)."""
+        delay_s = ARM_RETRY_FIRST_S
+        while not self._stop.is_set() and self.mission.phase == Phase.ARM:
+            try:
+                await self._wait_setpoints_flowing()
+                await self.autopilot.enter_attitude_mode(link, self.telemetry, self._setpoints_flowing_s)
+                await self.autopilot.arm(link, self.telemetry)
+            except CommandRefused as exc:
+                self._event(LogLevel.WARNING, f"{exc}; retrying in {delay_s:g} s")
+                await asyncio.sleep(delay_s)
+                delay_s = min(2.0 * delay_s, ARM_RETRY_MAX_S)
+                continue
+            self._event(LogLevel.INFO, "armed in the attitude mode")
+            return
 
     def _signal_deadline_passed(self, now: float) -> bool:
         deadline = self._signal_deadline_s

@@ -48,6 +48,8 @@ from companion.control.params import param, validate
 # a wait's wall-time bound is this many times its vehicle-time bound (a lockstep simulation may run slower than
 # real time; the wall bound exists for when vehicle time stops, not to race it)
 WALL_TIMEOUT_FACTOR = 2.0
+NOTICE_PERIOD_S = 10.0  # a wait says what it waits for this often
+HANDOVER_NOTICE_PERIOD_S = 60.0  # the operator flow's wait for the pilot's hand-over may last hours: less often
 
 
 class Phase(enum.Enum):
@@ -141,6 +143,12 @@ class MissionParams:
     abort_release_s: float = param(0.5, unit="s", min=0.05, max=5.0, doc="abort: force to 0 over this")
     land_timeout_s: float = param(30.0, unit="s", min=5.0, max=600.0, doc="not disarmed after landing by then: fail")
     link_timeout_s: float = param(30.0, unit="s", min=1.0, max=600.0, doc="no autopilot heartbeat by then: fail")
+    preflight_timeout_s: float = param(
+        60.0, unit="s", min=5.0, max=600.0, doc="preflight checks and a position not there by then: fail"
+    )
+    arm_timeout_s: float = param(
+        60.0, unit="s", min=5.0, max=600.0, doc="take-off flow: not armed in the attitude mode by then: fail"
+    )
     abort_timeout_s: float = param(
         40.0, unit="s", min=5.0, max=600.0, doc="abort not on its way home by then: hand over to the autopilot's land"
     )
@@ -329,6 +337,7 @@ class Mission:
         self._passive_noted = False
         self._blind_since_s: float | None = None
         self._link_was_up = False
+        self._notices = 0
 
     # ---- helpers -------------------------------------------------------------------------------------
 
@@ -337,9 +346,20 @@ class Mission:
         self._phase_since_wall_s = self._wall_s
         self._settled_since_s = None
         self._action_sent = False
+        self._notices = 0
 
     def _elapsed(self, t_s: float) -> float:
         return 0.0 if self.phase_since_s is None else t_s - self.phase_since_s
+
+    def _waiting(self, t_s: float, what: str, period_s: float = NOTICE_PERIOD_S) -> str | None:
+        """Once per `period_s` in the phase (wall time where known): the notice saying what it waits for."""
+        w0, w = self._phase_since_wall_s, self._wall_s
+        waited = w - w0 if w0 is not None and w is not None else self._elapsed(t_s)
+        k = int(waited // period_s)
+        if k <= self._notices:
+            return None
+        self._notices = k
+        return f"waiting {waited:.0f} s for {what}"
 
     def _waited(self, t_s: float, limit_s: float) -> bool:
         """The phase has lasted longer than `limit_s` of vehicle time, or WALL_TIMEOUT_FACTOR times that of wall
@@ -522,22 +542,31 @@ class Mission:
                 return self._start_abort(inp, inp.failure)
         ph = self.phase
 
+        if (
+            ph in (Phase.WAIT_LINK, Phase.PREFLIGHT, Phase.ARM)
+            and inp.link_up
+            and not (inp.armed and inp.attitude_mode)
+        ):
+            self._outside_seen = True  # a later arming / attitude mode is one this companion saw happen
+
         if ph == Phase.WAIT_LINK:
             if inp.link_up:
                 self._enter(Phase.PREFLIGHT, t)
                 return self._out(None, self._stow, None, "autopilot heartbeat received")
             if self._waited(t, p.link_timeout_s):
                 return self._start_abort(inp, f"no autopilot heartbeat within {p.link_timeout_s:g} s")
-            return self._out(None, self._stow, None, None)
+            return self._out(None, self._stow, None, self._waiting(t, "the autopilot's HEARTBEAT"))
 
         if ph == Phase.PREFLIGHT:
             if inp.preflight_ok and inp.pos_m is not None:
                 self._enter(Phase.ARM, t)
                 return self._out(None, self._stow, None, "preflight checks passed")
-            return self._out(None, self._stow, None, None)
-
-        if ph in (Phase.PREFLIGHT, Phase.ARM) and inp.link_up and (not inp.armed or not inp.attitude_mode):
-            self._outside_seen = True  # a later arming / attitude mode is one this companion saw happen
+            what = "the preflight checks" if not inp.preflight_ok else "a position (LOCAL_POSITION_NED)"
+            if self._waited(t, p.preflight_timeout_s):
+                return self._start_abort(
+                    inp, f"preflight not done within {p.preflight_timeout_s:g} s (waiting for {what})"
+                )
+            return self._out(None, self._stow, None, self._waiting(t, what))
 
         if ph == Phase.ARM:
             ready = inp.armed and inp.attitude_mode and inp.pos_m is not None
@@ -573,7 +602,12 @@ class Mission:
             action = None
             if p.takeoff and not self._action_sent:
                 action, self._action_sent = Action.ARM, True
-            return self._out(None, self._stow, action, None)
+            if p.takeoff:
+                if self._waited(t, p.arm_timeout_s):
+                    return self._start_abort(inp, f"not armed in the attitude mode within {p.arm_timeout_s:g} s")
+                return self._out(None, self._stow, action, self._waiting(t, "arming and the attitude mode"))
+            what = "the pilot's hand-over (armed, airborne, in the attitude mode)"
+            return self._out(None, self._stow, None, self._waiting(t, what, HANDOVER_NOTICE_PERIOD_S))
 
         if ph == Phase.LAND:
             if not inp.armed:

@@ -4,6 +4,7 @@ protocol (retries with confirmation, IN_PROGRESS); parameters."""
 
 import asyncio
 import contextlib
+import logging
 import os
 import socket
 import time
@@ -532,3 +533,33 @@ def test_px4_bytewise_parameters():
 
     with sitl_process(["--mavlink", f"udpin:127.0.0.1:{port}", "--flavor", "px4", *ARDU_LOCKSTEP], startup_s=1.0):
         run(main())
+
+
+def test_tcp_close_says_who_closed_it(caplog: pytest.LogCaptureFixture) -> None:
+    """Our own close at the end of a flight is an INFO line, not a 'link lost' WARNING; the peer's close is one."""
+
+    async def scenario() -> None:
+        server = socket.socket()
+        server.bind(("127.0.0.1", 0))
+        server.listen(1)
+        port = server.getsockname()[1]
+        try:
+            async with open_link(LinkConfig(f"tcp:127.0.0.1:{port}")):
+                peer, _ = server.accept()
+            await asyncio.sleep(0.1)
+            peer.close()
+            async with open_link(LinkConfig(f"tcp:127.0.0.1:{port}")):
+                peer, _ = server.accept()
+                peer.close()  # the autopilot's side goes away mid-flight
+                await asyncio.sleep(0.2)
+        finally:
+            server.close()
+
+    with caplog.at_level(logging.INFO, logger="companion.mavlink.link"):
+        asyncio.run(scenario())
+    lines = [(r.levelname, r.getMessage()) for r in caplog.records if "tcp:127.0.0.1" in r.getMessage()]
+    closed = [line for line in lines if line[1].endswith(" closed")]
+    lost = [line for line in lines if " lost: " in line[1]]
+    assert [lvl for lvl, _ in closed] == ["INFO"], lines
+    assert [lvl for lvl, _ in lost] == ["WARNING"], lines
+    assert "closed by the autopilot's side" in lost[0][1]

@@ -800,3 +800,26 @@ def test_mission_params_validation_names_the_parameter():
         MissionParams(land_after=1)  # type: ignore[arg-type]
     p = MissionParams()
     assert (p.force_n, p.preload_n, p.contact_force_n, p.standoff_m) == (10.0, 1.0, 0.8, 0.3)
+
+
+def test_a_preflight_without_a_position_says_so_every_10_s_and_fails_after_its_timeout():
+    v = FakeVehicle(fast_params(preflight_timeout_s=35.0), geometry(30.0))
+    v.run_to(Phase.PREFLIGHT)
+    v.pos = None  # type: ignore[assignment]  # ArduPilot ACKs the stream request and never sends one
+    out = v.run_to(Phase.FAILED, max_s=100.0)
+    notices = [o.message for _, _, o in v.trace if o.phase == Phase.PREFLIGHT and o.message]
+    assert notices[1:] == [f"waiting {k} s for a position (LOCAL_POSITION_NED)" for k in (10, 20, 30)]
+    assert (
+        out.message
+        == "failed in preflight: preflight not done within 35 s (waiting for a position (LOCAL_POSITION_NED))"
+    )
+
+
+def test_the_take_off_flow_fails_when_not_armed_within_its_timeout():
+    v = FakeVehicle(fast_params(arm_timeout_s=12.0), geometry(30.0))
+    v.react_to_arm = False  # the autopilot refuses (pre-arm checks) for ever
+    out = v.run_to(Phase.FAILED, max_s=100.0)
+    assert out.message == "failed in arm: not armed in the attitude mode within 12 s"
+    assert [o.message for _, _, o in v.trace if o.phase == Phase.ARM and o.message][1:] == [
+        "waiting 10 s for arming and the attitude mode"
+    ]

@@ -581,7 +581,10 @@ class MavlinkLink:
                 log.exception("MAVLink listener %r failed on %s", fn, frame.msg.get_type())
 
     def _connection_lost(self, exc: Exception | None) -> None:
-        log.warning("MAVLink link %s lost: %s", self.endpoint, exc or "closed by peer")
+        if self._closed and exc is None:  # our own close (the end of the flight): say so, it is no fault
+            log.info("MAVLink link %s closed", self.endpoint)
+            return
+        log.warning("MAVLink link %s lost: %s", self.endpoint, exc or "closed by the autopilot's side")
 
     # ---- protocols -------------------------------------------------------------------------------------------
 
