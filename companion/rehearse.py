@@ -478,7 +478,7 @@ def _progress(log_file: Path, seen: int, tty: bool) -> int:
 
 def last_error_line(log_file: Path) -> str | None:
     """A process's own reason for ending, from its log: the last line of its last traceback, else its last ERROR
-    (or CRITICAL) line, else its last line; None for an empty or missing log."""
+    (or CRITICAL) line, else its last WARNING, else its last line; None for an empty or missing log."""
     try:
         lines = [ln.strip(" |+-\t") for ln in log_file.read_text(errors="replace").splitlines()]
     except OSError:
@@ -493,8 +493,11 @@ def last_error_line(log_file: Path) -> str | None:
             head = ln.split(":", 1)[0]
             if head.replace(".", "").isidentifier() and (head.endswith(("Error", "Exception", "Exit", "Interrupt"))):
                 return ln
-    errors = [ln for ln in lines if ln.startswith(("ERROR", "CRITICAL", "uam fly:", "uam sitl:"))]
-    return errors[-1] if errors else lines[-1]
+    for marks in (("ERROR", "CRITICAL", "uam fly:", "uam sitl:"), ("WARNING",)):
+        found = [ln for ln in lines if ln.startswith(marks)]
+        if found:
+            return found[-1]
+    return lines[-1]
 
 
 def _child_failure(name: str, code: int | None, log_file: Path) -> str:

@@ -39,10 +39,10 @@ def rehearse(tmp_path: Path, *args: str, gcs: bool = False, flown: bool = True) 
     return proc.returncode, summary
 
 
-def assert_flight_met_limits(code: int, s: dict[str, Any]) -> None:
+def assert_flight_met_limits(code: int, s: dict[str, Any], min_hold_samples: float = 400) -> None:
     hold = s["phases"]["hold"]
     detail = f"hold {hold}, failures {s['failures']}"
-    assert hold["samples"] >= 400, detail  # 5 s at 100 Hz, less the phase edges
+    assert hold["samples"] >= min_hold_samples, detail  # 5 s at 100 Hz, less the phase edges
     assert hold["force_error_max_n"] <= HOLD_LIMIT_N, detail
     assert s["contact_lost"] is False, detail
     assert s["aborts"] == [], detail
@@ -89,6 +89,29 @@ def test_default_rehearsal_holds_10_n_within_half_a_newton(tmp_path: Path) -> No
 def test_rehearsal_variants_hold_within_half_a_newton(tmp_path: Path, args: tuple[str, ...]) -> None:
     code, s = rehearse(tmp_path, *args)
     assert_flight_met_limits(code, s)
+
+
+@pytest.mark.parametrize(
+    ("rate", "flavor", "clock"),
+    [
+        # issue 10 B: both ends of the supported 50-250 Hz on both autopilots, each end in lockstep and paced at
+        # real time (the vehicle's own pace: wall-time staleness limits as on the vehicle)
+        ("50", "ardupilot", "--lockstep"),
+        ("250", "px4", "--lockstep"),
+        ("50", "px4", "--realtime"),
+        ("250", "ardupilot", "--realtime"),
+    ],
+    ids=["50Hz-ardupilot-lockstep", "250Hz-px4-lockstep", "50Hz-px4-paced", "250Hz-ardupilot-paced"],
+)
+def test_every_supported_control_rate_flies_the_default_mission(
+    tmp_path: Path, rate: str, flavor: str, clock: str
+) -> None:
+    code, s = rehearse(tmp_path, "--rate-hz", rate, "--flavor", flavor, clock)
+    # the loop runs on each ATTITUDE sample: at 250 Hz the measured rate is 223-239 Hz (lockstep and paced alike),
+    # so the 5 s hold holds at least 70 % of rate * 5 s samples
+    hz = float(rate)
+    assert_flight_met_limits(code, s, 0.7 * 5.0 * hz)
+    assert 0.8 * hz < s["loop_rate_hz"] < 1.05 * hz, s["loop_rate_hz"]
 
 
 @pytest.mark.parametrize("mass_error", ["0.2", "-0.2"])
@@ -219,3 +242,20 @@ def test_a_hover_calibration_timeout_is_among_the_aborts(tmp_path: Path) -> None
     assert "ended early: abort in calibrate: hover calibration not done within 2.5 s" in s["failures"], s["failures"]
     phases = [p["phase"] for p in s["phase_log"]]
     assert phases[phases.index("calibrate") + 1] == "abort" and phases[-1] == "done", phases
+
+
+def test_a_childs_reason_is_its_last_exception_or_error_line(tmp_path: Path) -> None:
+    from companion.rehearse import last_error_line
+
+    log = tmp_path / "child.log"
+    assert last_error_line(log) is None
+    log.write_text("INFO a: started\nWARNING a: phase failed: arm refused\nINFO companion.fly: log: x.mcap\n")
+    assert last_error_line(log) == "WARNING a: phase failed: arm refused"
+    log.write_text("INFO a\nERROR a: safety: tilt_limit\nWARNING a: phase abort\n")
+    assert last_error_line(log) == "ERROR a: safety: tilt_limit"
+    log.write_text(
+        "INFO a\n  + Exception Group Traceback (most recent call last):\n    | Traceback (most recent call last):\n"
+        '    |   File "x.py", line 1, in f\n    | TypeError: f() got an unexpected keyword argument\n'
+        "    +------------------------------------\n"
+    )
+    assert last_error_line(log) == "TypeError: f() got an unexpected keyword argument"
