@@ -100,6 +100,7 @@ EXIT_ABORTED = 3  # aborted (safety, operator, signal) or handed over to the aut
 EXIT_FAILED = 4  # refused before flying (preflight, arming) or ended without a safe state
 EXIT_LINK_LOST = 5  # the autopilot fell silent: the companion gave up; the autopilot's failsafe has the vehicle
 ARM_RETRY_FIRST_S, ARM_RETRY_MAX_S = 1.0, 8.0  # back-off between refused arming attempts (doubling)
+FREE_BIAS_TIME_CONSTANT_S = 1.0  # the force estimate's free-flight bias, tracked until contact (app._unbias)
 SIGNAL_EXIT_S = 4.0  # wall time from the first SIGINT / SIGTERM in flight to the exit (the issue's bound: 5 s)
 
 
@@ -159,6 +160,8 @@ class CompanionApp:
         self._last_phase: Phase | None = None
         self._link: MavlinkLink | None = None
         self._flog: FlightLog | None = None
+        self._free_bias_n = 0.0  # the force estimate's reading in free flight (see _unbias)
+        self._contact_seen = False
         self._tare_samples: list[float] = []
         self._tare_n: float | None = None
         self._cell_ratio = 1.0
@@ -474,6 +477,7 @@ class CompanionApp:
         if state is not None and self._thrust_applied_n is not None:
             tv = thrust_vector(state.euler_rad, self._thrust_applied_n)
             est = contact_force_from_thrust(tv, self.normal, c.vehicle.mass_kg, c.vehicle.gravity_m_s2).normal_force_n
+            est = self._unbias(est, dt, state)
         load_cell = None
         if c.load_cell.enabled:
             lc = tel.latest(tm.LOAD_CELL)
@@ -719,6 +723,7 @@ class CompanionApp:
                 "load_cell_n": load_cell,
                 "used_n": fused,
                 "thrust_applied_n": self._thrust_applied_n,
+                "free_flight_bias_n": self._free_bias_n,
             },
         )
         if tv_truth is not None:
@@ -762,6 +767,22 @@ class CompanionApp:
             },
         )
         return mo.phase in END_PHASES
+
+    def _unbias(self, est_n: float, dt_s: float, state: VehicleState) -> float:
+        """The estimate less its free-flight bias. Off the target the estimate should read 0; what it reads there is
+        a thrust error that drifts (ArduPilot scales the throttle for the battery's sag: the throttle that hovers
+        fell ~3 % within 10 s of the hover calibration in the real flight, read as +0.7 N). So the bias is tracked
+        (low-pass, FREE_BIAS_TIME_CONSTANT_S) on the way to the standoff and along the approach while the tip is
+        farther from the configured surface than the contact window (surely free), and held from there on."""
+        ph = self.mission.phase
+        free = ph == Phase.GOTO_STANDOFF or (
+            ph == Phase.APPROACH and self.mission.tip_gap_m(state.pos_m) > self.config.mission.contact_window_m
+        )
+        if free and not self._contact_seen:
+            self._free_bias_n += (est_n - self._free_bias_n) * min(1.0, dt_s / FREE_BIAS_TIME_CONSTANT_S)
+        elif self.mission.phase in CONTACT_PHASES:
+            self._contact_seen = True
+        return est_n - self._free_bias_n
 
     def _normal_travel(self, state: VehicleState | None, phase: Phase) -> float | None:
         """In contact: how far the centre is past its contact reference along -n (m; > 0 = into the surface)."""

@@ -114,6 +114,13 @@ class MissionParams:
     contact_force_n: float = param(0.8, unit="N", min=0.1, max=5.0, doc="estimated force that means contact")
     contact_confirm_s: float = param(0.05, unit="s", min=0.0, max=1.0, doc="contact held this long = detected")
     contact_settle_s: float = param(1.0, unit="s", min=0.0, max=10.0, doc="preload held before the ramp")
+    contact_window_m: float = param(
+        0.1,
+        unit="m",
+        min=0.01,
+        max=1.0,
+        doc="a contact force counts only with the tip within this distance of the configured surface (along n)",
+    )
     standoff_m: float = param(0.3, unit="m", min=0.05, max=3.0, doc="tip distance from the surface at standoff")
     approach_speed_m_s: float = param(0.1, unit="m/s", min=0.01, max=0.5, doc="speed along -n towards contact")
     approach_overshoot_m: float = param(
@@ -140,7 +147,14 @@ class MissionParams:
         0.0, unit="rad", min=-math.pi / 2.0, max=math.pi / 2.0, doc="joint angle for take-off, landing and aborts"
     )
     abort_backoff_m: float = param(0.5, unit="m", min=0.0, max=5.0, doc="abort: back off this far along n")
-    abort_release_s: float = param(0.5, unit="s", min=0.05, max=5.0, doc="abort: force to 0 over this")
+    abort_release_s: float = param(
+        1.5,
+        unit="s",
+        min=0.05,
+        max=5.0,
+        doc="abort: force to 0 over this (10 N over 1.5 s is about the fastest release the attitude loop follows; "
+        "see companion/feasibility.py)",
+    )
     land_timeout_s: float = param(30.0, unit="s", min=5.0, max=600.0, doc="not disarmed after landing by then: fail")
     link_timeout_s: float = param(30.0, unit="s", min=1.0, max=600.0, doc="no autopilot heartbeat by then: fail")
     preflight_timeout_s: float = param(
@@ -338,6 +352,7 @@ class Mission:
         self._blind_since_s: float | None = None
         self._link_was_up = False
         self._notices = 0
+        self._far_force_noted = False
 
     # ---- helpers -------------------------------------------------------------------------------------
 
@@ -386,6 +401,11 @@ class Mission:
         assert self._tip_m is not None  # set on entering CONTACT; an internal invariant, not input validation
         pos = self.geometry.centre_for_tip(self._tip_m, self._pose, min(force_n, force_n / self._scale))
         return FlightReference(pos, _ZERO, _ZERO, self.geometry.normal, True, force_n, force_rate_n_s)
+
+    def tip_gap_m(self, centre_m: Vec3, force_n: float = 0.0) -> float:
+        """How far the tip is from the configured surface along its normal (m; <= 0 at or past it)."""
+        tip, n = self.geometry.tip_for_centre(centre_m, self._pose, force_n), self.geometry.normal
+        return tip[0] * n[0] + tip[1] * n[1] + tip[2] * n[2]
 
     def _standoff(self) -> Vec3:
         n, s = self.geometry.normal, self.params.standoff_m
@@ -620,6 +640,8 @@ class Mission:
             return self._out(None, self._stow, None, None)
 
         if inp.pos_m is None:
+            if self.abort_cause is not None:  # already aborted, now blind on the way home: the autopilot lands it
+                return self._handover_land(inp, f"no valid position in {ph.value} after the abort")
             return self._start_abort(inp, f"no valid position ({ph.value})")
 
         if ph == Phase.TAKEOFF:
@@ -653,7 +675,19 @@ class Mission:
 
         if ph == Phase.APPROACH:
             f = inp.force_n
-            if f is not None and f >= p.contact_force_n:
+            # contact needs the force and the geometry to agree: a force reading with the tip still far from the
+            # configured surface is a bias (a sagging battery the autopilot compensates, a gust), not the target
+            gap = None if f is None else self.tip_gap_m(inp.pos_m, f)
+            notice = None
+            if f is not None and f >= p.contact_force_n and gap is not None and gap > p.contact_window_m:
+                self._contact_since_s = None
+                if not self._far_force_noted:
+                    self._far_force_noted = True
+                    notice = (
+                        f"force {f:.2f} N read with the tip {gap:.3f} m from the configured surface (window "
+                        f"{p.contact_window_m:g} m): not taken as contact"
+                    )
+            elif f is not None and f >= p.contact_force_n:
                 if self._contact_since_s is None:
                     self._contact_since_s = t
                 if t - self._contact_since_s >= p.contact_confirm_s:
@@ -666,7 +700,7 @@ class Mission:
             assert self._segment is not None
             if t > self._segment.end_s + 1.0:
                 return self._start_abort(inp, "no contact by the end of the approach: is the target where configured?")
-            return self._out(self._follow(t), self._pose, None, None)
+            return self._out(self._follow(t), self._pose, None, notice)
 
         if ph == Phase.CONTACT:
             self._force_ref_n = p.preload_n

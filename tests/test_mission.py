@@ -322,7 +322,7 @@ def at_approach(**kw) -> FakeVehicle:
 
 def test_contact_needs_the_force_above_threshold_for_the_confirm_time():
     p_confirm = 0.09
-    v = at_approach(contact_force_n=0.8, contact_confirm_s=p_confirm)
+    v = at_approach(contact_force_n=0.8, contact_confirm_s=p_confirm, contact_window_m=1.0)  # geometry: below
     v.step()
     v.force_override = 3.0  # a single spike
     assert v.step().phase == Phase.APPROACH
@@ -341,7 +341,7 @@ def test_contact_needs_the_force_above_threshold_for_the_confirm_time():
 
 
 def test_a_gap_in_the_force_restarts_the_confirmation():
-    v = at_approach(contact_confirm_s=0.09)
+    v = at_approach(contact_confirm_s=0.09, contact_window_m=1.0)
     v.force_override = 2.0
     for _ in range(4):  # 0.06 s above the threshold
         assert v.step().phase == Phase.APPROACH
@@ -356,6 +356,23 @@ def test_a_gap_in_the_force_restarts_the_confirmation():
     for _ in range(5):
         assert v.step().phase == Phase.APPROACH
     assert v.step().phase == Phase.CONTACT
+
+
+def test_a_force_far_from_the_configured_surface_is_not_contact():
+    # the real ArduPilot flight: a thrust bias read +0.8 N 0.29 m short of the surface; contact needs both to agree
+    v = at_approach(contact_confirm_s=0.05, contact_window_m=0.1)
+    v.force_override = 0.9
+    notices = []
+    for _ in range(20):  # at the standoff, 0.3 m out
+        out = v.step()
+        assert out.phase == Phase.APPROACH
+        if out.message:
+            notices.append(out.message)
+    assert len(notices) == 1 and "not taken as contact" in notices[0] and "from the configured surface" in notices[0]
+    v.force_override = None  # the real force: the fake vehicle pushes once the tip reaches the surface
+    out = v.run_to(Phase.CONTACT, max_s=v.t_s + 30.0)
+    tip_gap = dot(v.tip(0.0), v.geo.normal)
+    assert tip_gap <= 0.1
 
 
 def test_approach_without_contact_aborts_with_a_message_and_lands():

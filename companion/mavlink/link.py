@@ -83,7 +83,9 @@ class Endpoint:
 
 def parse_endpoint(text: str) -> Endpoint:
     """Parse a connection string; ValueError naming the value and the accepted forms when it is malformed."""
-    if not isinstance(text, str) or not text.strip():
+    if not isinstance(text, str):
+        raise ValueError(f"endpoint {text!r} must be a string; accepted forms: {ENDPOINT_FORMS}")
+    if not text.strip():
         raise ValueError(f"endpoint {text!r} is empty; accepted forms: {ENDPOINT_FORMS}")
     for kind in ("udpin", "udpout", "tcp"):
         if text.startswith(kind + ":"):
