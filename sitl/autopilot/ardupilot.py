@@ -32,6 +32,8 @@ from typing import ClassVar
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from companion.control.frames import quat_from_euler
+from sitl.autopilot.attitude import sqrt_controller, yaw_of
 from sitl.autopilot.climb import LevelHoldFallback, angle_boost
 from sitl.autopilot.flavour import (
     ACCEPTED,
@@ -50,10 +52,15 @@ from sitl.autopilot.flavour import (
     statustext,
 )
 from sitl.autopilot.params import ARDUPILOT_PARAMS, ParamTable
+from sitl.autopilot.position import PositionHold, PositionHoldGains
 from sitl.autopilot.types import AttitudeDemand, new_attitude_demand
+from sitl.autopilot.voltage import RestingVoltageEstimator, VoltageCompensation
 from sitl.physics.types import Vec3
 
-ARMING_DELAY_S = 2.0  # Copter's ARMING_DELAY_SEC: motors held at MOT_PWM_MIN after arming
+RC_RELEASE = 0  # RC_CHANNELS_OVERRIDE: hand the channel back to the receiver
+RC_IGNORE = 65535  # RC_CHANNELS_OVERRIDE: leave the channel as it is
+BATT_READ_PERIOD_S = 0.1  # Copter's scheduler runs the battery monitor at 10 Hz
+TAKEOFF_DONE_M = 0.1  # NAV_TAKEOFF complete within this of the target altitude
 LAND_DETECTOR_TRIGGER_S = 1.0
 BOOT_READY_S = 2.45  # "ArduPilot Ready" (capture 2.35 s after connect + 0.1 s boot offset)
 TIMESYNC_INTERVAL_US = 10_000_000
@@ -107,6 +114,7 @@ class CopterMode(enum.IntEnum):
     STABILIZE = 0
     ALT_HOLD = 2
     GUIDED = 4
+    LOITER = 5
     LAND = 9
     GUIDED_NOGPS = 20
 
@@ -118,13 +126,15 @@ class Spool(enum.Enum):
 
 
 # module-level aliases for the main loop (an enum class attribute lookup per comparison adds up at 400 Hz)
-_STABILIZE, _ALT_HOLD, _GUIDED, _LAND, _GUIDED_NOGPS = (
+_STABILIZE, _ALT_HOLD, _GUIDED, _LOITER, _LAND, _GUIDED_NOGPS = (
     CopterMode.STABILIZE,
     CopterMode.ALT_HOLD,
     CopterMode.GUIDED,
+    CopterMode.LOITER,
     CopterMode.LAND,
     CopterMode.GUIDED_NOGPS,
 )
+POSITION_MODES = (CopterMode.GUIDED, CopterMode.LOITER)  # need a position estimate (requires_GPS)
 _SHUT_DOWN, _GROUND_IDLE, _THROTTLE_UNLIMITED = Spool.SHUT_DOWN, Spool.GROUND_IDLE, Spool.THROTTLE_UNLIMITED
 
 
@@ -176,6 +186,18 @@ class ArduPilotFlavour(Flavour):
         self._next_stats_us = STATS_INTERVAL_US
         self._flight_time_s = 0.0
         self._saved_flight_time = 0
+        # position modes: the NE hold, the altitude target (NED down, m), the held yaw, a NAV_TAKEOFF's target
+        self._hold = PositionHold()
+        self._alt_target_down_m = 0.0
+        self._hold_yaw_rad = 0.0
+        self._takeoff_down_m: float | None = None
+        self._takeoff_speed_m_s = 0.0
+        # RC_CHANNELS_OVERRIDE of the throttle channel: (PWM, sim time received); None = no RC (centred stick)
+        self._rc_throttle: tuple[int, float] | None = None
+        # battery monitor and the motors' voltage compensation
+        self._resting = RestingVoltageEstimator(self._battery.voltage_v)
+        self._volt_comp = VoltageCompensation()
+        self._batt_read_s = 0.0  # since the last battery-monitor read
 
     # ---- parameters used by the emulation --------------------------------------------------------------
 
@@ -261,6 +283,8 @@ class ArduPilotFlavour(Flavour):
             return self._set_mode(int(p[1]))
         if cmd == mavlink.MAV_CMD_NAV_LAND:
             return self._set_mode(int(CopterMode.LAND))
+        if cmd == mavlink.MAV_CMD_NAV_TAKEOFF:
+            return self._takeoff(p[6]), []
         if cmd == mavlink.MAV_CMD_DO_SEND_BANNER:
             return ACCEPTED, [Outgoing(statustext(6, t), 1, None) for t in VERSION_TEXTS]
         return UNSUPPORTED, []
@@ -280,13 +304,16 @@ class ArduPilotFlavour(Flavour):
             return FAILED, []
         if mode == self.mode:
             return ACCEPTED, []
-        if mode == CopterMode.GUIDED and self.armed and not self._origin_set:
-            return FAILED, [Outgoing(statustext(4, "Mode change to GUIDED failed: requires position"), 1, None)]
+        if mode in POSITION_MODES and self.armed and not self._origin_set:
+            text = f"Mode change to {mode.name} failed: requires position"
+            return FAILED, [Outgoing(statustext(4, text), 1, None)]
         self.mode = mode
         self._setpoint = None
         self._fallback.stop()
         self._guided_update_s = self._now_us / 1e6
         self._angle_control = False
+        if mode in POSITION_MODES:
+            self._start_position_hold()
         if mode == CopterMode.LAND:
             self._guided_bit = True  # the land controller starts the position controller at once
             if self._spool == Spool.THROTTLE_UNLIMITED:
@@ -301,15 +328,38 @@ class ArduPilotFlavour(Flavour):
             return FAILED, [Outgoing(statustext(2, "Arm: Mode not armable"), 1, None)]
         if not forced and self._now_us < round(self.config.arming_settle_s * 1e6):
             return FAILED, [Outgoing(statustext(2, "Arm: Accels inconsistent"), 1, None)]
+        if not forced and self.mode in POSITION_MODES and not self._origin_set:
+            return FAILED, [Outgoing(statustext(2, "Arm: Need Position Estimate"), 1, None)]
         self.armed = True
         self._arm_time_s = self._now_us / 1e6
         self._auto_armed = False
         self._disarm_timer_s = 0.0
         self._spool, self._spin_up_ratio = Spool.SHUT_DOWN, 0.0
+        if self.mode in POSITION_MODES:
+            self._start_position_hold()
         out: list[Outgoing] = []
         self._set_home_here(out)
         out.append(Outgoing(statustext(6, "Arming motors"), 1, None))
         return ACCEPTED, out
+
+    def _takeoff(self, alt_m: float) -> int:
+        """MAV_CMD_NAV_TAKEOFF (param 7: metres above home) as Mode::do_user_takeoff: armed, landed, in a mode
+        with a user takeoff (GUIDED, LOITER), above the current altitude; then climb and hold there."""
+        if self.mode not in POSITION_MODES or not self.armed or not self._land.landed:
+            return FAILED
+        if not math.isfinite(alt_m) or alt_m <= self._home_ned_m[2] - self._pos.pos_ned_m[2]:
+            return FAILED
+        pv = self._param_values()
+        if self.mode == _GUIDED:
+            speed = pv["WPNAV_SPEED_UP"]
+        else:  # Mode::_TakeOff::start: the pilot's takeoff speed
+            up = pv["PILOT_SPEED_UP"]
+            speed = min(pv["WPNAV_SPEED_UP"], max(up * 2.0 / 3.0, up - 50.0))
+        self._start_position_hold()
+        self._takeoff_down_m = self._home_ned_m[2] - alt_m
+        self._takeoff_speed_m_s = speed / 100.0
+        self._auto_armed = True
+        return ACCEPTED
 
     def _disarm_command(self, forced: bool) -> tuple[int, list[Outgoing]]:
         if not self.armed:
@@ -368,17 +418,31 @@ class ArduPilotFlavour(Flavour):
 
     def _ground_handling(self) -> bool:
         """The mode keeps the motors at ground idle (no thrust demand while landed)."""
+        if self._position_control():
+            return self._land.landed and not self._position_climb_demand()
         if self._guided():
             return not self._auto_armed or (self._land.landed and not self._positive_demand())
         return self._land.landed  # STABILIZE (no RC throttle), ALT_HOLD, LAND: nothing lifts off by itself
+
+    def _position_control(self) -> bool:
+        """LOITER, or GUIDED without attitude targets: the position controller flies (takeoff, hold)."""
+        mode = self.mode
+        return mode == _LOITER or (mode == _GUIDED and self._setpoint is None)
+
+    def _position_climb_demand(self) -> bool:
+        """A NAV_TAKEOFF under way, or the pilot's throttle above the deadzone in LOITER."""
+        if self._takeoff_down_m is not None:
+            return True
+        return self.mode == _LOITER and self._pilot_climb_rate_m_s() > 0.0
 
     def _update(self, dt_s: float, now_s: float, accel_ned_m_s2: Vec3, out: list[Outgoing]) -> None:
         pv = self._param_values()
         mode, armed, land = self.mode, self.armed, self._land
         ground = self._ground_handling()
-        in_delay = armed and now_s - self._arm_time_s < ARMING_DELAY_S
+        in_delay = armed and now_s - self._arm_time_s < self.config.arming_delay_s
         self._guided_bit = (
             mode == _LAND
+            or mode == _LOITER
             or (mode == _GUIDED_NOGPS and (not armed or ground))
             or (mode == _GUIDED and (self._setpoint is None or not armed or ground))
         )
@@ -400,10 +464,12 @@ class ArduPilotFlavour(Flavour):
                 self._spool = _THROTTLE_UNLIMITED
                 self.climb.reset(0.0)
 
+        self._update_voltage_compensation(dt_s, pv)
         spooled_up = self._spool == _THROTTLE_UNLIMITED
         if spooled_up:
             demand, reported = self._demand(dt_s, now_s, pv)
-            self._fly(dt_s, demand, 1.0)
+            comp = self._volt_comp
+            self._fly(dt_s, demand, 1.0, comp.lift_max, comp.v_filt)
             self._throttle_applied = reported
         else:
             pwm_min, pwm_max = pv["MOT_PWM_MIN"], pv["MOT_PWM_MAX"]
@@ -434,22 +500,125 @@ class ArduPilotFlavour(Flavour):
                 high = pv["LAND_SPEED_HIGH"]
                 speed = (high if high > 0.0 else pv["WPNAV_SPEED_DN"]) / 100.0
             throttle = self.climb.update(dt_s, -speed, vd, hover)
-            return self._attitude_demand_level(angle_boost(throttle, q_body)), throttle
+            return self._attitude_demand_level(self._boost(throttle, pv)), throttle
         if mode == _STABILIZE:
             return self._attitude_demand_level(0.0), 0.0
+        if self._position_control():
+            return self._position_demand(dt_s, pv)
         sp = self._setpoint
         timed_out = now_s - self._guided_update_s > pv["GUID_TIMEOUT"]
         if mode == _ALT_HOLD or sp is None or timed_out:
             if not self._fallback.active:
                 self._fallback.start(self.attitude.target_q_wxyz, down, self._throttle_applied, hover)
                 self._use_thrust = False
-            demand = self._fallback.update(dt_s, down, vd, hover, q_body)
+            demand = self._fallback.update(dt_s, down, vd, hover, q_body, boost=pv["ATC_ANGLE_BOOST"] != 0.0)
             return demand, demand.throttle
         if self._use_thrust:
             throttle = max(sp.thrust, 0.0)
         else:
             throttle = self.climb.update(dt_s, self.climb_rate_from_thrust(sp.thrust), vd, hover)
-        return new_attitude_demand(sp.q_wxyz, sp.body_rates_frd_rad_s, angle_boost(throttle, q_body)), throttle
+        return new_attitude_demand(sp.q_wxyz, sp.body_rates_frd_rad_s, self._boost(throttle, pv)), throttle
+
+    def _boost(self, throttle: float, pv: Mapping[str, float]) -> float:
+        """set_throttle_out(throttle, apply_angle_boost=true): get_throttle_boosted when ATC_ANGLE_BOOST is 1.
+
+        ArduPilot 4.7 applies it the same way on both paths, GUIDED's attitude-with-thrust
+        (ModeGuided::angle_control_run -> set_throttle_out(thrust, true, PILOT_THR_FILT)) and the z controller
+        (AC_PosControl::update_U_controller -> set_throttle_out(thr, true, 2 Hz)): boost factor
+        1 / clamp(cos(_thrust_angle_rad), 0.1, 1) and inverted factor clamp(10 cos_roll cos_pitch, 0, 1), both
+        from the vehicle's CURRENT attitude (thrust_vector_rotation_angles sets _thrust_angle_rad to the body
+        thrust vector's lean, "the current lean angle"), not the target's. The paths differ only in the motors'
+        throttle filter (PILOT_THR_FILT 0 = none, against 2 Hz), which is not emulated."""
+        if pv["ATC_ANGLE_BOOST"] == 0.0:
+            return throttle
+        return angle_boost(throttle, self._att.q_wxyz)
+
+    def _position_demand(self, dt_s: float, pv: Mapping[str, float]) -> tuple[AttitudeDemand, float]:
+        """LOITER / GUIDED position hold and NAV_TAKEOFF: NE hold, altitude target, pilot climb (LOITER)."""
+        pos = self._pos
+        (n, e, down), (vn, ve, vd) = pos.pos_ned_m, pos.vel_ned_m_s
+        hover = pv["MOT_THST_HOVER"]
+        accel_z = pv["WPNAV_ACCEL_Z"] / 100.0
+        up_max, dn_max = pv["WPNAV_SPEED_UP"] / 100.0, pv["WPNAV_SPEED_DN"] / 100.0
+        landed = self._land.landed
+        if self._takeoff_down_m is not None:
+            target = self._takeoff_down_m
+            up_max = self._takeoff_speed_m_s
+            if abs(down - target) < TAKEOFF_DONE_M:
+                self._takeoff_down_m = None  # complete: hold the takeoff altitude
+            self._alt_target_down_m = target
+            feed = 0.0
+        else:
+            feed = self._pilot_climb_rate_m_s() if self.mode == _LOITER else 0.0
+            if landed:
+                self._alt_target_down_m = down  # the target follows the vehicle until it lifts off
+            self._alt_target_down_m -= feed * dt_s
+        rate = feed + sqrt_controller(down - self._alt_target_down_m, pv["PSC_POSZ_P"], accel_z, dt_s)
+        rate = min(max(rate, -dn_max), up_max)
+        throttle = self.climb.update(dt_s, rate, vd, hover)
+        if landed:
+            self._hold.reset((n, e))  # no lean on the ground
+            roll = pitch = 0.0
+        else:
+            gains = PositionHoldGains(
+                pv["PSC_POSXY_P"],
+                pv["PSC_VELXY_P"],
+                pv["PSC_VELXY_I"],
+                10.0,
+                pv["WPNAV_SPEED"] / 100.0,
+                pv["WPNAV_ACCEL"] / 100.0,
+            )
+            lean_max = math.radians(pv["ANGLE_MAX"] / 100.0) * 2.0 / 3.0  # LOIT_ANG_MAX 0: 2/3 of ANGLE_MAX
+            roll, pitch = self._hold.update(dt_s, gains, (n, e), (vn, ve), self._hold_yaw_rad, lean_max)
+        q = quat_from_euler((roll, pitch, self._hold_yaw_rad))
+        return new_attitude_demand(q, None, self._boost(throttle, pv)), throttle
+
+    def _start_position_hold(self) -> None:
+        """Entering LOITER or GUIDED: hold where the vehicle is, at the current target yaw."""
+        n, e, down = self._pos.pos_ned_m
+        self._hold.reset((n, e))
+        self._alt_target_down_m = down
+        self._hold_yaw_rad = yaw_of(self.attitude.target_q_wxyz)
+        self._takeoff_down_m = None
+        if self._spool == _THROTTLE_UNLIMITED:
+            self.climb.reset(self._throttle_applied - self._hover_throttle())
+
+    def _pilot_climb_rate_m_s(self) -> float:
+        """Copter::get_pilot_desired_climb_rate from the RC_CHANNELS_OVERRIDE throttle (0 without RC)."""
+        rc = self._rc_throttle
+        pv = self._param_values()
+        timeout = pv["RC_OVERRIDE_TIME"]
+        if rc is None or (timeout >= 0.0 and self._now_us / 1e6 - rc[1] > timeout):
+            return 0.0
+        lo, hi = pv["RC3_MIN"], pv["RC3_MAX"]
+        control = min(max((rc[0] - lo) / (hi - lo) * 1000.0, 0.0), 1000.0) if hi > lo else 500.0
+        mid, dz = 500.0, min(max(pv["THR_DZ"], 0.0), 400.0)
+        top, bottom = mid + dz, mid - dz
+        speed_up = pv["PILOT_SPEED_UP"] / 100.0
+        speed_dn = (pv["PILOT_SPEED_DN"] or pv["PILOT_SPEED_UP"]) / 100.0
+        if control < bottom:
+            return speed_dn * (control - bottom) / bottom
+        if control > top:
+            return speed_up * (control - top) / (1000.0 - top)
+        return 0.0
+
+    def _rc_override(self, msg: MAVLinkMessage) -> None:
+        """The throttle channel (3) of RC_CHANNELS_OVERRIDE: a pilot's stick. 0 releases it, 65535 leaves it."""
+        pwm = int(msg.chan3_raw)
+        if pwm == RC_IGNORE:
+            return
+        self._rc_throttle = None if pwm == RC_RELEASE else (pwm, self._now_us / 1e6)
+        if self.armed and self.mode == _LOITER and self._pilot_climb_rate_m_s() > 0.0:
+            self._auto_armed = True  # a pilot raising the throttle sets auto_armed (Copter's auto_armed logic)
+
+    def _update_voltage_compensation(self, dt_s: float, pv: Mapping[str, float]) -> None:
+        """The battery monitor's resting voltage and the motors' lift_max (update_lift_max_from_batt_voltage)."""
+        self._batt_read_s += dt_s
+        if self._batt_read_s >= BATT_READ_PERIOD_S - 1e-9:  # AP_BattMonitor::read runs at 10 Hz
+            self._resting.update(self._battery.voltage_v, self._battery_current_a(), self._batt_read_s)
+            self._batt_read_s = 0.0
+        resting = self._resting.resting_v
+        self._volt_comp.update(resting, pv["MOT_BAT_VOLT_MAX"], pv["MOT_BAT_VOLT_MIN"], pv["MOT_THST_EXPO"], dt_s)
 
     def _auto_disarm(self, dt_s: float, out: list[Outgoing], delay: float) -> None:
         """DISARM_DELAY (`delay`, s) after landing with the motors armed."""
@@ -478,12 +647,13 @@ class ArduPilotFlavour(Flavour):
             self._banner_next += 1
         if not self._ready and now_s + 1e-9 >= BOOT_READY_S:
             self._ready = True
-        if not self._origin_set and now_s + 1e-9 >= self.config.position_source_delay_s:
+        if not self._origin_set and self.config.position_source and now_s + 1e-9 >= self.config.position_source_delay_s:
             self._set_origin(out)
             out.append(Outgoing(statustext(6, ORIGIN_TEXTS[0]), 1, None))
             out.append(Outgoing(statustext(6, f"Field Elevation Set: {round(self.config.home_alt_m)}m"), 1, None))
             out.extend(Outgoing(statustext(6, t), 1, None) for t in ORIGIN_TEXTS[1:])
-        self._booted = self._banner_next >= len(BOOT_BANNER) and self._ready and self._origin_set
+        origin_done = self._origin_set or not self.config.position_source
+        self._booted = self._banner_next >= len(BOOT_BANNER) and self._ready and origin_done
 
     def _timers(self, now_s: float, out: list[Outgoing]) -> None:
         """The TIMESYNC every 10 s and the statistics parameters every 30 s."""

@@ -138,7 +138,11 @@ def level_attitude_demand(target_q_wxyz: Quat, throttle: float) -> AttitudeDeman
 
 
 def angle_boost(throttle: float, q_body_wxyz: Quat) -> float:
-    """ArduPilot's get_throttle_boosted: throttle / cos(tilt), faded to 0 when nearly inverted."""
+    """ArduPilot's get_throttle_boosted: throttle * clamp(10 cos_tilt, 0, 1) / clamp(cos_tilt, 0.1, 1).
+
+    cos_tilt is the cosine of the BODY's lean (its thrust vector from vertical, = cos_roll cos_pitch): ArduPilot
+    takes the inverted factor from the AHRS attitude and the boost factor from _thrust_angle_rad, which
+    thrust_vector_rotation_angles sets to the current (body) lean, not the target's; so both are the body's."""
     # up = quat_rotate(q_body_wxyz, (0, 0, -1)), only its z component, inlined operation for operation
     w, x, y, z = q_body_wxyz
     tx = 2.0 * (y * -1.0 - z * 0.0)
@@ -178,9 +182,16 @@ class LevelHoldFallback:
         return self._hold_down_m
 
     def update(
-        self, dt_s: float, pos_down_m: float, vel_down_m_s: float, hover_throttle: float, q_body_wxyz: Quat
+        self,
+        dt_s: float,
+        pos_down_m: float,
+        vel_down_m_s: float,
+        hover_throttle: float,
+        q_body_wxyz: Quat,
+        boost: bool = True,
     ) -> AttitudeDemand:
-        """The attitude demand for this step: level, zero rates, throttle from the altitude hold."""
+        """The attitude demand for this step: level, zero rates, throttle from the altitude hold; `boost`
+        False leaves the angle boost out whatever the params say (ArduPilot's ATC_ANGLE_BOOST = 0)."""
         if not self.active:
             raise RuntimeError("LevelHoldFallback.update called before start()")
         _check_finite("LevelHoldFallback.update", pos_down_m=pos_down_m)
@@ -189,6 +200,6 @@ class LevelHoldFallback:
         rate = sqrt_controller(up_error, p.posz_p, p.accel_z_max, dt_s)
         rate = max(-p.climb_rate_max, min(p.climb_rate_max, rate))
         throttle = self._climb.update(dt_s, rate, vel_down_m_s, hover_throttle)
-        if p.angle_boost:
+        if p.angle_boost and boost:
             throttle = min(p.throttle_max, angle_boost(throttle, q_body_wxyz))
         return AttitudeDemand(self._level_q, (0.0, 0.0, 0.0), throttle)

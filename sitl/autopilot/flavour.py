@@ -36,6 +36,7 @@ from sitl.autopilot.params import MavParamType, ParamTable, ParamValue, decode_b
 from sitl.autopilot.streams import StreamScheduler
 from sitl.autopilot.truth import GroundTruthPublisher, LoadCellPublisher
 from sitl.autopilot.types import AttitudeDemand, AxisDemands, MixerOutput
+from sitl.physics.battery import Battery, BatteryParams
 from sitl.physics.types import AttitudeSample, LoadCellSample, PositionSample, Quat, Vec3, WorldState
 
 MAVLinkMessage = mavlink.MAVLink_message
@@ -92,7 +93,15 @@ class AttitudeController(Protocol):
 
 
 class Mixer(Protocol):
-    def mix(self, demands: AxisDemands, armed: bool, spool: float) -> MixerOutput: ...
+    def mix(
+        self,
+        demands: AxisDemands,
+        armed: bool,
+        spool: float,
+        throttle_avg_max: float | None = None,
+        lift_max: float = 1.0,
+        v_filt: float = 1.0,
+    ) -> MixerOutput: ...
 
 
 class ClimbController(Protocol):
@@ -139,9 +148,16 @@ class FlavourConfig:
     arming_settle_s: float = param(
         15.0, unit="s", min=0.0, max=600.0, doc="arming refused before this sim time after boot (sensors settling)"
     )
+    arming_delay_s: float = param(
+        2.0, unit="s", min=0.0, max=10.0, doc="motors held at MOT_PWM_MIN after arming (Copter's ARMING_DELAY_SEC)"
+    )
     position_source_delay_s: float = param(
         5.0, unit="s", min=0.0, max=600.0, doc="sim time after boot when the position source (EKF origin) is up"
     )
+    # False: no position source ever (no GPS, no external navigation): the EKF origin is never set, a
+    # LOCAL_POSITION_NED / GLOBAL_POSITION_INT interval is ACCEPTED but the message is never sent, and the
+    # position modes (GUIDED, LOITER) cannot be armed in or entered while armed; as real ArduPilot without one
+    position_source: bool = True
     home_lat_deg: float = param(-35.3632610, unit="deg", min=-90.0, max=90.0, doc="EKF origin latitude")
     home_lon_deg: float = param(149.1652299, unit="deg", min=-180.0, max=180.0, doc="EKF origin longitude")
     home_alt_m: float = param(584.09, unit="m", min=-500.0, max=9000.0, doc="EKF origin altitude AMSL")
@@ -151,6 +167,7 @@ class FlavourConfig:
     battery_current_at_full_a: float = param(
         76.2, unit="A", min=0.0, max=500.0, doc="battery current at all motors' full thrust (linear in thrust)"
     )
+    battery: BatteryParams = dataclasses.field(default_factory=BatteryParams)  # sag off by default
     ground_truth_component: int = param(25, unit="-", min=2, max=255, doc="component id of the truth rig")
     ground_truth_rate_hz: float = param(100.0, unit="Hz", min=1.0, max=1000.0, doc="CFORCE/CPEN/CFN/CSLIP rate")
     load_cell_component: int = param(158, unit="-", min=2, max=255, doc="component id of the load-cell board")
@@ -163,6 +180,10 @@ class FlavourConfig:
             )
         if not isinstance(self.arm_servo, ArmServoMap):
             raise ValueError("FlavourConfig.arm_servo must be an ArmServoMap")
+        if not isinstance(self.battery, BatteryParams):
+            raise ValueError("FlavourConfig.battery must be a BatteryParams")
+        if not isinstance(self.position_source, bool):
+            raise ValueError(f"FlavourConfig.position_source = {self.position_source!r} must be true or false")
         values = self.param_values
         if isinstance(values, Mapping):
             values = tuple(sorted(values.items()))
@@ -301,6 +322,7 @@ class Flavour:
         mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN: "_msg_gps_global_origin",
         mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION: "_msg_autopilot_version",
         mavlink.MAVLINK_MSG_ID_ALTITUDE: "_msg_altitude",
+        mavlink.MAVLINK_MSG_ID_BATTERY_STATUS: "_msg_battery_status",
     }
     PARAM_SEND_PER_TICK = 1  # PARAM_REQUEST_LIST answers paced at one PARAM_VALUE per tick (1 kHz)
 
@@ -336,7 +358,7 @@ class Flavour:
         self._throttle_applied = 0.0  # what ATTITUDE_TARGET.thrust reports (0 until spooled up)
         self._mixer_output: MixerOutput | None = None
         self._servo_pwm: dict[int, int] = {n: 0 for n in range(5, 17)}
-        self._charge_used_mah = 0.0
+        self._battery = Battery(config.battery)
         self._origin_set = False
         self._home_ned_m: Vec3 = (0.0, 0.0, 0.0)
         self._att: AttitudeSample = AttitudeSample(0.0, (1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
@@ -399,6 +421,9 @@ class Flavour:
             return [] if pv is None else [Outgoing(self._param_value(pv, by_name=msg.param_index < 0), 1, link)]
         if t == "PARAM_SET":
             return self._param_set(msg)
+        if t == "RC_CHANNELS_OVERRIDE":
+            self._rc_override(msg)
+            return []
         if t == "TIMESYNC":
             if msg.tc1 == 0:
                 return [Outgoing(mavlink.MAVLink_timesync_message(self._now_us * 1000, msg.ts1), 1, link)]
@@ -614,6 +639,9 @@ class Flavour:
     def _param_changed(self, name: str) -> None:
         """Hook: a parameter was set over MAVLink."""
 
+    def _rc_override(self, msg: MAVLinkMessage) -> None:
+        """Hook: an RC_CHANNELS_OVERRIDE addressed to this system (ignored unless the flavour reads RC)."""
+
     def _announce_param(self, name: str) -> Outgoing:
         pv = self.params.by_name(name)
         if pv is None:
@@ -639,8 +667,15 @@ class Flavour:
         raise NotImplementedError
 
     def _update_battery(self, dt_s: float) -> None:
-        if self.armed:  # else the current is 0 (and adding 0.0 changes nothing)
-            self._charge_used_mah += self._battery_current_a() * dt_s / 3.6
+        self._battery.step(self._battery_current_a(), dt_s)
+
+    @property
+    def _charge_used_mah(self) -> float:
+        return self._battery.charge_used_ah * 1000.0
+
+    def _battery_remaining_pct(self) -> int:
+        capacity = self._battery_capacity_mah()
+        return 100 if capacity <= 0 else max(0, min(100, round(100.0 * (1.0 - self._charge_used_mah / capacity))))
 
     def _battery_current_a(self) -> float:
         if not self.armed:
@@ -665,10 +700,16 @@ class Flavour:
         """Level at the current target yaw, zero rates."""
         return level_attitude_demand(self.attitude.target_q_wxyz, throttle)
 
-    def _fly(self, dt_s: float, demand: AttitudeDemand, spool: float) -> None:
-        """Run the attitude controller and the mixer (motors spooled up or spooling)."""
+    def _fly(
+        self, dt_s: float, demand: AttitudeDemand, spool: float, lift_max: float = 1.0, v_filt: float = 1.0
+    ) -> None:
+        """Run the attitude controller and the mixer (motors spooled up or spooling); lift_max and v_filt: the
+        battery voltage compensation (`sitl.autopilot.voltage`, 1 = none)."""
         axes = self.attitude.update(max(dt_s, 1e-6), demand, self._att)
-        output = self.mixer.mix(axes, True, spool)
+        if lift_max == 1.0 and v_filt == 1.0:
+            output = self.mixer.mix(axes, True, spool)
+        else:
+            output = self.mixer.mix(axes, True, spool, lift_max=lift_max, v_filt=v_filt)
         self.attitude.note_mixer_limits(output)
         self._motor_pwm = output.pwm_us
         self._motor_fraction = output.thrust_fraction
@@ -695,11 +736,28 @@ class Flavour:
 
     def _msg_sys_status(self) -> MAVLinkMessage:
         present, enabled, health = self._sys_status_sensors()
-        capacity = self._battery_capacity_mah()
-        remaining = 100 if capacity <= 0 else max(0, min(100, round(100.0 * (1.0 - self._charge_used_mah / capacity))))
         current_ca = round(self._battery_current_a() * 100.0)
+        voltage_mv = round(self._battery.voltage_v * 1000.0)
+        remaining = self._battery_remaining_pct()
         return mavlink.MAVLink_sys_status_message(
-            present, enabled, health, 0, 12600, current_ca, remaining, 0, 0, 0, 0, 0, 0, 0, 0, 0
+            present, enabled, health, 0, voltage_mv, current_ca, remaining, 0, 0, 0, 0, 0, 0, 0, 0, 0
+        )
+
+    def _msg_battery_status(self) -> MAVLinkMessage:
+        """BATTERY_STATUS of battery 0: the pack voltage in the first cell slot (one cell field per pack, as
+        ArduPilot's analog monitor reports it), current in cA, consumed charge in mAh."""
+        voltage_mv = min(round(self._battery.voltage_v * 1000.0), 65534)
+        cells = [voltage_mv] + [65535] * 9
+        return mavlink.MAVLink_battery_status_message(
+            0,
+            mavlink.MAV_BATTERY_FUNCTION_UNKNOWN,
+            mavlink.MAV_BATTERY_TYPE_LIPO,
+            32767,
+            cells,
+            round(self._battery_current_a() * 100.0),
+            round(self._charge_used_mah),
+            -1,
+            self._battery_remaining_pct(),
         )
 
     def _msg_system_time(self) -> MAVLinkMessage:

@@ -111,6 +111,19 @@ class QuadXMixer:
         p = self.params
         return p.pwm_min + (p.pwm_max - p.pwm_min) * actuator
 
+    def _compensated_output(
+        self, mixed: tuple[float, float, float, float], lift_max: float, v_filt: float, limits: tuple[bool, ...]
+    ) -> MixerOutput:
+        """thrust_to_actuator with the voltage scaling: thrust = lift_max * mixed, x = curve^-1(thrust) / v_filt."""
+        p = self.params
+        thrust = tuple(lift_max * f for f in mixed)
+        span = p.spin_max - p.spin_min
+        pwm = tuple(
+            self.actuator_to_pwm(p.spin_min + span * min(inverse_thrust_curve(t, p.thst_expo) / v_filt, 1.0))
+            for t in thrust
+        )
+        return new_mixer_output(pwm, thrust, *limits)
+
     def idle(self, spin_up_ratio: float) -> MixerOutput:
         """Armed but not spooled: every motor at spin_up_ratio * MOT_SPIN_ARM (0 gives MOT_PWM_MIN)."""
         if not math.isfinite(spin_up_ratio) or not 0.0 <= spin_up_ratio <= 1.0:
@@ -120,7 +133,13 @@ class QuadXMixer:
         return MixerOutput((pwm, pwm, pwm, pwm), (0.0, 0.0, 0.0, 0.0), True, True, True, True)
 
     def mix(
-        self, demands: AxisDemands, armed: bool, spool: float, throttle_avg_max: float | None = None
+        self,
+        demands: AxisDemands,
+        armed: bool,
+        spool: float,
+        throttle_avg_max: float | None = None,
+        lift_max: float = 1.0,
+        v_filt: float = 1.0,
     ) -> MixerOutput:
         """Mix normalized demands into PWMs.
 
@@ -128,6 +147,9 @@ class QuadXMixer:
         False gives MOT_PWM_MIN on every motor; spool: 0..1, see the module docstring;
         throttle_avg_max: how far ArduPilot may raise the collective above the demand to keep
         attitude control (its `_throttle_avg_max`, 0..1); None = 1, attitude always wins.
+        lift_max, v_filt: ArduPilot's battery voltage compensation (`sitl.autopilot.voltage`): the demands
+        are mixed scaled by 1 / lift_max (get_compensation_gain), each motor's thrust is lift_max times its
+        mixed value and its linearised command is divided by v_filt; 1 and 1 = no compensation.
         Non-finite demands raise ValueError (the caller must never send them to motors).
         """
         isfinite = math.isfinite
@@ -151,6 +173,15 @@ class QuadXMixer:
         pitch = -1.0 if pitch < -1.0 else 1.0 if pitch > 1.0 else pitch
         yaw = -1.0 if yaw < -1.0 else 1.0 if yaw > 1.0 else yaw
         throttle_max = spool  # ArduPilot's _throttle_thrust_max, ramped while spooling up
+        compensated = lift_max != 1.0 or v_filt != 1.0
+        if compensated:
+            if not (isfinite(lift_max) and isfinite(v_filt) and lift_max > 0.0 and v_filt > 0.0):
+                raise ValueError(f"QuadXMixer.mix: lift_max = {lift_max!r}, v_filt = {v_filt!r} must be positive")
+            gain = 1.0 / lift_max
+            roll, pitch, yaw = roll * gain, pitch * gain, yaw * gain
+            throttle, throttle_max = throttle * gain, spool * gain
+            if throttle_avg_max is not None:
+                throttle_avg_max *= gain
         lim_rp = lim_yaw = lim_lo = lim_hi = False
         if throttle <= 0.0:
             throttle, lim_lo = 0.0, True
@@ -242,6 +273,8 @@ class QuadXMixer:
         )
         if spool < 1.0:
             lim_rp = lim_yaw = lim_lo = lim_hi = True
+        if compensated:
+            return self._compensated_output(fractions, lift_max, v_filt, (lim_rp, lim_yaw, lim_lo, lim_hi))
         # thrust_to_pwm (inverse_thrust_curve -> actuator_to_pwm) on each motor, inlined
         expo = p.thst_expo
         spin_min = p.spin_min

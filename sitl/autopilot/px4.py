@@ -447,5 +447,5 @@ class Px4Flavour(Flavour):
             self._landed_timer_s = 0.0
 
     def _periodic(self, now_s: float, out: list[Outgoing]) -> None:
-        if not self._origin_set and now_s + 1e-9 >= self.config.position_source_delay_s:
+        if not self._origin_set and self.config.position_source and now_s + 1e-9 >= self.config.position_source_delay_s:
             self._set_origin(out)
