@@ -92,7 +92,7 @@ MSG_EXTENDED_SYS_STATE = 245
 MAV_LANDED_STATE_IN_AIR = 2
 MAV_RESULT_ACCEPTED = 0
 TRACKED_PHASES = frozenset(
-    {Phase.APPROACH, Phase.CONTACT, Phase.RAMP, Phase.HOLD, Phase.RELEASE, Phase.RETRACT, Phase.HOVER}
+    {Phase.TAKEOFF, Phase.APPROACH, Phase.CONTACT, Phase.RAMP, Phase.HOLD, Phase.RELEASE, Phase.RETRACT, Phase.HOVER}
 )
 
 EXIT_DONE = 0  # mission flown to the end (operator flow: the pilot took the vehicle back after the task)
@@ -100,6 +100,9 @@ EXIT_ABORTED = 3  # aborted (safety, operator, signal) or handed over to the aut
 EXIT_FAILED = 4  # refused before flying (preflight, arming) or ended without a safe state
 EXIT_LINK_LOST = 5  # the autopilot fell silent: the companion gave up; the autopilot's failsafe has the vehicle
 ARM_RETRY_FIRST_S, ARM_RETRY_MAX_S = 1.0, 8.0  # back-off between refused arming attempts (doubling)
+# take-off on the ground: thrust / weight from 0.4 rising 0.25 a second (lift-off ~2.4 s in, just after ArduPilot's
+# ~2 s spool-up; a vehicle off its thrust model lifts a little earlier or later) up to 1.25 (0.25 g to climb on)
+LIFTOFF_THRUST_START, LIFTOFF_THRUST_RATE_1_S, LIFTOFF_THRUST_MAX = 0.4, 0.25, 1.25
 FREE_BIAS_TIME_CONSTANT_S = 1.0  # the force estimate's free-flight bias, tracked until contact (app._unbias)
 SIGNAL_EXIT_S = 4.0  # wall time from the first SIGINT / SIGTERM in flight to the exit (the bound: 5 s)
 
@@ -518,7 +521,8 @@ class CompanionApp:
         streaming = self._last_setpoint_s is not None
         gap_s = now - self._last_setpoint_s if self._last_setpoint_s is not None else 0.0
         out_prev = self._last_output
-        # tracking is judged where it matters, near the target (take-off, transits and the return may lag)
+        # tracking is judged where it matters: the take-off (from lift-off) and near the target (transits and the return
+        # may lag)
         if out_prev is not None and phase in TRACKED_PHASES:
             pos_err = math.sqrt(sum(e * e for e in out_prev.position_error_m))
         verdict = self.supervisor.step(
@@ -606,6 +610,16 @@ class CompanionApp:
             thrust_n = out.thrust_n
             q = frames.mission_attitude_to_frd_quat(out.euler_rad, self.azimuth)
             rates = frames.mission_rates_to_frd(out.body_rates_ff_rad_s) if c.control.attitude_feedforward else None
+        elif mo.liftoff_s is not None:
+            # take-off, still on the ground: an open-loop thrust ramp, level at the current yaw, until the vehicle
+            # leaves the ground (the mission then starts the climb's reference); the autopilot holds the motors
+            # at their minimum through its spool-up meanwhile, and no integrator runs
+            thrust_n = c.vehicle.weight_n * min(
+                LIFTOFF_THRUST_MAX, LIFTOFF_THRUST_START + LIFTOFF_THRUST_RATE_1_S * mo.liftoff_s
+            )
+            yaw = 0.0 if att is None or not math.isfinite(att.value.yaw_rad) else att.value.yaw_rad
+            q = frames.quat_from_euler((0.0, 0.0, yaw))
+            rates = None
         elif mo.phase in FLYING_PHASES and mo.phase != Phase.LAND:
             # no valid state in flight: level at the current yaw with the thrust that holds the weight; the
             # supervisor has (or is about to have) called the abort; the autopilot's own timeout is the last line

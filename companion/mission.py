@@ -48,6 +48,7 @@ from companion.control.params import param, validate
 # a wait's wall-time bound is this many times its vehicle-time bound (a lockstep simulation may run slower than
 # real time; the wall bound exists for when vehicle time stops, not to race it)
 WALL_TIMEOUT_FACTOR = 2.0
+LIFTOFF_HEIGHT_M = 0.03  # above the take-off point: off the ground (well above the position noise)
 NOTICE_PERIOD_S = 10.0  # a wait says what it waits for this often
 HANDOVER_NOTICE_PERIOD_S = 60.0  # the operator flow's wait for the pilot's hand-over may last hours: less often
 
@@ -140,6 +141,9 @@ class MissionParams:
     hover_after_s: float = param(2.0, unit="s", min=0.0, max=600.0, doc="hover at standoff after retracting")
     takeoff: bool = True  # the companion arms and takes off (rehearsal); False: an operator does
     land_after: bool = True  # land at the end (else hover until stopped)
+    liftoff_timeout_s: float = param(
+        10.0, unit="s", min=2.0, max=60.0, doc="take-off: not off the ground by then: hand over to the autopilot's land"
+    )
     takeoff_height_m: float = param(
         0.0, unit="m", min=-5.0, max=20.0, doc="climb to the standoff height plus this before the transit"
     )
@@ -273,6 +277,9 @@ class MissionOutput:
     force_ref_n: float  # the profile's force (0 out of contact)
     message: str | None  # why the phase changed, on the cycle it changed (or a notice to log once)
     stream: bool = False  # the companion owns the vehicle: send this cycle's setpoint (see the module docstring)
+    # take-off, still on the ground: seconds since the take-off began (the app ramps the thrust up open loop, no
+    # closed-loop reference yet: the climb starts at lift-off, so nothing winds up while the motors spool up)
+    liftoff_s: float | None = None
 
 
 def _quintic(x: float) -> tuple[float, float, float]:
@@ -353,6 +360,9 @@ class Mission:
         self._link_was_up = False
         self._notices = 0
         self._far_force_noted = False
+        self._lifted = False
+        self._top_m: Vec3 | None = None
+        self._t_s: float | None = None
 
     # ---- helpers -------------------------------------------------------------------------------------
 
@@ -442,7 +452,11 @@ class Mission:
         # owned: flying, or in the take-off flow from the moment the companion asked for the attitude mode itself
         # (PX4 needs the stream before OFFBOARD; on the ground, disarmed, it holds level with zero thrust)
         stream = ph in FLYING_PHASES or (ph == Phase.ARM and self.params.takeoff and self._action_sent)
-        return MissionOutput(ph, ref, arm, action, self._force_ref_n, msg, stream)
+        # vehicle time: the ramp is physics (the motors' spool-up runs on the autopilot's clock)
+        liftoff = (
+            self._elapsed(self._t_s) if ph == Phase.TAKEOFF and not self._lifted and self._t_s is not None else None
+        )
+        return MissionOutput(ph, ref, arm, action, self._force_ref_n, msg, stream, liftoff)
 
     def _hand_over(self, inp: MissionInputs, why: str) -> MissionOutput:
         """The autopilot or the pilot owns the vehicle now: stop flying it (PILOT)."""
@@ -526,7 +540,7 @@ class Mission:
         self._scale = inp.force_scale
         if inp.wall_s is not None and not math.isfinite(inp.wall_s):
             raise ValueError(f"MissionInputs.wall_s = {inp.wall_s!r} must be finite or None")
-        self._wall_s = inp.wall_s
+        self._wall_s, self._t_s = inp.wall_s, t
         if self.phase_since_s is None:
             self.phase_since_s = t
         if self._phase_since_wall_s is None:
@@ -610,9 +624,9 @@ class Mission:
                 assert inp.pos_m is not None
                 self._home_m = inp.pos_m
                 so = self._standoff()
-                top = (inp.pos_m[0], inp.pos_m[1], so[2] + p.takeoff_height_m)
-                self._move(inp, top, p.transit_speed_m_s)
-                return self._out(self._follow(t), self._stow, None, "armed in attitude mode: taking off")
+                self._top_m = (inp.pos_m[0], inp.pos_m[1], so[2] + p.takeoff_height_m)
+                self._lifted, self._segment = False, None
+                return self._out(None, self._stow, None, "armed in attitude mode: taking off")
             if not p.takeoff and ready and inp.airborne:
                 self._enter(Phase.CALIBRATE, t)
                 assert inp.pos_m is not None
@@ -645,6 +659,21 @@ class Mission:
             return self._start_abort(inp, f"no valid position ({ph.value})")
 
         if ph == Phase.TAKEOFF:
+            assert self._home_m is not None and self._top_m is not None
+            if not self._lifted:
+                # the autopilot holds the motors at their minimum for its spool-up (ArduPilot ~2 s after arming):
+                # the climb's reference starts only once the vehicle has left the ground
+                if inp.pos_m[2] - self._home_m[2] >= LIFTOFF_HEIGHT_M:
+                    self._lifted = True
+                    since = self._elapsed(t)
+                    self._move(inp, self._top_m, p.transit_speed_m_s)
+                    return self._out(
+                        self._follow(t), self._stow, None, f"lift-off {since:.1f} s after arming: climbing"
+                    )
+                if self._waited(t, p.liftoff_timeout_s):
+                    self.abort_cause = f"no lift-off within {p.liftoff_timeout_s:g} s"
+                    return self._handover_land(inp, self.abort_cause)
+                return self._out(None, self._stow, None, None)
             assert self._segment is not None
             if self._arrived(inp, self._segment.end_m):
                 self._enter(Phase.CALIBRATE, t)

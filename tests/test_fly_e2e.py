@@ -375,6 +375,24 @@ def test_default_flight_arms_with_command_400(default_flight: tuple[dict[str, An
     assert arms and arms[0]["fields"]["param1"] == 1.0
 
 
+def test_default_flight_takes_off_without_wind_up(default_flight: tuple[dict[str, Any], int, Path]) -> None:
+    """Issue 11, finding 3: the climb's reference starts at lift-off, after the autopilot's spool-up (the SITL holds
+    the motors at their minimum ~2 s after arming, as ArduPilot does). Before: lift-off at 1.7 m/s against a
+    planned 0.6 m/s peak, the z error -0.46 .. +0.41 m."""
+    _, _, out = default_flight
+    records, _ = _records(out / "flight.mcap")
+    phases = _topic(records, MISSION_PHASE)
+    takeoff = [c for c in _topic(records, CONTROL_CYCLE) if c["phase"] == "takeoff"]
+    ground = [c for c in takeoff if "position_error_m" not in c]  # open-loop thrust ramp, no reference yet
+    climb = [c for c in takeoff if "position_error_m" in c]
+    assert ground and climb and ground[-1]["t_vehicle_s"] < climb[0]["t_vehicle_s"]
+    assert ground[-1]["t_vehicle_s"] - ground[0]["t_vehicle_s"] >= 1.5  # it waited out the spool-up on the ground
+    transit = rehearse.build_configs(_rehearse_args(["--no-gcs"]), 1, 2)[1]["mission"].get("transit_speed_m_s", 0.6)
+    assert max(c["vel_m_s"][2] for c in climb) <= 1.3 * transit
+    assert max(abs(c["position_error_m"][2]) for c in climb) <= 0.15
+    assert any(p["phase"] == "takeoff" for p in phases)
+
+
 class _JsonDecoderFactory(DecoderFactory):
     def decoder_for(self, message_encoding: str, schema: Schema | None) -> Callable[[bytes], Any] | None:
         return json.loads if message_encoding == "json" else None

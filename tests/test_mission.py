@@ -128,6 +128,8 @@ class FakeVehicle:
             if inp.t_s - self._land_at_s >= self.disarm_after_land_s:
                 self.armed = False
         ref = out.reference
+        if out.liftoff_s is not None and out.liftoff_s >= 0.1 and self.pos is not None:
+            self.pos = (self.pos[0], self.pos[1], self.pos[2] + 0.05)  # the thrust ramp lifts it off
         if ref is not None:
             self.pos, self.vel = ref.pos_m, ref.vel_m_s
         if ref is not None and ref.in_contact:
@@ -178,12 +180,16 @@ def test_happy_path_visits_every_phase_in_order_with_one_arm_and_one_land():
     assert v.phases() == HAPPY_PATH
     actions = [(o.phase, o.action) for _, _, o in v.trace if o.action is not None]
     assert actions == [(Phase.ARM, Action.ARM), (Phase.LAND, Action.LAND)]
-    # a message on every phase change, and only there
+    # a message on every phase change, and only there (and the take-off's lift-off)
     prev = None
     for _, _, o in v.trace:
-        if prev is not None:
+        if prev is not None and not (o.message or "").startswith("lift-off"):
             assert (o.message is not None) == (o.phase != prev), (o.phase, o.message)
         prev = o.phase
+    takeoff = [o for _, _, o in v.rows(Phase.TAKEOFF)]
+    lift = next(i for i, o in enumerate(takeoff) if o.liftoff_s is None)
+    assert lift > 0 and all(o.reference is None and o.stream for o in takeoff[:lift])  # open-loop thrust ramp
+    assert takeoff[lift].message.startswith("lift-off") and takeoff[lift].reference is not None
     # the loop is force-controlled exactly in the contact phases, with the profile's force
     for _, _, o in v.trace:
         if o.reference is not None:
@@ -840,3 +846,17 @@ def test_the_take_off_flow_fails_when_not_armed_within_its_timeout():
     assert [o.message for _, _, o in v.trace if o.phase == Phase.ARM and o.message][1:] == [
         "waiting 10 s for arming and the attitude mode"
     ]
+
+
+def test_no_lift_off_hands_over_to_the_autopilots_land():
+    v = FakeVehicle(fast_params(liftoff_timeout_s=3.0), geometry(30.0))
+    v.run_to(Phase.TAKEOFF)
+    v.pos = HOME  # never leaves the ground (the FakeVehicle's lift is undone every cycle)
+    out = None
+    for _ in range(round(5.0 / DT)):
+        v.pos = HOME
+        out = v.step()
+        if out.phase != Phase.TAKEOFF:
+            break
+    assert out.phase == Phase.LAND and out.action == Action.LAND
+    assert v.mission.abort_cause == "no lift-off within 3 s"
