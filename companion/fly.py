@@ -14,7 +14,10 @@ from companion.config import ConfigError, load_config
 DESCRIPTION = (
     "Run the onboard companion: connect to the flight controller over MAVLink, fly the contact mission "
     "(approach, form and hold the force, release, retract) and log everything to MCAP. The config is validated "
-    "before anything is sent. Exit status: 0 mission done, 2 bad config, 3 aborted (safe), 4 failed."
+    "before anything is sent. Setpoints go out only while the companion owns the vehicle (its own take-off, or "
+    "a hand-over into GUIDED_NOGPS / OFFBOARD it saw); a mode change hands the vehicle back and never cuts thrust. "
+    "Exit status: 0 mission done (operator flow: the pilot took the vehicle back after the task), 2 bad config, "
+    "3 aborted or handed over (safe), 4 failed, 5 the autopilot fell silent (its failsafe has the vehicle)."
 )
 EXIT_CONFIG = 2
 EXIT_START = 4  # the hardware or the log could not be opened: nothing was flown
