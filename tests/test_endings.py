@@ -252,3 +252,92 @@ def test_a_busy_host_does_not_end_a_good_flight(tmp_path: Path) -> None:
     summary = json.loads(proc.stdout)
     assert summary["passed"], summary["failures"]
     assert summary["aborts"] == []
+
+
+# ---- the operator flow: a pilot takes off, hands over, takes back -------------------------------------------------
+
+GUIDED, LOITER, LAND, GUIDED_NOGPS = 4, 5, 9, 20
+MAV_CMD_DO_SET_MODE, MAV_CMD_NAV_TAKEOFF, MAV_CMD_COMPONENT_ARM_DISARM = 176, 22, 400
+MAV_CMD_SET_MESSAGE_INTERVAL = 511
+
+
+def _pilot_command(conn: Any, command: int, *params: float, timeout_s: float = 40.0) -> None:
+    """COMMAND_LONG to 1/1, re-sent until ACCEPTED (ArduPilot refuses arming in its first seconds after boot)."""
+    p = [*params, *([0.0] * (7 - len(params)))]
+    deadline = time.monotonic() + timeout_s
+    last = None
+    while time.monotonic() < deadline:
+        conn.mav.heartbeat_send(6, 8, 0, 0, 4)
+        conn.mav.command_long_send(1, 1, command, 0, *p)
+        ack = conn.recv_match(type="COMMAND_ACK", blocking=True, timeout=0.5)
+        if ack is not None and ack.command == command:
+            if ack.result == 0:
+                return
+            last = ack.result
+            time.sleep(0.5)
+    pytest.fail(f"command {command} {params} not accepted within {timeout_s} s (last result {last})")
+
+
+def _altitude_m(conn: Any, timeout_s: float = 5.0) -> float:
+    msg = conn.recv_match(type="LOCAL_POSITION_NED", blocking=True, timeout=timeout_s)
+    assert msg is not None, "no LOCAL_POSITION_NED at the ground station"
+    return -float(msg.z)
+
+
+def _climb_to(conn: Any, height_m: float, timeout_s: float, stick: bool) -> float:
+    """Until the vehicle is `height_m` above where it started (LOITER: the pilot's throttle stick up, then
+    centred); returns the height reached."""
+    ground = _altitude_m(conn)
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if stick:  # RC_CHANNELS_OVERRIDE on channel 3 (65535: channels left alone)
+            conn.mav.rc_channels_override_send(1, 1, 65535, 65535, 1800, 65535, 65535, 65535, 65535, 65535)
+        h = _altitude_m(conn) - ground
+        if h >= height_m:
+            if stick:
+                conn.mav.rc_channels_override_send(1, 1, 65535, 65535, 1500, 65535, 65535, 65535, 65535, 65535)
+            return h
+    pytest.fail(f"the vehicle did not climb {height_m} m within {timeout_s} s")
+
+
+@pytest.mark.parametrize(("takeoff_mode", "take_back_in"), [("guided", "hover"), ("loiter", "hold")])
+def test_the_operator_flow_ends_when_the_pilot_takes_back_control(
+    tmp_path: Path, takeoff_mode: str, take_back_in: str
+) -> None:
+    """Issue 11, findings 1 and 5: the pilot takes off (GUIDED with NAV_TAKEOFF, or LOITER on the throttle stick),
+    hands over (GUIDED_NOGPS), the companion flies its task, the pilot takes back control (LOITER) and lands.
+    Before the hand-over the companion sends nothing (its old idle stream held the vehicle at 0.09 m in GUIDED);
+    a take-back after the completed task ends with exit 0, one mid-hold with exit 3."""
+    extra = yaml.safe_dump({"mission": {"takeoff": False, "land_after": False}}, default_flow_style=True)
+    with _rig(tmp_path, "--companion-extra", extra) as rig:
+        gcs = rig.ground_station()
+        comp, log_path, text = rig.companion()
+        _wait_for_line(text, "phase arm", comp)
+        _pilot_command(gcs, MAV_CMD_SET_MESSAGE_INTERVAL, 32, 100_000)  # the pilot's own position stream
+        if takeoff_mode == "guided":
+            _pilot_command(gcs, MAV_CMD_DO_SET_MODE, 1, GUIDED)
+            _pilot_command(gcs, MAV_CMD_COMPONENT_ARM_DISARM, 1)
+            _pilot_command(gcs, MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 1.5)
+            assert _climb_to(gcs, 1.3, 60.0, stick=False) >= 1.3
+        else:
+            _pilot_command(gcs, MAV_CMD_DO_SET_MODE, 1, LOITER)
+            _pilot_command(gcs, MAV_CMD_COMPONENT_ARM_DISARM, 1)
+            assert _climb_to(gcs, 1.3, 60.0, stick=True) >= 1.3
+        time.sleep(1.0)
+        assert comp.poll() is None and "phase calibrate" not in text.read_text()  # it waits for the hand-over
+        _pilot_command(gcs, MAV_CMD_DO_SET_MODE, 1, GUIDED_NOGPS)
+        _wait_for_line(text, f"phase {take_back_in}", comp)
+        _pilot_command(gcs, MAV_CMD_DO_SET_MODE, 1, LOITER)
+        _wait_for_line(text, "phase pilot", comp, 30.0)
+        _pilot_command(gcs, MAV_CMD_DO_SET_MODE, 1, LAND)
+        code, _ = _exit_within(comp, time.monotonic(), FLIGHT_TIMEOUT_S)
+    assert code == (0 if take_back_in == "hover" else 3)
+    records, truncated = _records(log_path)
+    assert not truncated
+    names = [p["phase"] for p in _phases(records)]
+    assert names[-3:] == [take_back_in, "pilot", "done"], names
+    engaged = next(p for p in _phases(records) if p["phase"] == "calibrate")
+    sps = _setpoints(records)
+    assert sps and min(s["fields"]["time_boot_ms"] for s in sps) / 1e3 >= engaged["t_vehicle_s"] - 0.05
+    handed = next(p for p in _phases(records) if p["phase"] == "pilot")["t_vehicle_s"]
+    assert max(s["fields"]["time_boot_ms"] for s in sps) / 1e3 <= handed + 1e-6
