@@ -644,7 +644,9 @@ class CompanionApp:
         model = self.calibration.model if self.calibration is not None else self.thrust_model
         throttle_raw = model.throttle(thrust_n) if thrust_n > 0.0 else 0.0
         throttle = (
-            model.throttle_for_autopilot(thrust_n, cos_tilt, angle_boost=self.flavour == "ardupilot")
+            model.throttle_for_autopilot(
+                thrust_n, cos_tilt, angle_boost=bool(self.autopilot and self.autopilot.angle_boost)
+            )
             if thrust_n > 0.0
             else 0.0
         )

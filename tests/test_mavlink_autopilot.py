@@ -119,6 +119,11 @@ def test_ardupilot_preflight_refuses_without_thrust_option():
             # once set, it passes
             assert await link.param_set("GUID_OPTIONS", 9, mavlink.MAV_PARAM_TYPE_INT32) == 9.0
             await ap.preflight(link, tel)
+            # and reads the angle boost ArduPilot applies to the thrust (issue 11, finding 6)
+            assert ap.angle_boost is True  # ATC_ANGLE_BOOST defaults to 1
+            assert await link.param_set("ATC_ANGLE_BOOST", 0, mavlink.MAV_PARAM_TYPE_INT8) == 0.0
+            await ap.preflight(link, tel)
+            assert ap.angle_boost is False
 
     with sitl_process(sitl_args(port), startup_s=1.0):
         run(main())

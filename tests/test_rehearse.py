@@ -83,8 +83,11 @@ def test_default_rehearsal_holds_10_n_within_half_a_newton(tmp_path: Path) -> No
         # 15 % weaker motors: the least attitude authority at the low collective of a 30 deg slope (seeds 1-4:
         # 0.17-0.18 N, issue 4 notes)
         ("--thrust-error", "-0.15"),
+        # ArduPilot with ATC_ANGLE_BOOST = 0: the companion reads it at preflight and pre-compensates no boost
+        # (before, it always divided by the lean's cosine: 14 % too much thrust at the hold's 29 deg)
+        ("--sitl-extra", "{autopilot: {param_values: {ATC_ANGLE_BOOST: 0}}}"),
     ],
-    ids=["floor", "slope60", "wall", "px4", "thrust+15%", "thrust-15%"],
+    ids=["floor", "slope60", "wall", "px4", "thrust+15%", "thrust-15%", "no-angle-boost"],
 )
 def test_rehearsal_variants_hold_within_half_a_newton(tmp_path: Path, args: tuple[str, ...]) -> None:
     code, s = rehearse(tmp_path, *args)

@@ -150,6 +150,10 @@ class _Common:
 
     name = ""
 
+    # the autopilot multiplies SET_ATTITUDE_TARGET's thrust by its own angle boost (ArduPilot ATC_ANGLE_BOOST);
+    # set by preflight, read by the app's throttle mapping (ThrustModel.throttle_for_autopilot)
+    angle_boost = False
+
     def __init__(self, settings: FlavourSettings | None = None) -> None:
         self.settings = settings if settings is not None else FlavourSettings()
 
@@ -275,11 +279,16 @@ class ArduPilotCopter(_Common):
     name = ARDUPILOT
 
     async def preflight(self, link: MavlinkLink, telemetry: Telemetry) -> None:
-        """Read GUID_OPTIONS; PreflightError unless bit 3 (8) is set."""
+        """Read GUID_OPTIONS (PreflightError unless bit 3, 8, is set) and ATC_ANGLE_BOOST.
+
+        ATC_ANGLE_BOOST = 1 (ArduPilot's default): in GUIDED_NOGPS with thrust ArduPilot calls set_throttle_out
+        with the angle boost, get_throttle_boosted: throttle * clamp(10 cos, 0, 1) / clamp(cos, 0.1, 1) with cos
+        the body's lean (AC_AttitudeControl_Multi); the companion then sends the thrust divided back by that
+        factor, so what reaches the rotors is the thrust vector's magnitude. 0: ArduPilot applies none, and
+        neither does the companion."""
         s = self.settings
-        value = await link.param_read(
-            "GUID_OPTIONS", (int(s.target_system), int(s.target_component)), timeout_s=s.command_timeout_s
-        )
+        target = (int(s.target_system), int(s.target_component))
+        value = await link.param_read("GUID_OPTIONS", target, timeout_s=s.command_timeout_s)
         if value is None:
             raise PreflightError("GUID_OPTIONS could not be read (no PARAM_VALUE): cannot check the thrust option")
         options = int(value)
@@ -288,6 +297,10 @@ class ArduPilotCopter(_Common):
                 f"GUID_OPTIONS = {options}: bit 3 (8, SetAttitudeTarget_ThrustAsThrust) is not set, so ArduPilot "
                 f"reads SET_ATTITUDE_TARGET thrust as a climb rate; set GUID_OPTIONS = {options | 8}"
             )
+        boost = await link.param_read("ATC_ANGLE_BOOST", target, timeout_s=s.command_timeout_s)
+        if boost is None:
+            raise PreflightError("ATC_ANGLE_BOOST could not be read (no PARAM_VALUE): the thrust it boosts is unknown")
+        self.angle_boost = int(boost) != 0
 
     async def enter_attitude_mode(
         self, link: MavlinkLink, telemetry: Telemetry, setpoints_flowing: Callable[[], float]
