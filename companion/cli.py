@@ -54,6 +54,15 @@ def build_parser() -> argparse.ArgumentParser:
     )
     keygen.add_arguments(k)
     k.set_defaults(func=keygen.main)
+    from companion.review import command as review
+
+    v = sub.add_parser(
+        "review",
+        help="metrics, plots and a report of a flight log; --check gates on limits",
+        description=review.DESCRIPTION,
+    )
+    review.add_arguments(v)
+    v.set_defaults(func=review.main)
     b = sub.add_parser("bench", help="benchmarks that print figures", description=bench.DESCRIPTION)
     bench.add_arguments(b)
     return parser
