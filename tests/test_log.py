@@ -42,13 +42,18 @@ from companion.log import (
     read_metadata,
 )
 from companion.log import topics as T
+from companion.log.reader import read_raw
 from companion.log.topics import schema_errors
 from companion.log.writer import (
+    FORCE_ARROW_M_PER_N,
+    NED_IN_WORLD_Q_XYZW,
+    VehicleClock,
     _end_chunk_and_flush,
     encode_payload,
     foxglove_level,
     foxglove_time,
     mavlink_payload,
+    scene_update_payload,
     to_jsonable,
 )
 
@@ -129,9 +134,11 @@ def _write_every_topic(log: FlightLog) -> dict[str, dict[str, Any]]:
 
 
 def test_topic_set_and_schema_names():
-    assert set(TOPICS) == {T.MAVLINK_RX, T.MAVLINK_TX, T.EVENTS, T.TF, *APP_TOPICS}
+    assert set(TOPICS) == {T.MAVLINK_RX, T.MAVLINK_TX, T.EVENTS, T.TF, T.SCENE, *APP_TOPICS}
+    # Foxglove's well-known schema names, exactly (foxglove/schemas)
     assert TOPICS[T.EVENTS].schema_name == "foxglove.Log"
     assert TOPICS[T.TF].schema_name == "foxglove.FrameTransform"
+    assert TOPICS[T.SCENE].schema_name == "foxglove.SceneUpdate"
     assert TOPICS[T.MAVLINK_RX].schema_name == TOPICS[T.MAVLINK_TX].schema_name == "uam.MavlinkMessage"
     for topic in TOPICS.values():
         assert json.loads(topic.schema_json) == _thaw(topic.schema)
@@ -330,10 +337,10 @@ def test_non_finite_floats_become_null_in_the_file(tmp_path):
         log.frame_transform([math.nan, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0])
     records = list(read_log(path))
     assert records[0].payload == {"t_vehicle_s": None, "roll_rad": None, "v": [None, 1.0]}
-    assert records[1].payload["translation"] == {"x": None, "y": 0.0, "z": 0.0}
+    assert records[-1].payload["translation"] == {"x": None, "y": 0.0, "z": 0.0}  # after the world -> ned one
     with open(path, "rb") as f:
         raw = [message.data for _schema, _channel, message in make_reader(f).iter_messages()]
-    assert len(raw) == 2 and all(b"NaN" not in d and b"Infinity" not in d for d in raw)
+    assert len(raw) == 3 and all(b"NaN" not in d and b"Infinity" not in d for d in raw)
     assert all(json.loads(d, parse_constant=lambda c: pytest.fail(f"non-JSON constant {c}")) for d in raw)
 
 
@@ -386,6 +393,102 @@ def test_logging_handler_copies_records_to_events(tmp_path):
         (4, "force 14.2 N above limit", "uam.test.handler"),
     ]
     assert events[0]["file"].endswith("test_log.py") and events[0]["line"] > 0
+
+
+# --- the vehicle clock and the 3D scene ------------------------------------------------------------------------
+
+
+def test_vehicle_clock_anchors_at_the_first_sample_and_never_goes_back():
+    clock = VehicleClock()
+    assert clock.log_time_ns(None, T0_NS) == T0_NS  # before any vehicle time: wall time
+    assert clock.log_time_ns(5.0, T0_NS + 10) == T0_NS + 10  # the anchor
+    # lockstep: 54 s of vehicle time in 23 s of wall time span 54 s
+    assert clock.log_time_ns(59.0, T0_NS + 23_000_000_000) == T0_NS + 10 + 54_000_000_000
+    assert clock.log_time_ns(None, T0_NS + 24_000_000_000) == T0_NS + 10 + 54_000_000_000  # latest vehicle time
+    assert clock.log_time_ns(58.9995, T0_NS) == T0_NS + 10 + 54_000_000_000  # a jitter back: held
+    restarted = clock.log_time_ns(0.5, T0_NS)  # the autopilot rebooted: re-anchored at the last log time
+    assert restarted == T0_NS + 10 + 54_000_000_000
+    assert clock.log_time_ns(1.5, T0_NS) == restarted + 1_000_000_000
+    assert clock.log_time_ns(math.nan, T0_NS) == restarted + 1_000_000_000
+
+
+def test_log_times_follow_the_vehicle_clock_and_publish_times_the_wall(tmp_path):
+    path = tmp_path / "clock.mcap"
+    wall0 = time.time_ns()
+    with FlightLog(path, {}) as log:
+        for i in range(50):
+            log.write(T.CONTROL_CYCLE, {"t_vehicle_s": 10.0 + i, "phase": "hold"})  # 49 s of flight in no time
+            log.frame_transform((0.0, 0.0, -1.0), (1.0, 0.0, 0.0, 0.0))
+        log.event(LogLevel.INFO, "t", "after the last sample")
+    records = list(read_raw(path))
+    cycles = [m for m in records if m.topic == T.CONTROL_CYCLE]
+    assert cycles[-1].log_time_ns - cycles[0].log_time_ns == 49_000_000_000
+    assert wall0 <= cycles[0].log_time_ns <= time.time_ns()  # anchored at the first sample's wall time
+    assert all(wall0 <= m.publish_time_ns <= time.time_ns() for m in records)
+    tf = [json.loads(m.data) for m in records if m.topic == T.TF]
+    assert tf[0]["parent_frame_id"] == "world" and tf[0]["child_frame_id"] == "ned"  # the z-up frame, once
+    assert [t["child_frame_id"] for t in tf[1:]] == ["base_link"] * 50
+    # a transform and an event carry the log time of the cycle they follow as their own timestamp
+    last_tf = [m for m in records if m.topic == T.TF][-1]
+    assert last_tf.log_time_ns == cycles[-1].log_time_ns
+    assert foxglove_time(last_tf.log_time_ns) == tf[-1]["timestamp"]
+    assert [m for m in records if m.topic == T.EVENTS][-1].log_time_ns == cycles[-1].log_time_ns
+
+
+def _rotate(q: Mapping[str, float], v: tuple[float, float, float]) -> np.ndarray:
+    w, x, y, z = q["w"], q["x"], q["y"], q["z"]
+    r = np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+    return r @ np.asarray(v)
+
+
+def test_ned_frame_in_the_z_up_world():
+    x, y, z, w = NED_IN_WORLD_Q_XYZW
+    q = {"x": x, "y": y, "z": z, "w": w}
+    assert np.allclose(_rotate(q, (1.0, 0.0, 0.0)), (0.0, 1.0, 0.0))  # north = world y
+    assert np.allclose(_rotate(q, (0.0, 1.0, 0.0)), (1.0, 0.0, 0.0))  # east = world x
+    assert np.allclose(_rotate(q, (0.0, 0.0, 1.0)), (0.0, 0.0, -1.0))  # down = world -z
+
+
+def test_scene_update_draws_target_arm_and_force_arrows():
+    phi = math.radians(30.0)
+    normal = (-math.sin(phi), 0.0, -math.cos(phi))  # NED: up and back towards home
+    tip = (3.0, 0.0, -0.87)
+    p = scene_update_payload(
+        T0_NS,
+        target_point_ned_m=(3.0, 0.0, -0.866),
+        normal_ned=normal,
+        tip_ned_m=tip,
+        arm_root_ned_m=(2.6, 0.0, -1.0),
+        force_cmd_n=10.0,
+        force_measured_n=9.5,
+    )
+    assert schema_errors(TOPICS[T.SCENE].schema, p) == []
+    target, scene = p["entities"]
+    cube = target["cubes"][0]
+    assert np.allclose(_rotate(cube["pose"]["orientation"], (0.0, 0.0, 1.0)), normal)  # the slab's thin side
+    arm, cmd, measured = scene["arrows"]
+    arm_length = arm["shaft_length"] + arm["head_length"]
+    assert np.allclose(
+        _rotate(arm["pose"]["orientation"], (1.0, 0.0, 0.0)) * arm_length, np.subtract(tip, (2.6, 0, -1))
+    )
+    for arrow, force in ((cmd, 10.0), (measured, 9.5)):
+        d = _rotate(arrow["pose"]["orientation"], (1.0, 0.0, 0.0))
+        assert np.allclose(d, np.negative(normal))  # pushing into the surface
+        length = arrow["shaft_length"] + arrow["head_length"]
+        assert length == pytest.approx(force * FORCE_ARROW_M_PER_N)
+        head = np.array([arrow["pose"]["position"][k] for k in "xyz"]) + length * d
+        assert np.allclose(head, tip)  # ends at the tip
+    no_force = scene_update_payload(
+        T0_NS, target_point_ned_m=tip, normal_ned=normal, tip_ned_m=None, arm_root_ned_m=None,
+        force_cmd_n=None, force_measured_n=None,
+    )  # fmt: skip
+    assert no_force["entities"][1]["arrows"] == []
 
 
 # --- input checks -----------------------------------------------------------------------------------------------

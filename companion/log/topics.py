@@ -1,8 +1,9 @@
 """MCAP topics of the flight log and their JSON schemas, defined once for the writer and the reader.
 
 Every channel is JSON (`message_encoding="json"`) with a JSON Schema (`schema encoding "jsonschema"`), so the file
-opens in Foxglove. `/events` and `/tf` use Foxglove's well-known `foxglove.Log` and `foxglove.FrameTransform`
-schemas (copied from foxglove/schemas `schemas/jsonschema/`), the other topics our own `uam.*` schemas. The
+opens in Foxglove. `/events`, `/tf` and `/scene` use Foxglove's well-known `foxglove.Log`, `foxglove.FrameTransform` and
+`foxglove.SceneUpdate` schemas (as in foxglove/schemas `schemas/jsonschema/`), the other topics our own `uam.*`
+schemas. The
 application topics are open objects (`additionalProperties: true`): the engineer who fills a topic adds keys freely;
 only the keys the tools rely on are required.
 
@@ -36,6 +37,7 @@ TRUTH_CONTACT = "/truth/contact"
 TELEMETRY_STATE = "/telemetry/state"
 EVENTS = "/events"
 TF = "/tf"
+SCENE = "/scene"
 
 
 class LogLevel(enum.IntEnum):
@@ -164,6 +166,73 @@ _FOXGLOVE_FRAME_TRANSFORM_SCHEMA: dict[str, Any] = {
 }
 
 
+_POSE = {
+    "title": "foxglove.Pose",
+    "type": "object",
+    "properties": {
+        "position": _vector_schema("foxglove.Vector3", "Point denoting position in 3D space", "xyz"),
+        "orientation": _vector_schema("foxglove.Quaternion", "Quaternion denoting orientation in 3D space", "xyzw"),
+    },
+}
+_COLOR = _vector_schema("foxglove.Color", "Color, each value between 0 and 1", "rgba")
+
+# foxglove.SceneUpdate with the primitives this log uses (arrows and cubes) and the entity keys Foxglove reads; the
+# names and shapes as in foxglove/schemas `schemas/jsonschema/SceneUpdate.json` (the other primitives left out)
+_FOXGLOVE_SCENE_UPDATE_SCHEMA: dict[str, Any] = {
+    "title": "foxglove.SceneUpdate",
+    "description": "An update to the entities displayed in a 3D scene",
+    "type": "object",
+    "properties": {
+        "deletions": {"type": "array", "items": {"title": "foxglove.SceneEntityDeletion", "type": "object"}},
+        "entities": {
+            "type": "array",
+            "items": {
+                "title": "foxglove.SceneEntity",
+                "type": "object",
+                "properties": {
+                    "timestamp": {**_FOXGLOVE_TIME, "description": "Timestamp of the entity"},
+                    "frame_id": {"type": "string", "description": "Frame of reference"},
+                    "id": {"type": "string", "description": "Replaces any prior entity on the topic with this id"},
+                    "lifetime": {
+                        "type": "object",
+                        "title": "duration",
+                        "properties": {"sec": {"type": "integer"}, "nsec": {"type": "integer", "minimum": 0}},
+                    },
+                    "frame_locked": {"type": "boolean"},
+                    "arrows": {
+                        "type": "array",
+                        "items": {
+                            "title": "foxglove.ArrowPrimitive",
+                            "type": "object",
+                            "properties": {
+                                "pose": _POSE,
+                                "shaft_length": {"type": "number"},
+                                "shaft_diameter": {"type": "number"},
+                                "head_length": {"type": "number"},
+                                "head_diameter": {"type": "number"},
+                                "color": _COLOR,
+                            },
+                        },
+                    },
+                    "cubes": {
+                        "type": "array",
+                        "items": {
+                            "title": "foxglove.CubePrimitive",
+                            "type": "object",
+                            "properties": {
+                                "pose": _POSE,
+                                "size": _vector_schema("foxglove.Vector3", "Size of the cube along each axis", "xyz"),
+                                "color": _COLOR,
+                            },
+                        },
+                    },
+                },
+            },
+        },
+    },
+}
+
+
 def _freeze(value: Any) -> Any:
     # Read-only views so that a shared schema cannot be mutated by one user for all.
     if isinstance(value, Mapping):
@@ -213,6 +282,7 @@ _ALL = (
     _topic(TELEMETRY_STATE, _open_schema("uam.TelemetryState", "Decoded vehicle state with ages and flags")),
     _topic(EVENTS, _FOXGLOVE_LOG_SCHEMA),
     _topic(TF, _FOXGLOVE_FRAME_TRANSFORM_SCHEMA),
+    _topic(SCENE, _FOXGLOVE_SCENE_UPDATE_SCHEMA),
 )
 
 TOPICS: Mapping[str, Topic] = types.MappingProxyType({t.name: t for t in _ALL})
@@ -285,6 +355,7 @@ __all__ = [
     "MISSION_PHASE",
     "PLANNER_SETPOINT",
     "SAFETY_EVENT",
+    "SCENE",
     "SCHEMA_ENCODING",
     "SERVO_COMMAND",
     "TELEMETRY_STATE",

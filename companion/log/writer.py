@@ -44,6 +44,7 @@ from companion.log.topics import (
     MAVLINK_RX,
     MAVLINK_TX,
     MESSAGE_ENCODING,
+    SCENE,
     SCHEMA_ENCODING,
     TF,
     TOPICS,
@@ -230,6 +231,106 @@ def foxglove_time(log_time_ns: int) -> dict[str, int]:
     return {"sec": sec, "nsec": nsec}
 
 
+WORLD_FRAME = "world"  # z up (east, north, up): the 3D panel's display frame
+NED_FRAME = "ned"
+# the NED frame's axes in the z-up world frame (x north = world y, y east = world x, z down = world -z): a half
+# turn about (1, 1, 0) / sqrt 2
+NED_IN_WORLD_Q_XYZW = (math.sqrt(0.5), math.sqrt(0.5), 0.0, 0.0)
+FORCE_ARROW_M_PER_N = 0.05  # a 10 N force is drawn 0.5 m long
+
+
+def _q_from_x_to(d: Sequence[float]) -> dict[str, float]:
+    """The quaternion {x, y, z, w} turning +x onto the unit direction d (an ArrowPrimitive points along +x)."""
+    dx, dy, dz = d
+    w = 1.0 + dx  # half-angle form: q = (1 + x.d, x cross d) normalised
+    if w < 1e-9:
+        return {"x": 0.0, "y": 0.0, "z": 1.0, "w": 0.0}  # d = -x: a half turn about z
+    n = math.sqrt(w * w + dz * dz + dy * dy)
+    return {"x": 0.0, "y": -dz / n, "z": dy / n, "w": w / n}
+
+
+def _q_from_z_to(d: Sequence[float]) -> dict[str, float]:
+    """The quaternion {x, y, z, w} turning +z onto the unit direction d (a cube's thin side along the normal)."""
+    dx, dy, dz = d
+    w = 1.0 + dz
+    if w < 1e-9:
+        return {"x": 1.0, "y": 0.0, "z": 0.0, "w": 0.0}
+    n = math.sqrt(w * w + dy * dy + dx * dx)
+    return {"x": -dy / n, "y": dx / n, "z": 0.0, "w": w / n}
+
+
+def _vec(v: Sequence[float]) -> dict[str, float]:
+    return {"x": float(v[0]), "y": float(v[1]), "z": float(v[2])}
+
+
+def _arrow(tail: Sequence[float], direction: Sequence[float], length_m: float, rgba: Sequence[float]) -> dict[str, Any]:
+    return {
+        "pose": {"position": _vec(tail), "orientation": _q_from_x_to(direction)},
+        "shaft_length": max(0.0, 0.8 * length_m),
+        "shaft_diameter": 0.02,
+        "head_length": max(0.0, 0.2 * length_m),
+        "head_diameter": 0.05,
+        "color": dict(zip("rgba", (float(c) for c in rgba), strict=True)),
+    }
+
+
+def scene_update_payload(
+    log_time_ns: int,
+    *,
+    target_point_ned_m: Sequence[float],
+    normal_ned: Sequence[float],
+    tip_ned_m: Sequence[float] | None,
+    arm_root_ned_m: Sequence[float] | None,
+    force_cmd_n: float | None,
+    force_measured_n: float | None,
+) -> dict[str, Any]:
+    """A `foxglove.SceneUpdate` in the NED frame: the target plane (a 2 m square slab through the point, normal
+    `normal_ned`, outward unit), the arm (root to tip) and the commanded (blue) and measured (orange) normal force
+    as arrows pushing into the surface at the tip, FORCE_ARROW_M_PER_N long per N."""
+    stamp = foxglove_time(log_time_ns)
+    n = tuple(float(v) for v in normal_ned)
+    into = (-n[0], -n[1], -n[2])
+    entities: list[dict[str, Any]] = [
+        {
+            "timestamp": stamp,
+            "frame_id": NED_FRAME,
+            "id": "target",
+            "lifetime": {"sec": 0, "nsec": 0},
+            "frame_locked": False,
+            "cubes": [
+                {
+                    "pose": {"position": _vec(target_point_ned_m), "orientation": _q_from_z_to(n)},
+                    "size": {"x": 2.0, "y": 2.0, "z": 0.01},
+                    "color": {"r": 0.6, "g": 0.6, "b": 0.65, "a": 0.6},
+                }
+            ],
+        }
+    ]
+    arrows = []
+    if tip_ned_m is not None and arm_root_ned_m is not None:
+        arm = [float(t) - float(r) for t, r in zip(tip_ned_m, arm_root_ned_m, strict=True)]
+        length = math.sqrt(sum(a * a for a in arm))
+        if length > 1e-6:
+            arrows.append(_arrow(arm_root_ned_m, [a / length for a in arm], length, (0.2, 0.2, 0.2, 1.0)))
+    if tip_ned_m is not None:
+        for force, rgba in ((force_cmd_n, (0.1, 0.4, 0.9, 0.9)), (force_measured_n, (1.0, 0.55, 0.0, 0.9))):
+            if force is not None and math.isfinite(force) and force > 0.0:
+                length = force * FORCE_ARROW_M_PER_N  # the head ends at the tip, pushing into the surface
+                tail = [float(t) - length * d for t, d in zip(tip_ned_m, into, strict=True)]
+                arrows.append(_arrow(tail, into, length, rgba))
+    entities.append(
+        {
+            "timestamp": stamp,
+            "frame_id": NED_FRAME,
+            "id": "arm_and_force",
+            "lifetime": {"sec": 0, "nsec": 0},
+            "frame_locked": False,
+            "arrows": arrows,
+        }
+    )
+    return {"deletions": [], "entities": entities}
+
+
 @dataclasses.dataclass(frozen=True, slots=True)
 class _PendingMavlink:
     # Decoding a message to a dict is deferred to the writer thread to keep the caller's cost to a queue put.
@@ -241,8 +342,44 @@ class _PendingMavlink:
         return mavlink_payload(self.msg, self.raw, self.t_mono_s)
 
 
+class VehicleClock:
+    """Log times on the vehicle's clock: a sample stamped `t_vehicle_s` is logged at the wall time of the first
+    stamped sample plus the vehicle time since it, so a lockstep rehearsal's 54 s of flight span 54 s in Foxglove
+    (its wall time may be 23 s). A record without a vehicle time is logged at the latest vehicle time seen (wall
+    time before the first one). Log times never go back: a vehicle clock that restarts (an autopilot reboot) is
+    re-anchored at the last log time. Thread-safe (logging handlers may write from any thread)."""
+
+    __slots__ = ("_anchor_ns", "_anchor_vehicle_s", "_last_ns", "_last_vehicle_s", "_lock")
+
+    def __init__(self) -> None:
+        self._anchor_ns: int | None = None
+        self._anchor_vehicle_s = 0.0
+        self._last_ns = 0
+        self._last_vehicle_s = 0.0
+        self._lock = threading.Lock()
+
+    def log_time_ns(self, t_vehicle_s: float | None, wall_ns: int) -> int:
+        """The log time of a record written at `wall_ns` (ns since the Unix epoch) carrying `t_vehicle_s`."""
+        finite = isinstance(t_vehicle_s, (int, float)) and math.isfinite(t_vehicle_s)
+        with self._lock:
+            if self._anchor_ns is None:
+                if not finite:
+                    self._last_ns = max(self._last_ns, wall_ns)
+                    return self._last_ns
+                self._anchor_ns, self._anchor_vehicle_s = max(wall_ns, self._last_ns), float(t_vehicle_s)  # type: ignore
+                self._last_vehicle_s = self._anchor_vehicle_s
+            elif not finite:
+                return self._last_ns
+            elif t_vehicle_s < self._last_vehicle_s - 1.0:  # type: ignore[operator]
+                self._anchor_ns, self._anchor_vehicle_s = self._last_ns, float(t_vehicle_s)  # type: ignore[arg-type]
+            self._last_vehicle_s = float(t_vehicle_s)  # type: ignore[arg-type]
+            t_ns = self._anchor_ns + round((self._last_vehicle_s - self._anchor_vehicle_s) * 1e9)
+            self._last_ns = max(self._last_ns, t_ns)
+            return self._last_ns
+
+
 _STOP = object()
-_QueueItem = tuple[str, int, Any]
+_QueueItem = tuple[str, int, int, Any]  # topic, log time, publish time (wall clock), payload
 
 
 def _open_for_write(path: Path) -> IO[bytes]:
@@ -308,6 +445,8 @@ class FlightLog:
         self._writer: Writer | None = None
         self._channel_ids: dict[str, int] = {}
         self._sequences: dict[str, int] = dict.fromkeys(TOPICS, 0)
+        self._clock = VehicleClock()
+        self._world_sent = False
         self._thread = threading.Thread(target=self._run, name=f"flight-log {self._path.name}", daemon=True)
         self._thread.start()
 
@@ -340,7 +479,8 @@ class FlightLog:
     # --- caller's side: cheap, never blocks, never touches the disk -------------------------------------------
 
     def write(self, topic: str, payload: Mapping[str, Any], log_time_ns: int | None = None) -> None:
-        """Queue `payload` for `topic` (one of `topics.TOPICS`); `log_time_ns` defaults to `time.time_ns()` now.
+        """Queue `payload` for `topic` (one of `topics.TOPICS`); `log_time_ns` defaults to the vehicle clock
+        (`VehicleClock`, from the payload's `t_vehicle_s`); the publish time is the wall clock now.
 
         Raises ValueError for an unknown topic or a negative time, TypeError for a payload that is not a mapping.
         """
@@ -348,7 +488,7 @@ class FlightLog:
             raise ValueError(f"unknown flight-log topic {topic!r}; known topics: {', '.join(TOPICS)}")
         if not isinstance(payload, Mapping):
             raise TypeError(f"flight-log payload for {topic} must be a mapping, got {type(payload).__name__}")
-        self._enqueue(topic, payload, log_time_ns)
+        self._enqueue(topic, payload, *self._times(log_time_ns, payload.get("t_vehicle_s")))
 
     def event(
         self,
@@ -361,7 +501,7 @@ class FlightLog:
         line: int = 0,
     ) -> None:
         """Queue a `foxglove.Log` record on `/events`; `level` 1 DEBUG ... 5 FATAL, `name` the emitting part."""
-        t_ns = time.time_ns() if log_time_ns is None else log_time_ns
+        t_ns, wall_ns = self._times(log_time_ns, None)
         payload = {
             "timestamp": foxglove_time(t_ns),
             "level": int(LogLevel(level)),
@@ -370,7 +510,7 @@ class FlightLog:
             "file": file,
             "line": line,
         }
-        self._enqueue(EVENTS, payload, t_ns)
+        self._enqueue(EVENTS, payload, t_ns, wall_ns)
 
     def frame_transform(
         self,
@@ -380,13 +520,26 @@ class FlightLog:
         *,
         parent_frame_id: str = "ned",
         child_frame_id: str = "base_link",
+        t_vehicle_s: float | None = None,
     ) -> None:
         """Queue a `foxglove.FrameTransform` on `/tf`: the pose of `child_frame_id` in `parent_frame_id`.
 
         `translation_m` is the child origin in the parent frame (NED position of the vehicle, m); `q_wxyz` rotates
         child axes into parent axes (the body FRD -> NED attitude quaternion of MAVLink's ATTITUDE_QUATERNION).
+        `t_vehicle_s` places it on the vehicle clock (default: the latest vehicle time written).
         """
-        t_ns = time.time_ns() if log_time_ns is None else log_time_ns
+        t_ns, wall_ns = self._times(log_time_ns, t_vehicle_s)
+        if not self._world_sent:  # the z-up display frame, once: Foxglove keeps a transform until replaced
+            self._world_sent = True
+            qx, qy, qz, qw = NED_IN_WORLD_Q_XYZW
+            world = {
+                "timestamp": foxglove_time(t_ns),
+                "parent_frame_id": WORLD_FRAME,
+                "child_frame_id": NED_FRAME,
+                "translation": {"x": 0.0, "y": 0.0, "z": 0.0},
+                "rotation": {"x": qx, "y": qy, "z": qz, "w": qw},
+            }
+            self._enqueue(TF, world, t_ns, wall_ns)
         x, y, z = (float(v) for v in translation_m)
         w, qx, qy, qz = (float(v) for v in q_wxyz)
         payload = {
@@ -396,7 +549,31 @@ class FlightLog:
             "translation": {"x": x, "y": y, "z": z},
             "rotation": {"x": qx, "y": qy, "z": qz, "w": w},
         }
-        self._enqueue(TF, payload, t_ns)
+        self._enqueue(TF, payload, t_ns, wall_ns)
+
+    def scene(
+        self,
+        t_vehicle_s: float | None,
+        *,
+        target_point_ned_m: Sequence[float],
+        normal_ned: Sequence[float],
+        tip_ned_m: Sequence[float] | None = None,
+        arm_root_ned_m: Sequence[float] | None = None,
+        force_cmd_n: float | None = None,
+        force_measured_n: float | None = None,
+    ) -> None:
+        """Queue a `foxglove.SceneUpdate` on `/scene` (see `scene_update_payload`) at vehicle time `t_vehicle_s`."""
+        t_ns, wall_ns = self._times(None, t_vehicle_s)
+        payload = scene_update_payload(
+            t_ns,
+            target_point_ned_m=target_point_ned_m,
+            normal_ned=normal_ned,
+            tip_ned_m=tip_ned_m,
+            arm_root_ned_m=arm_root_ned_m,
+            force_cmd_n=force_cmd_n,
+            force_measured_n=force_measured_n,
+        )
+        self._enqueue(SCENE, payload, t_ns, wall_ns)
 
     def mavlink(
         self,
@@ -416,10 +593,16 @@ class FlightLog:
             topic = MAVLINK_TX
         else:
             raise ValueError(f"MAVLink log direction must be 'rx' or 'tx', got {direction!r}")
-        self._enqueue(topic, _PendingMavlink(msg, bytes(raw), t_mono_s), log_time_ns)
+        self._enqueue(topic, _PendingMavlink(msg, bytes(raw), t_mono_s), *self._times(log_time_ns, None))
 
-    def _enqueue(self, topic: str, payload: Any, log_time_ns: int | None) -> None:
-        t_ns = time.time_ns() if log_time_ns is None else log_time_ns
+    def _times(self, log_time_ns: int | None, t_vehicle_s: Any) -> tuple[int, int]:
+        """(log time, publish time): an explicit `log_time_ns` is both; else the vehicle clock and the wall clock."""
+        if log_time_ns is not None:
+            return log_time_ns, log_time_ns
+        wall_ns = time.time_ns()
+        return self._clock.log_time_ns(t_vehicle_s, wall_ns), wall_ns
+
+    def _enqueue(self, topic: str, payload: Any, t_ns: int, publish_ns: int) -> None:
         # Checked here, not on the writer thread: a bad time there would be a write failure and end the log.
         if not isinstance(t_ns, int) or isinstance(t_ns, bool):
             raise TypeError(f"flight-log time must be an int of ns since the epoch, got {t_ns!r}")
@@ -429,7 +612,7 @@ class FlightLog:
             self._rejected += 1
             self._warn_once("closed", "flight log %s is closed; %s message not written", self._path, topic)
             return
-        self._queue.put((topic, t_ns, payload))
+        self._queue.put((topic, t_ns, publish_ns, payload))
         self._queued += 1
         depth = self._queue.qsize()
         if depth > self._max_depth:
@@ -541,7 +724,7 @@ class FlightLog:
         self._writer = writer
 
     def _write_item(self, item: _QueueItem) -> None:
-        topic, log_time_ns, payload = item
+        topic, log_time_ns, publish_time_ns, payload = item
         if self._disk_failed or self._writer is None:
             self._lost += 1
             return
@@ -564,7 +747,7 @@ class FlightLog:
                 self._channel_ids[topic],
                 log_time=log_time_ns,
                 data=data,
-                publish_time=log_time_ns,
+                publish_time=publish_time_ns,
                 sequence=sequence,
             )
         except Exception as exc:  # OSError from the disk (a chunk may end here), or a compressor failure
@@ -628,8 +811,7 @@ class FlightLogHandler(logging.Handler):
             self._flight_log.event(
                 foxglove_level(record.levelno),
                 record.name,
-                self.format(record),
-                log_time_ns=int(record.created * 1e9),
+                self.format(record),  # at the vehicle clock's now (VehicleClock), beside the samples it is about
                 file=record.pathname,
                 line=record.lineno,
             )
@@ -645,11 +827,13 @@ __all__ = [
     "FlightLogHandler",
     "LogParams",
     "LogStats",
+    "VehicleClock",
     "config_metadata",
     "encode_payload",
     "foxglove_level",
     "foxglove_time",
     "mavlink_payload",
+    "scene_update_payload",
     "to_jsonable",
     "version_metadata",
 ]
