@@ -8,6 +8,7 @@ import math
 import statistics
 import sys
 import time
+from pathlib import Path
 from typing import Any
 
 DESCRIPTION = "Benchmarks. Each prints its figures; --json prints them as one JSON object with units in the keys."
@@ -48,6 +49,19 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     c2.add_argument("--rates", type=float, nargs="+", default=[100.0, 250.0], help="control rates (Hz)")
     c2.add_argument("--json", action="store_true", help="print the figures as JSON")
     c2.set_defaults(func=bench_companion_main)
+    r = sub.add_parser(
+        "review",
+        help="time of `uam review` on a flight log beside the time to just iterate its MCAP records",
+        description="Time the review of a flight log (read, metrics; plots separately) beside reference figures "
+        "measured in the same run on the same file: iterating its records with mcap's own reader and with the "
+        "companion's reader. Without LOG, flies the default rehearsal first (lockstep, ~60 s of flight). Goal: a 60 s "
+        "flight reviewed in at most 2 s.",
+    )
+    r.add_argument("log", type=Path, nargs="?", default=None, help="the flight log (default: fly a rehearsal)")
+    r.add_argument("--repeat", type=int, default=3, help="timed runs of each, the best is reported (default 3)")
+    r.add_argument("--plots", action="store_true", help="also time writing the plots and the report")
+    r.add_argument("--json", action="store_true", help="print the figures as JSON")
+    r.set_defaults(func=bench_review_main)
 
 
 def bench_control(steps: int, method: str = "rbfnn", warmup: int = 2000) -> dict[str, Any]:
@@ -237,4 +251,86 @@ def bench_companion_main(args: argparse.Namespace) -> int:
             f"{r['latency_p99_ms']} ms; overruns {r['overruns']}; hold error max {r['hold_force_error_max_n']} N"
         )
     print(f"goal p99 compute < 1 ms: {'met' if res['goal_met'] else 'MISSED'}")
+    return 0
+
+
+def _best_s(fn: Any, repeat: int) -> float:
+    best = math.inf
+    for _ in range(max(1, repeat)):
+        t0 = time.perf_counter()
+        fn()
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
+def bench_review(log: Path, repeat: int, plots: bool) -> dict[str, Any]:
+    import tempfile
+
+    from mcap.reader import make_reader
+
+    from companion.log.reader import read_raw
+    from companion.review.load import load_flight
+    from companion.review.metrics import review_metrics
+
+    def mcap_iterate() -> None:
+        with open(log, "rb") as f:
+            for _ in make_reader(f).iter_messages():
+                pass
+
+    def raw_iterate() -> None:
+        for _ in read_raw(log):
+            pass
+
+    def review() -> None:
+        review_metrics(load_flight(log))
+
+    flight = load_flight(log)
+    metrics = review_metrics(flight)
+    out: dict[str, Any] = {
+        "log": str(log),
+        "log_mib": round(log.stat().st_size / 2**20, 2),
+        "flight_time_s": metrics["flight_time_s"],
+        "mcap_iterate_s": round(_best_s(mcap_iterate, repeat), 3),
+        "reader_iterate_s": round(_best_s(raw_iterate, repeat), 3),
+        "review_s": round(_best_s(review, repeat), 3),
+        "goal_review_s": 2.0,
+    }
+    out["review_over_mcap_iterate"] = round(out["review_s"] / out["mcap_iterate_s"], 2)
+    out["goal_met"] = out["review_s"] <= 2.0
+    if plots:
+        from companion.review.plots import write_plots
+        from companion.review.report import write_html
+
+        with tempfile.TemporaryDirectory() as tmp:
+            t0 = time.perf_counter()
+            written = write_plots(flight, Path(tmp))
+            write_html(Path(tmp) / "report.html", metrics, written, None, None)
+            out["plots_and_report_s"] = round(time.perf_counter() - t0, 3)
+    return out
+
+
+def bench_review_main(args: argparse.Namespace) -> int:
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp:
+        log = args.log
+        if log is None:
+            from companion import rehearse
+
+            parser = argparse.ArgumentParser()
+            rehearse.add_arguments(parser)
+            rehearse.run(parser.parse_args(["--no-gcs", "--json", "--out", str(Path(tmp) / "run")]))
+            log = Path(tmp) / "run" / "flight.mcap"
+        res = bench_review(log, args.repeat, args.plots)
+    if args.json:
+        print(json.dumps(res, indent=2))
+        return 0
+    print(
+        f"review of {res['log_mib']} MiB, {res['flight_time_s']} s of flight: {res['review_s']:.3f} s "
+        f"(read + metrics, best of {args.repeat}); reference, same file, same run: mcap's reader iterates its "
+        f"records in {res['mcap_iterate_s']:.3f} s, the companion's reader in {res['reader_iterate_s']:.3f} s"
+    )
+    if "plots_and_report_s" in res:
+        print(f"plots and report.html: {res['plots_and_report_s']:.3f} s")
+    print(f"goal review <= 2 s: {'met' if res['goal_met'] else 'MISSED'}")
     return 0
