@@ -573,8 +573,9 @@ class CompanionApp:
             link_silent_s=0.0 if self._last_fc_rx_s is None else max(0.0, now - self._last_fc_rx_s),
         )
         mo = self.mission.step(inp)
-        if mo.message is not None and mo.phase == self._last_phase:
-            self._event(LogLevel.WARNING, f"{mo.phase.value}: {mo.message}")  # a notice, no phase change
+        if mo.message is not None and mo.phase == self._last_phase:  # a notice, no phase change
+            level = LogLevel.INFO if mo.message.startswith("lift-off") else LogLevel.WARNING
+            self._event(level, f"{mo.phase.value}: {mo.message}")
         if mo.phase != self._last_phase:
             why = mo.message or ""
             flog.write(

@@ -377,9 +377,10 @@ class Mission:
         return 0.0 if self.phase_since_s is None else t_s - self.phase_since_s
 
     def _waiting(self, t_s: float, what: str, period_s: float = NOTICE_PERIOD_S) -> str | None:
-        """Once per `period_s` in the phase (wall time where known): the notice saying what it waits for."""
+        """Once per `period_s` in the phase (vehicle or wall time, whichever ran further): the notice saying what it
+        waits for."""
         w0, w = self._phase_since_wall_s, self._wall_s
-        waited = w - w0 if w0 is not None and w is not None else self._elapsed(t_s)
+        waited = max(self._elapsed(t_s), w - w0 if w0 is not None and w is not None else 0.0)
         k = int(waited // period_s)
         if k <= self._notices:
             return None

@@ -262,3 +262,50 @@ def test_a_childs_reason_is_its_last_exception_or_error_line(tmp_path: Path) -> 
         "    +------------------------------------\n"
     )
     assert last_error_line(log) == "TypeError: f() got an unexpected keyword argument"
+
+
+def test_a_sagging_battery_makes_no_false_contact_in_free_air(tmp_path: Path) -> None:
+    """Issue 11, finding 2: ArduPilot compensates the battery's sag, so the throttle that hovers falls (~3 % in
+    10 s after the hover calibration, the SITL as the real flight) and the thrust-and-attitude estimate reads a
+    force with nothing there (here ~0.6 N by the end of the approach). With the target 5 m beyond where it is
+    configured and a 0.5 N contact threshold, the old companion took that for contact 0.3 m short of the surface;
+    now the bias is tracked to the standoff and along the approach, and contact needs the tip at the surface: the
+    approach ends in the no-contact abort, flown home and landed."""
+    sitl = "{autopilot: {battery: {sag: true}}, scenario: {target: {point_ned_m: [8.0, 0.0, -1.0]}}}"
+    code, s = rehearse(tmp_path, "--sitl-extra", sitl, "--companion-extra", "{mission: {contact_force_n: 0.5}}")
+    phases = [p["phase"] for p in s["phase_log"]]
+    assert "contact" not in phases, s["phase_log"]
+    assert [a["message"] for a in s["aborts"]] == [
+        "abort in approach: no contact by the end of the approach: is the target where configured?"
+    ]
+    assert phases[-3:] == ["return", "land", "done"] and code == 1
+
+
+def test_arming_refused_by_the_prearm_checks_is_retried_until_it_is_accepted(tmp_path: Path) -> None:
+    """Issue 11, finding 4: ArduPilot refuses arming for its first 15 s after boot (the SITL as the real one, with
+    its "PreArm: ..." reason); the companion retries with back-off, says why, and flies (before: exit 4 at once)."""
+    code, s = rehearse(tmp_path, "--sitl-extra", "{autopilot: {arming_settle_s: 15.0}}")
+    assert_flight_met_limits(code, s)
+    arm = next(p for p in s["phase_log"] if p["phase"] == "takeoff")
+    assert arm["t_s"] >= 15.0
+    text = (tmp_path / "run" / "companion.log").read_text()
+    assert "arming refused" in text and "(Arm: " in text and "retrying in" in text  # the autopilot's reason
+
+
+def test_no_position_source_ends_the_preflight_with_a_reason(tmp_path: Path) -> None:
+    """Issue 11, finding 4: ArduPilot ACKs the LOCAL_POSITION_NED interval and never sends one without a position
+    source; the companion says what it waits for and ends with exit 4 after preflight_timeout_s (before: silent
+    for ever)."""
+    code, s = rehearse(
+        tmp_path,
+        "--sitl-extra",
+        "{autopilot: {position_source: false}}",
+        "--companion-extra",
+        "{mission: {preflight_timeout_s: 12.0}}",
+        flown=False,
+    )
+    assert code == 1 and s["passed"] is False
+    text = (tmp_path / "run" / "companion.log").read_text()
+    assert "waiting 10 s for a position (LOCAL_POSITION_NED)" in text
+    assert "preflight not done within 12 s (waiting for a position (LOCAL_POSITION_NED))" in text
+    assert "exited with status 4" in " ".join(s["failures"]), s["failures"]
