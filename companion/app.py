@@ -667,7 +667,18 @@ class CompanionApp:
         # per setpoint); never otherwise: someone else flies it, or nobody has handed it over
         boot_ms = int(t_s * 1000.0)
         throttle = min(1.0, max(0.0, throttle))
-        if mo.stream and self.autopilot is not None:
+        # PX4 enters OFFBOARD only with a setpoint stream already flowing, and applies it only in OFFBOARD: in the
+        # operator flow the companion streams (level at the current yaw, the weight's thrust) while the pilot flies
+        # the armed vehicle in another mode, so that the pilot can hand over; never once it is in OFFBOARD unseen
+        px4_prestream = (
+            self.flavour == "px4"
+            and not c.mission.takeoff
+            and mo.phase == Phase.ARM
+            and armed
+            and not attitude_mode
+            and self._landed_state == MAV_LANDED_STATE_IN_AIR
+        )
+        if (mo.stream or px4_prestream) and self.autopilot is not None:
             link.send(self.autopilot.attitude_target(link, boot_ms, q, throttle, rates))
             if self._setpoints_since is None:
                 self._setpoints_since = now

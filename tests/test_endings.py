@@ -300,36 +300,58 @@ def _climb_to(conn: Any, height_m: float, timeout_s: float, stick: bool) -> floa
     pytest.fail(f"the vehicle did not climb {height_m} m within {timeout_s} s")
 
 
-@pytest.mark.parametrize(("takeoff_mode", "take_back_in"), [("guided", "hover"), ("loiter", "hold")])
+class Pilot:
+    """The safety pilot's ground station: modes, arming, take-off, as each autopilot takes them."""
+
+    def __init__(self, conn: Any, flavor: str) -> None:
+        self.conn, self.flavor = conn, flavor
+
+    def mode(self, name: str) -> None:
+        if self.flavor == "ardupilot":
+            number = {"guided": GUIDED, "loiter": LOITER, "land": LAND, "attitude": GUIDED_NOGPS}[name]
+            _pilot_command(self.conn, MAV_CMD_DO_SET_MODE, 1, number)
+        else:  # PX4: main mode, sub mode (AUTO.LOITER = 4.3, OFFBOARD = 6)
+            main, sub = {"loiter": (4, 3), "attitude": (6, 0), "land": (4, 6)}[name]
+            _pilot_command(self.conn, MAV_CMD_DO_SET_MODE, 1, main, sub)
+
+    def take_off(self, how: str) -> None:
+        _pilot_command(self.conn, MAV_CMD_SET_MESSAGE_INTERVAL, 32, 100_000)  # the pilot's own position stream
+        if how == "guided":  # ArduPilot GUIDED + NAV_TAKEOFF; PX4 AUTO.LOITER + NAV_TAKEOFF (AUTO.TAKEOFF)
+            self.mode("guided" if self.flavor == "ardupilot" else "loiter")
+            _pilot_command(self.conn, MAV_CMD_COMPONENT_ARM_DISARM, 1)
+            _pilot_command(self.conn, MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 1.5)
+            assert _climb_to(self.conn, 1.3, 60.0, stick=False) >= 1.3
+        else:  # ArduPilot LOITER on the throttle stick
+            self.mode("loiter")
+            _pilot_command(self.conn, MAV_CMD_COMPONENT_ARM_DISARM, 1)
+            assert _climb_to(self.conn, 1.3, 60.0, stick=True) >= 1.3
+
+
+@pytest.mark.parametrize(
+    ("flavor", "takeoff_mode", "take_back_in"),
+    [("ardupilot", "guided", "hover"), ("ardupilot", "loiter", "hold"), ("px4", "guided", "hover")],
+)
 def test_the_operator_flow_ends_when_the_pilot_takes_back_control(
-    tmp_path: Path, takeoff_mode: str, take_back_in: str
+    tmp_path: Path, flavor: str, takeoff_mode: str, take_back_in: str
 ) -> None:
-    """Issue 11, findings 1 and 5: the pilot takes off (GUIDED with NAV_TAKEOFF, or LOITER on the throttle stick),
-    hands over (GUIDED_NOGPS), the companion flies its task, the pilot takes back control (LOITER) and lands.
-    Before the hand-over the companion sends nothing (its old idle stream held the vehicle at 0.09 m in GUIDED);
-    a take-back after the completed task ends with exit 0, one mid-hold with exit 3."""
+    """Issue 11, findings 1 and 5: the pilot takes off (ArduPilot: GUIDED with NAV_TAKEOFF, or LOITER on the throttle
+    stick; PX4: NAV_TAKEOFF), hands over (GUIDED_NOGPS / OFFBOARD), the companion flies its task, the pilot takes
+    back control (LOITER) and lands. Before the hand-over the companion sends nothing to ArduPilot (its old idle
+    stream held the vehicle at 0.09 m in GUIDED); a take-back after the completed task ends with exit 0, one
+    mid-hold with exit 3."""
     extra = yaml.safe_dump({"mission": {"takeoff": False, "land_after": False}}, default_flow_style=True)
-    with _rig(tmp_path, "--companion-extra", extra) as rig:
-        gcs = rig.ground_station()
+    with _rig(tmp_path, "--flavor", flavor, "--companion-extra", extra) as rig:
+        pilot = Pilot(rig.ground_station(), flavor)
         comp, log_path, text = rig.companion()
         _wait_for_line(text, "phase arm", comp)
-        _pilot_command(gcs, MAV_CMD_SET_MESSAGE_INTERVAL, 32, 100_000)  # the pilot's own position stream
-        if takeoff_mode == "guided":
-            _pilot_command(gcs, MAV_CMD_DO_SET_MODE, 1, GUIDED)
-            _pilot_command(gcs, MAV_CMD_COMPONENT_ARM_DISARM, 1)
-            _pilot_command(gcs, MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 1.5)
-            assert _climb_to(gcs, 1.3, 60.0, stick=False) >= 1.3
-        else:
-            _pilot_command(gcs, MAV_CMD_DO_SET_MODE, 1, LOITER)
-            _pilot_command(gcs, MAV_CMD_COMPONENT_ARM_DISARM, 1)
-            assert _climb_to(gcs, 1.3, 60.0, stick=True) >= 1.3
+        pilot.take_off(takeoff_mode)
         time.sleep(1.0)
         assert comp.poll() is None and "phase calibrate" not in text.read_text()  # it waits for the hand-over
-        _pilot_command(gcs, MAV_CMD_DO_SET_MODE, 1, GUIDED_NOGPS)
+        pilot.mode("attitude")
         _wait_for_line(text, f"phase {take_back_in}", comp)
-        _pilot_command(gcs, MAV_CMD_DO_SET_MODE, 1, LOITER)
+        pilot.mode("loiter")
         _wait_for_line(text, "phase pilot", comp, 30.0)
-        _pilot_command(gcs, MAV_CMD_DO_SET_MODE, 1, LAND)
+        pilot.mode("land")
         code, _ = _exit_within(comp, time.monotonic(), FLIGHT_TIMEOUT_S)
     assert code == (0 if take_back_in == "hover" else 3)
     records, truncated = _records(log_path)
@@ -338,6 +360,10 @@ def test_the_operator_flow_ends_when_the_pilot_takes_back_control(
     assert names[-3:] == [take_back_in, "pilot", "done"], names
     engaged = next(p for p in _phases(records) if p["phase"] == "calibrate")
     sps = _setpoints(records)
-    assert sps and min(s["fields"]["time_boot_ms"] for s in sps) / 1e3 >= engaged["t_vehicle_s"] - 0.05
+    before = [sp for sp in sps if sp["fields"]["time_boot_ms"] / 1e3 < engaged["t_vehicle_s"] - 0.05]
+    if flavor == "ardupilot":
+        assert before == []  # ArduPilot applies SET_ATTITUDE_TARGET in GUIDED too: nothing before the hand-over
+    else:
+        assert before  # PX4 needs the stream before OFFBOARD and ignores it in the other modes
     handed = next(p for p in _phases(records) if p["phase"] == "pilot")["t_vehicle_s"]
-    assert max(s["fields"]["time_boot_ms"] for s in sps) / 1e3 <= handed + 1e-6
+    assert sps and max(sp["fields"]["time_boot_ms"] for sp in sps) / 1e3 <= handed + 1e-6
