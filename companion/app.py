@@ -104,6 +104,7 @@ ARM_RETRY_FIRST_S, ARM_RETRY_MAX_S = 1.0, 8.0  # back-off between refused arming
 # ~2 s spool-up; a vehicle off its thrust model lifts a little earlier or later) up to 1.25 (0.25 g to climb on)
 LIFTOFF_THRUST_START, LIFTOFF_THRUST_RATE_1_S, LIFTOFF_THRUST_MAX = 0.4, 0.25, 1.25
 FREE_BIAS_TIME_CONSTANT_S = 1.0  # the force estimate's free-flight bias, tracked until contact (app._unbias)
+SCENE_EVERY_CYCLES = 5  # the Foxglove scene (/scene) at a fifth of the loop rate: 20 Hz keeps the log small
 SIGNAL_EXIT_S = 4.0  # wall time from the first SIGINT / SIGTERM in flight to the exit (the issue's bound: 5 s)
 
 
@@ -734,6 +735,7 @@ class CompanionApp:
             "attitude_mode": attitude_mode,
             "arm_target_rad": mo.arm_joint_rad,
             "setpoint_sent": bool(mo.stream and self.autopilot is not None),
+            "load_cell_tare_n": self._tare_n,
         }
         if state is not None:
             rec.update(pos_m=state.pos_m, vel_m_s=state.vel_m_s, euler_rad=state.euler_rad)
@@ -783,7 +785,10 @@ class CompanionApp:
                 flog.frame_transform(
                     pos.value.pos_ned_m,
                     frames.quat_from_euler((att.value.roll_rad, att.value.pitch_rad, att.value.yaw_rad)),
+                    t_vehicle_s=t_s,
                 )
+            if state is not None and self.stats.cycles % SCENE_EVERY_CYCLES == 0:
+                self._log_scene(t_s, state, pos.value.pos_ned_m, mo.force_ref_n, fused)
         flog.write(
             TIMING_CYCLE,
             {
@@ -811,6 +816,26 @@ class CompanionApp:
         elif self.mission.phase in CONTACT_PHASES:
             self._contact_seen = True
         return est_n - self._free_bias_n
+
+    def _log_scene(
+        self, t_s: float, state: VehicleState, pos_ned_m: Any, force_ref_n: float, force_n: float | None
+    ) -> None:
+        """The 3D view's scene (target plane, arm, commanded and measured force): the tip where the measured pitch
+        and the joint put it (Geometry.tip_offset), in NED."""
+        assert self._flog is not None
+        c = self.config
+        joint = self.servo_angle_rad if self.servo_angle_rad is not None else 0.0
+        off = frames.mission_to_ned(self.geometry.tip_offset(joint, state.euler_rad[1]), self.azimuth)
+        tip = (pos_ned_m[0] + off[0], pos_ned_m[1] + off[1], pos_ned_m[2] + off[2])
+        self._flog.scene(
+            t_s,
+            target_point_ned_m=c.target.point_ned_m,
+            normal_ned=c.target.normal_ned,
+            tip_ned_m=tip,
+            arm_root_ned_m=pos_ned_m,
+            force_cmd_n=force_ref_n,
+            force_measured_n=force_n,
+        )
 
     def _normal_travel(self, state: VehicleState | None, phase: Phase) -> float | None:
         """In contact: how far the centre is past its contact reference along -n (m; > 0 = into the surface)."""

@@ -18,7 +18,6 @@ import json
 import logging
 import math
 import os
-import statistics
 import subprocess
 import sys
 import threading
@@ -32,6 +31,14 @@ import yaml
 from companion.config import ConfigError, ControlConfig, TargetConfig, config_from_mapping
 from companion.control.params import param, validate
 from companion.mission import MissionParams
+from companion.review.metrics import (
+    ABORT_PHASES,
+    CONTACT_PHASES,
+    SCORED_PHASES,
+    force_error_stats,
+    mission_aborts,
+    percentile,
+)
 from companion.yamlfile import parse_yaml, yaml_error_line
 from sitl.loopback import free_udp_port, stop_process
 from sitl.physics.world import WorldScenario
@@ -45,11 +52,6 @@ DESCRIPTION = (
 
 LOCKSTEP_IDLE_SPEEDUP = 4.0  # sim time per wall time in lockstep while no setpoints flow (sitl/server.py)
 HOLD_LIMIT_N = 0.5  # issue 4: in the hold phase the true force stays within 0.5 N of the target
-CONTACT_PHASES = ("contact", "ramp", "hold", "release")
-SCORED_PHASES = ("ramp", "hold", "release")
-# mission phases that end a flight early, reported among the aborts: the mission's own aborts (a hover
-# calibration or a waypoint not done in time), refusals, the autopilot or a pilot taking the vehicle, a silent link
-ABORT_PHASES = ("abort", "failed", "pilot", "link_lost")
 
 
 EXIT_REFUSED = 2  # a flag or a configuration refused: nothing was started
@@ -329,25 +331,6 @@ class GroundStation:
         }
 
 
-def _percentile(values: list[float], q: float) -> float | None:
-    if not values:
-        return None
-    s = sorted(values)
-    k = min(len(s) - 1, max(0, math.ceil(q / 100.0 * len(s)) - 1))
-    return s[k]
-
-
-def _mission_aborts(ended: list[dict[str, Any]], safety: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    """The mission's own ends among `ended` (phase changes into ABORT_PHASES) as aborts, cause = the phase: a
-    supervisor's abort is already in `safety` (its SAFETY_EVENT; the phase change quotes it), so it is left out."""
-    quoted = [f"{a['cause']}: {a['message']}" for a in safety]
-    return [
-        {"t_s": e["t_s"], "cause": e["phase"], "message": e["why"]}
-        for e in ended
-        if not any(q in e["why"] for q in quoted)
-    ]
-
-
 def summarize(log_path: Path, args: argparse.Namespace, exit_code: int | None) -> dict[str, Any]:
     """Score a flight log against the ground truth it carries (SITL component 25, logged by the companion)."""
     from companion.log.reader import read_log_report
@@ -402,16 +385,8 @@ def summarize(log_path: Path, args: argparse.Namespace, exit_code: int | None) -
             done = [pwm for t, pwm in servo_cmds if t <= t_rx - 0.05]
             if done and float(p["fields"]["servo9_raw"]) > 0.0:  # 0 = output not driven yet
                 servo_errors.append(abs(float(p["fields"]["servo9_raw"]) - done[-1]))
-    aborts += _mission_aborts(ended, aborts)
-    phase_stats = {}
-    for ph, errs in errors.items():
-        if errs:
-            phase_stats[ph] = {
-                "samples": len(errs),
-                "force_error_max_n": round(max(abs(e) for e in errs), 4),
-                "force_error_rms_n": round(math.sqrt(sum(e * e for e in errs) / len(errs)), 4),
-                "force_error_mean_n": round(statistics.fmean(errs), 4),
-            }
+    aborts += mission_aborts(ended, aborts)
+    phase_stats = {ph: {"samples": len(errs), **force_error_stats(errs)} for ph, errs in errors.items() if errs}
     last_phase = phases[-1]["phase"] if phases else None
     hold = phase_stats.get("hold")
     failures = []
@@ -454,10 +429,10 @@ def summarize(log_path: Path, args: argparse.Namespace, exit_code: int | None) -
         "servo_tracking_max_us": round(max(servo_errors), 1) if servo_errors else None,
         "loop_rate_hz": round(cycles_flying / span, 2) if span > 0 else None,
         "overruns": overruns,
-        "compute_p50_ms": None if not compute else round(1e3 * _percentile(compute, 50), 3),
-        "compute_p99_ms": None if not compute else round(1e3 * _percentile(compute, 99), 3),
-        "latency_p50_ms": None if not latency else round(1e3 * _percentile(latency, 50), 3),
-        "latency_p99_ms": None if not latency else round(1e3 * _percentile(latency, 99), 3),
+        "compute_p50_ms": None if not compute else round(1e3 * percentile(compute, 50), 3),
+        "compute_p99_ms": None if not compute else round(1e3 * percentile(compute, 99), 3),
+        "latency_p50_ms": None if not latency else round(1e3 * percentile(latency, 50), 3),
+        "latency_p99_ms": None if not latency else round(1e3 * percentile(latency, 99), 3),
         "flight_time_s": round(span, 2),
         "exit_code": exit_code,
     }
@@ -594,6 +569,7 @@ def _print(summary: dict[str, Any]) -> None:
     for f in summary["failures"]:
         print(f"  failed: {f}")
     print(f"  flight {summary['flight_time_s']} s simulated in {summary['wall_time_s']} s; log {summary['log']}")
+    print(f"  review: uam review {summary['log']} --out {summary['run_dir']}/review --check deploy/review-limits.yaml")
 
 
 def main(args: argparse.Namespace) -> int:
