@@ -45,12 +45,11 @@ def sitl(tmp_path):
         cm = sitl_process(args, startup_s=1.0)
         cm.__enter__()
         c = Client(port)
-        c.heartbeat()
-        c.attitude_target((1, 0, 0, 0), 0.0, PACE_ONLY)
         started.append((cm, c))
+        c.heartbeat()
         f = Flight(c)
         f.type_mask = PACE_ONLY
-        assert f.wait("HEARTBEAT") is not None
+        assert f.wait("HEARTBEAT", timeout_s=30.0) is not None  # it re-sends while the SITL is starting
         return c, f
 
     yield start

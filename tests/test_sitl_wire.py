@@ -17,6 +17,18 @@ DEG = math.pi / 180.0
 LOCKSTEP = ["--lockstep", "--arming-settle-s", "1"]
 
 
+def until_served(c: Client, timeout_s: float = 30.0) -> None:
+    """HEARTBEATs until the SITL answers: a udpin SITL learns the client's address from its first datagram, and
+    one sent before the process has bound its port (a loaded 2-core machine takes seconds to start it) is lost.
+    Heartbeats only (no setpoint): the lockstep clock then moves paced, after its guard."""
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        c.heartbeat()
+        if c.recv(0.2) is not None:
+            return
+    raise AssertionError("the SITL never answered")
+
+
 def start_streams(c: Client) -> None:
     for msg_id, interval in ((30, 10000), (31, 20000), (32, 20000), (1, 500000), (36, 100000), (83, 40000)):
         ack = c.set_interval(msg_id, interval)
@@ -28,7 +40,7 @@ def lockstep_sitl():
     port = free_udp_port()
     with sitl_process(["--mavlink", f"udpin:127.0.0.1:{port}", *LOCKSTEP], startup_s=1.0) as proc:
         c = Client(port)
-        c.heartbeat()
+        until_served(c)
         c.attitude_target((1, 0, 0, 0), 0.0)
         yield proc, c
         c.close()
@@ -150,7 +162,7 @@ def test_arming_refused_before_settle_and_sigterm_stops_cleanly():
     port = free_udp_port()
     with sitl_process(["--mavlink", f"udpin:127.0.0.1:{port}", "--speedup", "1"], startup_s=1.0) as proc:
         c = Client(port)
-        c.heartbeat()
+        until_served(c)
         ack = c.command(400, 1)
         assert ack is not None and ack.result == 4
         assert c.wait("STATUSTEXT", 2.0, lambda m: "Accels inconsistent" in m.text) is not None
@@ -190,6 +202,7 @@ def test_tcp_and_serial_endpoints_serve_at_once():
 def test_require_signing(tmp_path):
     key = bytes(range(1, 33))
     (tmp_path / "key").write_bytes(key)
+    (tmp_path / "key").chmod(0o600)  # the SITL refuses a key file others may read
     port = free_udp_port()
     args = [
         "--mavlink",
@@ -208,7 +221,7 @@ def test_require_signing(tmp_path):
         assert plain.command(176, 1, 20, timeout_s=1.5) is None  # unsigned command: no answer
         plain.close()
         signed = Client(port, signing_key=key)
-        signed.heartbeat()
+        until_served(signed)
         ack = signed.command(176, 1, 20)
         assert ack is not None and ack.result == 0
         signed.close()
@@ -218,7 +231,7 @@ def test_px4_offboard_needs_a_setpoint_stream():
     port = free_udp_port()
     with sitl_process(["--mavlink", f"udpin:127.0.0.1:{port}", "--flavor", "px4", *LOCKSTEP], startup_s=1.0):
         c = Client(port)
-        c.heartbeat()
+        until_served(c)
         f = Flight(c)
         hb = f.wait("HEARTBEAT", lambda m: m.get_srcComponent() == 1)
         assert hb.autopilot == 12
