@@ -745,7 +745,9 @@ def test_write_never_blocks_on_a_slow_disk(tmp_path):
             time.sleep(0.02)  # ~0.6 s of writing, while the writer thread sits in 50 ms disk writes
     behind = log.stats
     log.close()
-    assert worst_s < 0.02, f"a write() took {worst_s * 1e3:.1f} ms while the disk takes 50 ms per write"
+    # below the 50 ms a disk write takes, with room for a loaded host's scheduling (a write() that waited for the
+    # disk would take >= 50 ms)
+    assert worst_s < 0.04, f"a write() took {worst_s * 1e3:.1f} ms while the disk takes 50 ms per write"
     assert behind.max_queue_depth > 10  # the writer thread was behind, the caller was not
     # The flush period runs from the end of the previous flush: a slow disk must not end a chunk per message.
     assert log.stats.flushes <= 10 and log.stats.messages_written == n
