@@ -23,6 +23,11 @@ Endings, each bounded in wall time:
   companion is not flying, ends it at once.
 - No frame from the autopilot for `mission.link_lost_exit_s` of wall time: exit 5 (EXIT_LINK_LOST) with the log
   closed; the autopilot's failsafe has the vehicle.
+- Before the first HEARTBEAT there is nothing to end: waiting for the flight controller is no failure (it may be
+  powered long after the Pi); one log line a minute, and exit 5 only when `autopilot.link_timeout_s` > 0 bounds it.
+
+Under systemd (`Type=notify`, companion/sdnotify.py): READY once the link is up and the preflight checks passed,
+STATUS on every phase change, WATCHDOG pings from the control loop itself (a stalled loop stops them).
 """
 
 from __future__ import annotations
@@ -80,6 +85,7 @@ from companion.mission import (
     Phase,
 )
 from companion.safety import SafetyInputs, SafetySupervisor
+from companion.sdnotify import Notifier
 from companion.servo import ArmServo, ServoBackend, make_backend
 
 log = logging.getLogger(__name__)
@@ -106,6 +112,7 @@ LIFTOFF_THRUST_START, LIFTOFF_THRUST_RATE_1_S, LIFTOFF_THRUST_MAX = 0.4, 0.25, 1
 FREE_BIAS_TIME_CONSTANT_S = 1.0  # the force estimate's free-flight bias, tracked until contact (app._unbias)
 SCENE_EVERY_CYCLES = 5  # the Foxglove scene (/scene) at a fifth of the loop rate: 20 Hz keeps the log small
 SIGNAL_EXIT_S = 4.0  # wall time from the first SIGINT / SIGTERM in flight to the exit (the issue's bound: 5 s)
+WAIT_LINK_NOTICE_S = 60.0  # waiting for the flight controller's first HEARTBEAT: one log line a minute
 
 
 @dataclasses.dataclass
@@ -122,8 +129,17 @@ class CycleStats:
 class CompanionApp:
     """One flight. `await run()` returns an exit status (EXIT_*)."""
 
-    def __init__(self, config: CompanionConfig, config_text: str, config_name: str, log_path: Path) -> None:
+    def __init__(
+        self,
+        config: CompanionConfig,
+        config_text: str,
+        config_name: str,
+        log_path: Path,
+        notifier: Notifier | None = None,
+    ) -> None:
         self.config = config
+        # systemd (Type=notify): READY after the preflight, WATCHDOG from the control loop; nothing without systemd
+        self.notifier = notifier if notifier is not None else Notifier.from_env()
         self.config_text, self.config_name = config_text, config_name
         self.log_path = log_path
         c = config
@@ -148,6 +164,7 @@ class CompanionApp:
         self.autopilot: Any = None
         self.preflight_ok: bool | None = None
         self.failure: str | None = None
+        self.autopilot_silent: str | None = None  # no HEARTBEAT within a configured autopilot.link_timeout_s
         self.operator_abort: str | None = None
         self._attitude_event = asyncio.Event()
         self._actions: asyncio.Queue[Action] = asyncio.Queue()
@@ -201,10 +218,14 @@ class CompanionApp:
                     self._remove_signals()
             code = self._exit_code()
             flog.event(LogLevel.INFO, "uam fly", f"finished: phase {self.mission.phase.value}, exit {code}")
+        self.notifier.stopping(f"finished: phase {self.mission.phase.value}, exit {code}")
+        self.notifier.close()
         return code
 
     def _exit_code(self) -> int:
         m = self.mission
+        if self.autopilot_silent is not None:
+            return EXIT_LINK_LOST
         if m.phase == Phase.FAILED:
             return EXIT_FAILED
         if m.phase == Phase.LINK_LOST:
@@ -303,9 +324,8 @@ class CompanionApp:
         link, c = self._link, self.config
         assert link is not None
         try:
-            status = await wait_for_autopilot(link, self.telemetry, c.autopilot.link_timeout_s, target=self._fc)
+            status = await self._wait_for_autopilot(link)
             if status is None:
-                self.failure = f"no autopilot HEARTBEAT within {c.autopilot.link_timeout_s:g} s"
                 return
             detected = detect_flavour(status)
             self.flavour = detected if c.autopilot.flavor == "auto" else c.autopilot.flavor
@@ -333,6 +353,7 @@ class CompanionApp:
             await self.autopilot.preflight(link, self.telemetry)
             self.preflight_ok = True
             self._event(LogLevel.INFO, "preflight checks passed")
+            self.notifier.ready(f"link up ({self.flavour} on {link.endpoint}), preflight checks passed")
         except AutopilotError as exc:
             self.failure = f"preflight: {exc}"
             return
@@ -354,6 +375,30 @@ class CompanionApp:
                         self._event(LogLevel.ERROR, f"land refused: {result.describe()}")
             except AutopilotError as exc:
                 self.failure = f"{action.value}: {exc}"
+
+    async def _wait_for_autopilot(self, link: MavlinkLink) -> tm.VehicleStatus | None:
+        """The flight controller's first HEARTBEAT. Waiting for it is no failure (the Pi may boot minutes before
+        the flight controller is powered): it waits as long as it takes, one log line a minute, unless
+        `autopilot.link_timeout_s` > 0 bounds it (then None, exit 5). The control loop keeps pinging the watchdog
+        meanwhile, and the mission is not stepped (its own waits start with the link)."""
+        limit_s = self.config.autopilot.link_timeout_s
+        waited_s = 0.0
+        while True:
+            chunk_s = WAIT_LINK_NOTICE_S if limit_s <= 0.0 else min(WAIT_LINK_NOTICE_S, limit_s - waited_s)
+            status = await wait_for_autopilot(link, self.telemetry, chunk_s, target=self._fc)
+            if status is not None:
+                if waited_s > 0.0:
+                    self._event(LogLevel.INFO, f"flight controller heard after {waited_s + chunk_s:.0f} s")
+                return status
+            waited_s += chunk_s
+            if 0.0 < limit_s <= waited_s + 1e-9:
+                self.autopilot_silent = f"no autopilot HEARTBEAT within autopilot.link_timeout_s = {limit_s:g} s"
+                self._event(LogLevel.ERROR, self.autopilot_silent)
+                self._stop.set()
+                return None
+            what = f"waiting {waited_s / 60.0:.0f} min for the flight controller's HEARTBEAT on {link.endpoint}"
+            self._event(LogLevel.INFO, f"{what} (system {self._fc[0]}, component {self._fc[1]})")
+            self.notifier.status(what)
 
     async def _arm_with_retries(self, link: MavlinkLink) -> None:
         """Attitude mode, then arming; a refusal (ArduPilot refuses its first ~15 s after boot, pre-arm checks) is
@@ -404,15 +449,7 @@ class CompanionApp:
         next_fixed = loop.time() + period
         while not self._stop.is_set():
             if c.trigger == "attitude":
-                try:
-                    # before the first sample (streams not yet requested) the loop idles at its nominal rate
-                    streaming = self.telemetry.latest(tm.ATTITUDE) is not None
-                    deadline = c.deadline_periods * period if streaming else period
-                    await asyncio.wait_for(self._attitude_event.wait(), timeout=deadline)
-                    fresh = True
-                except TimeoutError:
-                    fresh = False
-                self._attitude_event.clear()
+                fresh = await self._wait_for_attitude(period, c.deadline_periods)
             else:
                 await asyncio.sleep(max(0.0, next_fixed - loop.time()))
                 next_fixed = max(next_fixed + period, loop.time())
@@ -420,10 +457,25 @@ class CompanionApp:
             t0 = time.perf_counter()
             done = self._cycle(fresh)
             self._note_timing(time.perf_counter() - t0, period, fresh)
+            # the systemd watchdog hears from the loop itself: a stalled loop stops the pings
+            self.notifier.watchdog(loop.time())
             if done or self._signal_deadline_passed(loop.time()):
                 self._stop.set()
             # let the log thread and the procedures run between cycles
             await asyncio.sleep(0)
+
+    async def _wait_for_attitude(self, period_s: float, deadline_periods: float) -> bool:
+        """The next ATTITUDE sample (True), or the deadline without one (False)."""
+        try:
+            # before the first sample (streams not yet requested) the loop idles at its nominal rate
+            streaming = self.telemetry.latest(tm.ATTITUDE) is not None
+            deadline = deadline_periods * period_s if streaming else period_s
+            await asyncio.wait_for(self._attitude_event.wait(), timeout=deadline)
+            fresh = True
+        except TimeoutError:
+            fresh = False
+        self._attitude_event.clear()
+        return fresh
 
     def _note_timing(self, cycle_s: float, period_s: float, fresh: bool) -> None:
         """cycle_s: the whole cycle including logging hand-over (the overrun test); the control computation
@@ -573,12 +625,22 @@ class CompanionApp:
             wall_s=now,
             link_silent_s=0.0 if self._last_fc_rx_s is None else max(0.0, now - self._last_fc_rx_s),
         )
+        if status is None and self._last_phase in (None, Phase.WAIT_LINK):
+            # before the first HEARTBEAT: no wall clock, so the mission's wait does not time out; waiting for the
+            # flight controller is no failure (the procedures log it once a minute, autopilot.link_timeout_s
+            # bounds it when set)
+            inp = dataclasses.replace(inp, wall_s=None)
         mo = self.mission.step(inp)
         if mo.message is not None and mo.phase == self._last_phase:  # a notice, no phase change
             level = LogLevel.INFO if mo.message.startswith("lift-off") else LogLevel.WARNING
             self._event(level, f"{mo.phase.value}: {mo.message}")
         if mo.phase != self._last_phase:
-            why = mo.message or ""
+            why = mo.message or (
+                f"waiting for the flight controller's HEARTBEAT on {link.endpoint}"
+                if self._last_phase is None
+                else f"after {self._last_phase.value}"
+            )
+            self.notifier.status(f"{mo.phase.value}: {why}")
             flog.write(
                 MISSION_PHASE,
                 {

@@ -103,7 +103,14 @@ class AutopilotConfig:
     )
     position_rate_hz: float = param(50.0, unit="Hz", min=5.0, max=200.0, doc="LOCAL_POSITION_NED stream rate")
     status_rate_hz: float = param(2.0, unit="Hz", min=0.5, max=50.0, doc="SYS_STATUS, SERVO_OUTPUT_RAW rate")
-    link_timeout_s: float = param(10.0, unit="s", min=0.5, max=600.0, doc="wait this long for the first HEARTBEAT")
+    link_timeout_s: float = param(
+        0.0,
+        unit="s",
+        min=0.0,
+        max=86400.0,
+        doc="give up (exit 5) without a first HEARTBEAT by then; 0 = wait for ever (a flight controller powered "
+        "after the Pi is no failure)",
+    )
 
     def __post_init__(self) -> None:
         if self.flavor not in FLAVORS:

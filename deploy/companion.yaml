@@ -15,7 +15,7 @@ autopilot:
   attitude_rate_hz: 100.0         # ATTITUDE stream; the loop runs on each sample
   position_rate_hz: 50.0          # LOCAL_POSITION_NED (motion capture or other external position)
   status_rate_hz: 2.0
-  link_timeout_s: 10.0            # no autopilot HEARTBEAT by then: refuse to fly
+  link_timeout_s: 0.0             # 0: wait for the first HEARTBEAT for ever (one log line a minute); > 0: exit 5 then
 
 vehicle:                          # weigh and measure: the force is only as right as the mass (SPEC section 5)
   mass_kg: 1.8                    # all-up, arm and battery included

@@ -122,6 +122,16 @@ def test_unit_parses_with_expected_keys():
     exec_start = svc["ExecStart"].split()
     assert exec_start[:4] == ["/opt/uam/venv/bin/uam", "fly", "--config", "/etc/uam/companion.yaml"]
     assert svc["Restart"] == "on-failure"
+    assert svc["RestartPreventExitStatus"] == "2"  # a bad config fails the same way every time
+    # sd_notify: READY after the link and the preflight (no start timeout: that wait is the flight controller's),
+    # the watchdog pinged by the control loop (companion/sdnotify.py)
+    assert svc["Type"] == "notify" and svc["NotifyAccess"] == "main"
+    assert svc["TimeoutStartSec"] == "infinity"
+    assert 2 <= float(svc["WatchdogSec"]) <= 30
+    # the boot does not wait for READY (multi-user.target not ordered after this unit), shutdown still stops it
+    assert head["DefaultDependencies"] == "no"
+    assert "sysinit.target" in head["Requires"] and "basic.target" in head["After"]
+    assert "shutdown.target" in head["Conflicts"] and "shutdown.target" in head["Before"]
     assert 1 <= float(svc["RestartSec"]) <= 30
     assert int(head["StartLimitBurst"]) >= 3 and float(head["StartLimitIntervalSec"]) >= 60
     assert "network-online.target" in head["After"] and "network-online.target" in head["Wants"]
@@ -132,7 +142,6 @@ def test_unit_parses_with_expected_keys():
     assert 5 < float(svc["TimeoutStopSec"]) <= 30  # the app ends within 5 s of SIGINT (app.SIGNAL_EXIT_S)
     assert svc["CPUSchedulingPolicy"] in {"fifo", "rr"} and 1 <= int(svc["CPUSchedulingPriority"]) < 50
     assert svc["StandardOutput"] == "journal" and svc["StandardError"] == "journal"
-    assert "WatchdogSec" not in svc  # the app does not notify systemd
     assert unit["Install"]["WantedBy"] == "multi-user.target"
 
 
