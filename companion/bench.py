@@ -8,16 +8,21 @@ import math
 import statistics
 import sys
 import time
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
+
+from companion.progress import Progress, on_terminal
 
 DESCRIPTION = "Benchmarks. Each prints its figures; --json prints them as one JSON object with units in the keys."
 
 
-def add_arguments(p: argparse.ArgumentParser) -> None:
+def add_arguments(p: argparse.ArgumentParser, parents: Sequence[argparse.ArgumentParser] = ()) -> None:
+    """The benches as subcommands of `p`; `parents` adds the command line's common flags to each."""
     sub = p.add_subparsers(dest="bench", metavar="BENCH", required=True)
     c = sub.add_parser(
         "control",
+        parents=list(parents),
         help="time per full control step (planner + 3 position + 3 attitude channels with RBF estimates)",
         description="Time one full control step of the contact-force controller on Python floats: planner, "
         "three position channels and three attitude channels, each with its RBF estimate and weight update. "
@@ -29,6 +34,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     c.set_defaults(func=bench_control_main)
     s = sub.add_parser(
         "sitl",
+        parents=list(parents),
         help="real-time factor of `uam sitl` in lockstep over MAVLink on loopback",
         description="Start `uam sitl --lockstep` (1 kHz physics) as its own process, fly it from a pymavlink client "
         "sending one SET_ATTITUDE_TARGET per 10 ms of simulation time (100 Hz setpoints, ATTITUDE streamed at 100 "
@@ -39,6 +45,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     s.set_defaults(func=bench_sitl_main)
     c2 = sub.add_parser(
         "companion",
+        parents=list(parents),
         help="per-cycle compute time and receive-to-send latency of `uam fly` against the lockstep SITL",
         description="Fly the default rehearsal (the companion and the SITL as separate processes on loopback UDP, "
         "lockstep) at 100 Hz and at 250 Hz and print the companion's per-cycle compute time (telemetry in to "
@@ -51,6 +58,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     c2.set_defaults(func=bench_companion_main)
     r = sub.add_parser(
         "review",
+        parents=list(parents),
         help="time of `uam review` on a flight log beside the time to just iterate its MCAP records",
         description="Time the review of a flight log (read, metrics; plots separately) beside reference figures "
         "measured in the same run on the same file: iterating its records with mcap's own reader and with the "
@@ -64,7 +72,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     r.set_defaults(func=bench_review_main)
 
 
-def bench_control(steps: int, method: str = "rbfnn", warmup: int = 2000) -> dict[str, Any]:
+def bench_control(steps: int, method: str = "rbfnn", warmup: int = 2000, bar: Progress | None = None) -> dict[str, Any]:
     from companion.control.controller import ContactForceController, ControllerConfig
     from companion.control.loops import VehicleState
     from companion.control.model import VehicleParams
@@ -76,8 +84,11 @@ def bench_control(steps: int, method: str = "rbfnn", warmup: int = 2000) -> dict
     dt = 0.01
     # States that wander around the reference, so no branch or cache sees the same input twice.
     n = steps + warmup
+    bar = bar if bar is not None else Progress("", False)
     states = []
     for k in range(n):
+        if k % 1000 == 0:
+            bar.update(0.2 * k / n, f"preparing {n} states")
         t = k * dt
         sp = planner.setpoint(t % 4.0)
         a = 1e-3 * math.sin(0.7 * k)
@@ -92,12 +103,15 @@ def bench_control(steps: int, method: str = "rbfnn", warmup: int = 2000) -> dict
     timings = []
     clock = time.perf_counter_ns
     for k in range(n):
+        if k % 1000 == 0:  # outside the timed interval
+            bar.update(0.2 + 0.8 * k / n, f"timing {method} steps, {max(0, k - warmup)}/{steps} done")
         st = states[k]
         t0 = clock()
         ctrl.step((k * dt) % 4.0, st, dt)
         t1 = clock()
         if k >= warmup:
             timings.append((t1 - t0) / 1000.0)
+    bar.update(1.0, f"timed {steps} {method} steps")
     timings.sort()
     median = statistics.median(timings)
     p99 = timings[min(len(timings) - 1, math.ceil(0.99 * len(timings)) - 1)]
@@ -117,7 +131,8 @@ def bench_control_main(args: argparse.Namespace) -> int:
     if args.steps < 10000:
         print(f"uam bench control: --steps = {args.steps}; allowed: 10000 or more", file=sys.stderr)
         return 2
-    res = bench_control(args.steps, args.method)
+    with Progress("uam bench control", on_terminal(args.json)) as bar:
+        res = bench_control(args.steps, args.method, bar=bar)
     if args.json:
         print(json.dumps(res, indent=2))
     else:
@@ -130,9 +145,11 @@ def bench_control_main(args: argparse.Namespace) -> int:
     return 0
 
 
-def bench_sitl(sim_seconds: float) -> dict[str, Any]:
+def bench_sitl(sim_seconds: float, bar: Progress | None = None) -> dict[str, Any]:
     from sitl.loopback import Client, Flight, LockstepPilot, free_udp_port, read_log, sitl_process
 
+    bar = bar if bar is not None else Progress("", False)
+    bar.update(0.0, "starting uam sitl --lockstep")
     port = free_udp_port()
     args = ["--mavlink", f"udpin:127.0.0.1:{port}", "--lockstep", "--arming-settle-s", "0", "--json"]
     with sitl_process(args, 1.0) as proc:
@@ -147,12 +164,17 @@ def bench_sitl(sim_seconds: float) -> dict[str, Any]:
             client.command(176, 1, 20)  # GUIDED_NOGPS
             client.mav.param_set_send(1, 1, b"GUID_OPTIONS", 8.0, 6)
             client.command(400, 1)  # arm
+            bar.update(0.0, f"flying {sim_seconds:g} s of simulation")
             # the timed loop: a lean client (every frame decoded by pymavlink, one setpoint per ATTITUDE)
             pilot = LockstepPilot(client)
             pilot.thrust = 0.5
             t0_sim, t0_wall = pilot.sim_s(), time.monotonic()
             pilot.run(3.0)  # spool-up and climb
-            pilot.run(sim_seconds - 3.0, hold_climb_m_s=0.0)
+            while (flown := pilot.sim_s() - t0_sim) < sim_seconds:  # hover, in 1 s pieces for the progress
+                bar.update(flown / sim_seconds)
+                pilot.run(min(1.0, sim_seconds - flown), hold_climb_m_s=0.0)
+                if pilot.sim_s() - t0_sim <= flown:
+                    break  # the SITL stopped stepping: the figures say how far it got
             sim = pilot.sim_s() - t0_sim
             wall = time.monotonic() - t0_wall
             airborne = pilot.alt_m > 0.5
@@ -186,7 +208,8 @@ def bench_sitl_main(args: argparse.Namespace) -> int:
     if not (math.isfinite(args.sim_seconds) and 5.0 <= args.sim_seconds <= 600.0):
         print(f"uam bench sitl: --sim-seconds = {args.sim_seconds}; allowed: [5, 600]", file=sys.stderr)
         return 2
-    res = bench_sitl(args.sim_seconds)
+    with Progress("uam bench sitl", on_terminal(args.json)) as bar:
+        res = bench_sitl(args.sim_seconds, bar)
     if args.json:
         print(json.dumps(res, indent=2))
     else:
@@ -208,7 +231,7 @@ def bench_sitl_main(args: argparse.Namespace) -> int:
     return 0
 
 
-def bench_companion(rates_hz: list[float]) -> dict[str, Any]:
+def bench_companion(rates_hz: list[float], bar: Progress | None = None) -> dict[str, Any]:
     import tempfile
     from pathlib import Path
 
@@ -218,9 +241,10 @@ def bench_companion(rates_hz: list[float]) -> dict[str, Any]:
     rehearse.add_arguments(parser)
     out: dict[str, Any] = {"runs": []}
     with tempfile.TemporaryDirectory() as tmp:
-        for rate in rates_hz:
+        for i, rate in enumerate(rates_hz):
             args = parser.parse_args(["--rate-hz", str(rate), "--no-gcs", "--out", str(Path(tmp) / f"r{rate:g}")])
-            s = rehearse.run(args)
+            prefix = f"rehearsal {i + 1}/{len(rates_hz)} at {rate:g} Hz, "
+            s = rehearse.run(args, None if bar is None else rehearse.FlightWatch(bar, prefix))
             out["runs"].append(
                 {
                     "rate_hz": rate,
@@ -240,7 +264,8 @@ def bench_companion(rates_hz: list[float]) -> dict[str, Any]:
 
 
 def bench_companion_main(args: argparse.Namespace) -> int:
-    res = bench_companion(list(args.rates))
+    with Progress("uam bench companion", on_terminal(args.json)) as bar:
+        res = bench_companion(list(args.rates), bar)
     if args.json:
         print(json.dumps(res, indent=2))
         return 0
@@ -254,16 +279,17 @@ def bench_companion_main(args: argparse.Namespace) -> int:
     return 0
 
 
-def _best_s(fn: Any, repeat: int) -> float:
+def _best_s(fn: Any, repeat: int, bar: Progress, what: str) -> float:
     best = math.inf
-    for _ in range(max(1, repeat)):
+    for i in range(max(1, repeat)):
+        bar.update(note=f"timing {what}, run {i + 1}/{max(1, repeat)}")
         t0 = time.perf_counter()
         fn()
         best = min(best, time.perf_counter() - t0)
     return best
 
 
-def bench_review(log: Path, repeat: int, plots: bool) -> dict[str, Any]:
+def bench_review(log: Path, repeat: int, plots: bool, bar: Progress | None = None) -> dict[str, Any]:
     import tempfile
 
     from mcap.reader import make_reader
@@ -284,15 +310,17 @@ def bench_review(log: Path, repeat: int, plots: bool) -> dict[str, Any]:
     def review() -> None:
         review_metrics(load_flight(log))
 
+    bar = bar if bar is not None else Progress("", False)
+    bar.update(note=f"reviewing {log.name} once")
     flight = load_flight(log)
     metrics = review_metrics(flight)
     out: dict[str, Any] = {
         "log": str(log),
         "log_mib": round(log.stat().st_size / 2**20, 2),
         "flight_time_s": metrics["flight_time_s"],
-        "mcap_iterate_s": round(_best_s(mcap_iterate, repeat), 3),
-        "reader_iterate_s": round(_best_s(raw_iterate, repeat), 3),
-        "review_s": round(_best_s(review, repeat), 3),
+        "mcap_iterate_s": round(_best_s(mcap_iterate, repeat, bar, "mcap's reader"), 3),
+        "reader_iterate_s": round(_best_s(raw_iterate, repeat, bar, "the companion's reader"), 3),
+        "review_s": round(_best_s(review, repeat, bar, "the review"), 3),
         "goal_review_s": 2.0,
     }
     out["review_over_mcap_iterate"] = round(out["review_s"] / out["mcap_iterate_s"], 2)
@@ -301,6 +329,7 @@ def bench_review(log: Path, repeat: int, plots: bool) -> dict[str, Any]:
         from companion.review.plots import write_plots
         from companion.review.report import write_html
 
+        bar.update(note="timing the plots and report.html")
         with tempfile.TemporaryDirectory() as tmp:
             t0 = time.perf_counter()
             written = write_plots(flight, Path(tmp))
@@ -312,16 +341,17 @@ def bench_review(log: Path, repeat: int, plots: bool) -> dict[str, Any]:
 def bench_review_main(args: argparse.Namespace) -> int:
     import tempfile
 
-    with tempfile.TemporaryDirectory() as tmp:
+    with tempfile.TemporaryDirectory() as tmp, Progress("uam bench review", on_terminal(args.json)) as bar:
         log = args.log
         if log is None:
             from companion import rehearse
 
             parser = argparse.ArgumentParser()
             rehearse.add_arguments(parser)
-            rehearse.run(parser.parse_args(["--no-gcs", "--json", "--out", str(Path(tmp) / "run")]))
+            run_args = parser.parse_args(["--no-gcs", "--json", "--out", str(Path(tmp) / "run")])
+            rehearse.run(run_args, rehearse.FlightWatch(bar, "flying a rehearsal first, "))
             log = Path(tmp) / "run" / "flight.mcap"
-        res = bench_review(log, args.repeat, args.plots)
+        res = bench_review(log, args.repeat, args.plots, bar)
     if args.json:
         print(json.dumps(res, indent=2))
         return 0

@@ -30,7 +30,8 @@ import yaml
 
 from companion.config import ConfigError, ControlConfig, TargetConfig, config_from_mapping
 from companion.control.params import param, validate
-from companion.mission import MissionParams
+from companion.mission import MissionParams, Phase
+from companion.progress import Progress, on_terminal
 from companion.review.metrics import (
     ABORT_PHASES,
     CONTACT_PHASES,
@@ -438,17 +439,54 @@ def summarize(log_path: Path, args: argparse.Namespace, exit_code: int | None) -
     }
 
 
-def _progress(log_file: Path, seen: int, tty: bool) -> int:
-    """Print the companion's phase lines that appeared since `seen` bytes."""
+# a whole mission's phases in order: a rehearsal's steps
+MISSION_PHASES = tuple(p.value for p in Phase)[: list(Phase).index(Phase.DONE) + 1]
+
+
+def _new_lines(log_file: Path, seen: int) -> tuple[list[str], int]:
+    """The companion's phase, safety and error lines completed since `seen` bytes, and the bytes now read."""
     try:
         data = log_file.read_bytes()
     except OSError:
-        return seen
-    for line in data[seen:].decode(errors="replace").splitlines():
-        if " phase " in line or "safety:" in line or "ERROR" in line:
-            text = line.split("companion.app: ", 1)[-1]
-            print(f"  {text}", file=sys.stderr if not tty else sys.stdout, flush=True)
-    return len(data)
+        return [], seen
+    end = data.rfind(b"\n", seen) + 1  # a line still being written waits for the next read
+    if end <= seen:
+        return [], seen
+    lines = [
+        line.split("companion.app: ", 1)[-1]
+        for line in data[seen:end].decode(errors="replace").splitlines()
+        if " phase " in line or "safety:" in line or "ERROR" in line
+    ]
+    return lines, end
+
+
+class FlightWatch:
+    """A rehearsal's progress from the companion's log: the phase reached (k of a whole mission's phases) on the
+    status line after `prefix`, and with `echo` each phase, safety and error line printed above it."""
+
+    def __init__(self, bar: Progress, prefix: str = "", echo: bool = False) -> None:
+        self._bar = bar
+        self._prefix = prefix
+        self._echo = echo
+        self._phase = ""
+
+    def stage(self, text: str) -> None:
+        """Show what the rehearsal does now that the flight has ended."""
+        self._bar.update(note=self._prefix + text)
+
+    def __call__(self, lines: list[str]) -> None:
+        for text in lines:
+            if self._echo:
+                self._bar.line(f"  {text}")
+            if text.startswith("phase "):
+                self._phase = text.removeprefix("phase ").split(":", 1)[0]
+        if not self._phase:
+            note = "starting the SITL and the companion"
+        elif self._phase in MISSION_PHASES:
+            note = f"phase {self._phase} ({MISSION_PHASES.index(self._phase) + 1}/{len(MISSION_PHASES)})"
+        else:
+            note = f"phase {self._phase}"
+        self._bar.update(note=self._prefix + note)
 
 
 def last_error_line(log_file: Path) -> str | None:
@@ -480,8 +518,9 @@ def _child_failure(name: str, code: int | None, log_file: Path) -> str:
     return f"{name} exited with status {code}" + (f": {reason}" if reason else "")
 
 
-def run(args: argparse.Namespace) -> dict[str, Any]:
-    """Fly one rehearsal; raises RehearsalError (before anything starts) for a flag or config that is refused."""
+def run(args: argparse.Namespace, watch: FlightWatch | None = None) -> dict[str, Any]:
+    """Fly one rehearsal; raises RehearsalError (before anything starts) for a flag or config that is refused.
+    `watch` is handed the companion's new phase, safety and error lines about every 0.2 s of the flight."""
     check_flags(args)
     companion_port = args.companion_port if args.companion_port is not None else free_udp_port()
     gcs_port = args.gcs_port if args.gcs_port is not None else free_udp_port()
@@ -496,7 +535,6 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     (out / "sitl.yaml").write_text(yaml.safe_dump(sitl_cfg, sort_keys=False))
     (out / "companion.yaml").write_text(yaml.safe_dump(comp_cfg, sort_keys=False))
     py = sys.executable
-    tty = sys.stdout.isatty() and not args.json
     wall0 = time.monotonic()
     gcs = None
     code: int | None = None
@@ -510,18 +548,20 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         with _process(cmd, out / "companion.log") as comp:
             seen = 0
             deadline = wall0 + args.timeout_s
-            while comp.poll() is None and time.monotonic() < deadline:
-                if sitl.poll() is not None:
+            while True:
+                ended = comp.poll() is not None or sitl.poll() is not None or time.monotonic() >= deadline
+                if watch is not None:  # read after the check, so the lines of a companion that just exited count
+                    lines, seen = _new_lines(out / "companion.log", seen)
+                    watch(lines)
+                if ended:
                     break
                 time.sleep(0.2)
-                if not args.json:
-                    seen = _progress(out / "companion.log", seen, tty)
-            if not args.json:
-                _progress(out / "companion.log", seen, tty)
             code = comp.poll()
             sitl_code = sitl.poll()  # None: still running, as it should be until the companion is done
         if gcs is not None:
             gcs.stop()
+    if watch is not None:
+        watch.stage("scoring the flight against the ground truth")
     summary = summarize(log_path, args, code)
     summary["wall_time_s"] = round(time.monotonic() - wall0, 2)
     summary["run_dir"] = str(out)
@@ -574,7 +614,8 @@ def _print(summary: dict[str, Any]) -> None:
 
 def main(args: argparse.Namespace) -> int:
     try:
-        summary = run(args)
+        with Progress("uam rehearse", on_terminal(args.json)) as bar:
+            summary = run(args, FlightWatch(bar, echo=True))
     except RehearsalError as exc:
         print(f"uam rehearse: {exc}", file=sys.stderr)
         return EXIT_REFUSED

@@ -129,22 +129,3 @@ def test_help_texts():
     for cmd in (["--help"], ["paper", "--help"], ["bench", "--help"], ["bench", "control", "--help"]):
         out = subprocess.run([sys.executable, "-m", "companion.cli", *cmd], capture_output=True, text=True)
         assert out.returncode == 0 and "usage: uam" in out.stdout
-
-
-def test_progress_bar_draws_only_on_a_terminal():
-    import io
-
-    from companion.progress import ProgressBar
-
-    class Tty(io.StringIO):
-        def isatty(self):
-            return True
-
-    tty, pipe = Tty(), io.StringIO()
-    for stream in (tty, pipe):
-        bar = ProgressBar("job", stream=stream, delay_s=0.0)
-        bar.update(0.5)
-        bar.update(1.0)
-        bar.close()
-    assert "100.0%" in tty.getvalue() and "job [" in tty.getvalue()
-    assert pipe.getvalue() == ""

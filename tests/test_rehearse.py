@@ -311,3 +311,39 @@ def test_no_position_source_ends_the_preflight_with_a_reason(tmp_path: Path) -> 
     assert "waiting 10 s for a position (LOCAL_POSITION_NED)" in text
     assert "preflight not done within 12 s (waiting for a position (LOCAL_POSITION_NED))" in text
     assert "exited with status 4" in " ".join(s["failures"]), s["failures"]
+
+
+def test_the_progress_follows_the_companions_phase_lines(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import io
+
+    from companion import progress, rehearse
+
+    class Tty(io.StringIO):
+        def isatty(self) -> bool:
+            return True
+
+    log = tmp_path / "companion.log"
+    log.write_text(
+        "INFO companion.mavlink.link: MAVLink link open\nINFO companion.app: phase wait_link: \n"
+        "INFO companion.app: autopilot: ardupilot\nINFO companion.app: phase hold: holding 10 N\nINFO companion.app: ph"
+    )
+    lines, seen = rehearse._new_lines(log, 0)
+    assert lines == ["phase wait_link: ", "phase hold: holding 10 N"]  # the line being written waits
+    assert rehearse._new_lines(log, seen) == ([], seen)
+    with log.open("a") as f:
+        f.write("ase release: hold done: releasing\nERROR companion.app: safety: tilt_limit\n")
+    lines, _ = rehearse._new_lines(log, seen)
+    assert lines == ["phase release: hold done: releasing", "safety: tilt_limit"]
+
+    monkeypatch.setattr(progress, "SHOW_AFTER_S", 0.0)
+    monkeypatch.setattr(progress, "REDRAW_S", 0.0)
+    tty = Tty()
+    with progress.Progress("uam rehearse", True, stream=tty) as bar:
+        watch = rehearse.FlightWatch(bar, echo=True)
+        watch([])
+        assert "starting the SITL and the companion" in tty.getvalue()
+        watch(["phase hold: holding 10 N"])
+        assert tty.getvalue().rstrip(" ").endswith(f"phase hold ({rehearse.MISSION_PHASES.index('hold') + 1}/16)")
+        assert "\r  phase hold: holding 10 N\n" in tty.getvalue()  # above the status line
+        watch(["phase abort: operator"])
+        assert tty.getvalue().rstrip(" ").endswith("phase abort")

@@ -14,6 +14,7 @@ from companion.control.controller import CONTROLLER_METHODS, LATERAL_MODES
 from companion.paper.metrics import claims, torque_ratios
 from companion.paper.scenario import BOUND_LIMITS, MAX_PLANT_STEP_S, Scenario
 from companion.paper.study import SWEEP_PERIODS_S, Task, comparison_tasks, default_jobs, run_tasks
+from companion.progress import on_terminal
 
 DESCRIPTION = (
     "Reproduce the paper's simulation study (Sec. 5.1): Table 1 vehicle, Table 2 gains, 30 deg slope, "
@@ -99,7 +100,7 @@ def build_report(args: argparse.Namespace) -> tuple[dict[str, Any], dict[str, An
     if args.sweep_dt:
         for dt in SWEEP_PERIODS_S:
             tasks += comparison_tasks(_scenario(args, name="paper", formula="paper", dt_s=dt), f"sweep-{dt:g}", False)
-    results = run_tasks(tasks, max(1, args.jobs))
+    results = run_tasks(tasks, max(1, args.jobs), show_progress=on_terminal(args.json))
     by_key = {r.task.key: r for r in results}
     report: dict[str, Any] = {"scenario": _describe(paper_sc)}
     if args.scenario in ("paper", "both"):

@@ -13,7 +13,7 @@ from typing import Any
 from companion.control.controller import CONTROLLER_METHODS, ControllerMethod
 from companion.paper.metrics import run_metrics
 from companion.paper.scenario import RunResult, Scenario, run
-from companion.progress import ProgressBar
+from companion.progress import Progress
 
 SWEEP_PERIODS_S = (1e-5, 2e-5, 5e-5, 1e-4, 2e-4, 5e-4, 1e-3, 2e-3, 1e-2)
 
@@ -60,25 +60,25 @@ def _execute(index: int, task: Task) -> TaskResult:
     return TaskResult(task, run_metrics(res), res if task.keep_series else None)
 
 
-def run_tasks(tasks: Sequence[Task], jobs: int, label: str = "uam paper") -> list[TaskResult]:
-    """Run every task (in parallel when jobs > 1) and return results in task order."""
-    bar = ProgressBar(label)
+def run_tasks(tasks: Sequence[Task], jobs: int, show_progress: bool = False) -> list[TaskResult]:
+    """Run every task (in parallel when jobs > 1) and return results in task order; `show_progress` draws which
+    runs are going, how many are done and the time left on the terminal."""
     total = sum(t.cost for t in tasks) or 1.0
     fractions = [0.0] * len(tasks)
 
-    def draw() -> None:
-        bar.update(sum(f * t.cost for f, t in zip(fractions, tasks, strict=True)) / total)
+    with Progress("uam paper", show_progress) as bar:
 
-    try:
+        def report(i: int, fraction: float) -> None:
+            fractions[i] = fraction
+            done = sum(f >= 1.0 for f in fractions)
+            running = [t.key for f, t in zip(fractions, tasks, strict=True) if 0.0 < f < 1.0]
+            note = f"{done}/{len(tasks)} runs done" + (f", running {' + '.join(running)}" if running else "")
+            bar.update(sum(f * t.cost for f, t in zip(fractions, tasks, strict=True)) / total, note)
+
         if jobs <= 1 or len(tasks) == 1:
             results = []
             for i, task in enumerate(tasks):
-
-                def report(fraction: float, i: int = i) -> None:
-                    fractions[i] = fraction
-                    draw()
-
-                res = run(task.scenario, task.method, report)
+                res = run(task.scenario, task.method, lambda fraction, i=i: report(i, fraction))
                 results.append(TaskResult(task, run_metrics(res), res if task.keep_series else None))
             return results
         ctx = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
@@ -89,14 +89,10 @@ def run_tasks(tasks: Sequence[Task], jobs: int, label: str = "uam paper") -> lis
             futures = {i: pool.submit(_execute, i, tasks[i]) for i in order}
             while not all(f.done() for f in futures.values()):
                 try:
-                    i, fraction = q.get(timeout=0.2)
-                    fractions[i] = fraction
-                    draw()
+                    report(*q.get(timeout=0.2))
                 except queue.Empty:
-                    pass
+                    bar.update()  # the clock and the estimate move on between reports
             return [futures[i].result() for i in range(len(tasks))]
-    finally:
-        bar.close()
 
 
 def default_jobs() -> int:

@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from companion.progress import ProgressBar
+from companion.progress import Progress, on_terminal
 
 DESCRIPTION = (
     "Review a flight log (flight.mcap of `uam fly` or `uam rehearse`): per mission phase the force error against "
@@ -32,12 +32,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def _load(path: Path, ignore_truth: bool, show_progress: bool) -> Any:
     from companion.review.load import load_flight
 
-    bar = ProgressBar(f"reading {path.name}") if show_progress else None
-    try:
-        return load_flight(path, ignore_truth=ignore_truth, progress=None if bar is None else bar.update)
-    finally:
-        if bar is not None:
-            bar.close()
+    with Progress("uam review", show_progress) as bar:
+        return load_flight(path, ignore_truth=ignore_truth, progress=lambda f: bar.update(f, f"reading {path.name}"))
 
 
 def run(args: argparse.Namespace) -> tuple[int, dict[str, Any], list[str]]:
@@ -47,7 +43,7 @@ def run(args: argparse.Namespace) -> tuple[int, dict[str, Any], list[str]]:
     from companion.review.report import check_lines, comparison, comparison_lines, summary_lines, write_html
 
     limits = load_limits(args.check) if args.check is not None else None  # a bad file fails before the long read
-    flight = _load(args.log, args.ignore_truth, not args.json)
+    flight = _load(args.log, args.ignore_truth, on_terminal(args.json))
     metrics = review_metrics(flight)
     doc: dict[str, Any] = dict(metrics)
     lines = summary_lines(metrics)
@@ -62,7 +58,7 @@ def run(args: argparse.Namespace) -> tuple[int, dict[str, Any], list[str]]:
         lines += check_lines(results)
     base_lines = None
     if args.baseline is not None:
-        base = review_metrics(_load(args.baseline, args.ignore_truth, not args.json))
+        base = review_metrics(_load(args.baseline, args.ignore_truth, on_terminal(args.json)))
         rows = comparison(metrics, base)
         doc["baseline"] = {"log": str(args.baseline), "comparison": rows}
         base_lines = [f"against the baseline {args.baseline}:", *comparison_lines(rows)]
