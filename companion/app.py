@@ -167,6 +167,7 @@ class CompanionApp:
         self.autopilot_silent: str | None = None  # no HEARTBEAT within a configured autopilot.link_timeout_s
         self.operator_abort: str | None = None
         self._attitude_event = asyncio.Event()
+        self._link_restored = asyncio.Event()  # heard again after an outage: ask for the streams again
         self._actions: asyncio.Queue[Action] = asyncio.Queue()
         self._stop = asyncio.Event()
         self._signals = 0
@@ -209,6 +210,7 @@ class CompanionApp:
             async with open_link(self.config.link) as link:
                 self._link = link
                 link.add_listener(self._on_frame)
+                link.add_restored_listener(self._on_link_restored)
                 self._install_signals()
                 try:
                     async with asyncio.TaskGroup() as tg:
@@ -337,16 +339,7 @@ class CompanionApp:
                 self.flavour, FlavourSettings(target_system=self._fc[0], target_component=self._fc[1])
             )
             self._event(LogLevel.INFO, f"autopilot: {self.flavour} (HEARTBEAT autopilot {status.autopilot})")
-            refused = await self.autopilot.request_streams(
-                link,
-                {
-                    MSG_ATTITUDE: c.autopilot.attitude_rate_hz,
-                    MSG_LOCAL_POSITION_NED: c.autopilot.position_rate_hz,
-                    MSG_SYS_STATUS: c.autopilot.status_rate_hz,
-                    MSG_SERVO_OUTPUT_RAW: c.autopilot.status_rate_hz,
-                    MSG_EXTENDED_SYS_STATE: c.autopilot.status_rate_hz,  # landed state: the operator flow
-                },
-            )
+            refused = await self._request_streams(link)
             if MSG_ATTITUDE in refused or MSG_LOCAL_POSITION_NED in refused:
                 self.failure = f"the autopilot refused the attitude/position streams: {sorted(refused)}"
                 return
@@ -360,11 +353,21 @@ class CompanionApp:
         while not self._stop.is_set():
             get = asyncio.ensure_future(self._actions.get())
             stop = asyncio.ensure_future(self._stop.wait())
-            done, pending = await asyncio.wait({get, stop}, return_when=asyncio.FIRST_COMPLETED)
+            restored = asyncio.ensure_future(self._link_restored.wait())
+            done, pending = await asyncio.wait({get, stop, restored}, return_when=asyncio.FIRST_COMPLETED)
             for p in pending:
                 p.cancel()
+            if restored in done and not self._stop.is_set():
+                # heard again after an outage: a rebooted autopilot has forgotten the stream rates; asking again
+                # is harmless when it has not
+                self._link_restored.clear()
+                refused = await self._request_streams(link)
+                if refused:
+                    self._event(LogLevel.WARNING, f"after the outage the autopilot refused streams {sorted(refused)}")
             if get not in done:
-                return
+                if stop in done:
+                    return
+                continue
             action = get.result()
             try:
                 if action == Action.ARM:
@@ -375,6 +378,27 @@ class CompanionApp:
                         self._event(LogLevel.ERROR, f"land refused: {result.describe()}")
             except AutopilotError as exc:
                 self.failure = f"{action.value}: {exc}"
+
+    async def _request_streams(self, link: MavlinkLink) -> dict[int, Any]:
+        a = self.config.autopilot
+        return await self.autopilot.request_streams(
+            link,
+            {
+                MSG_ATTITUDE: a.attitude_rate_hz,
+                MSG_LOCAL_POSITION_NED: a.position_rate_hz,
+                MSG_SYS_STATUS: a.status_rate_hz,
+                MSG_SERVO_OUTPUT_RAW: a.status_rate_hz,
+                MSG_EXTENDED_SYS_STATE: a.status_rate_hz,  # landed state: the operator flow
+            },
+        )
+
+    def _on_link_restored(self, silent_s: float) -> None:
+        self._event(
+            LogLevel.WARNING,
+            f"link: the autopilot is heard again after {silent_s:.1f} s of silence (phase {self.mission.phase.value})",
+        )
+        if self.autopilot is not None:
+            self._link_restored.set()
 
     async def _wait_for_autopilot(self, link: MavlinkLink) -> tm.VehicleStatus | None:
         """The flight controller's first HEARTBEAT. Waiting for it is no failure (the Pi may boot minutes before

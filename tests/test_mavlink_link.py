@@ -563,3 +563,148 @@ def test_tcp_close_says_who_closed_it(caplog: pytest.LogCaptureFixture) -> None:
     assert [lvl for lvl, _ in closed] == ["INFO"], lines
     assert [lvl for lvl, _ in lost] == ["WARNING"], lines
     assert "closed by the autopilot's side" in lost[0][1]
+
+
+# ---- outages and reconnection (issue 13: 3) -------------------------------------------------------------------
+
+FAST_RECONNECT = {"reconnect_interval_s": 0.05, "outage_s": 0.2, "peer_relock_s": 0.3}
+
+
+class Pty:
+    """A pty whose slave is reached through a symlink, as udev names a USB flight controller
+    (/dev/serial/by-id/...): `replug()` closes the master (the link reads EIO) and makes a new pty behind the link."""
+
+    def __init__(self, link_path) -> None:
+        self.path = link_path
+        self.master = self.slave = -1
+        self.plug()
+
+    def plug(self) -> None:
+        self.master, self.slave = os.openpty()
+        tty.setraw(self.master)
+        os.set_blocking(self.master, False)
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(self.path)
+        os.symlink(os.ttyname(self.slave), self.path)
+
+    def unplug(self) -> None:
+        os.close(self.master)
+        os.close(self.slave)
+        os.unlink(self.path)
+
+    def read(self) -> bytes:
+        with contextlib.suppress(BlockingIOError, OSError):
+            return os.read(self.master, 65536)
+        return b""
+
+
+def test_serial_replugged_is_reopened_and_the_outage_logged(tmp_path, caplog: pytest.LogCaptureFixture) -> None:
+    port = Pty(tmp_path / "ttyFC")
+    peer = peer_mav()
+
+    async def main():
+        restored: list[float] = []
+        got: list[int] = []
+        async with open_link(LinkConfig(f"{port.path},921600", heartbeat_hz=10.0, **FAST_RECONNECT)) as link:
+            link.add_listener(lambda f: f.direction == "rx" and got.append(f.msg.system_status))
+            link.add_restored_listener(restored.append)
+            os.write(port.master, frame_bytes(peer, heartbeat(3)))
+            await asyncio.sleep(0.1)
+            port.unplug()  # the cable comes out: EIO on the link's side
+            await asyncio.sleep(0.5)
+            assert not link.connected and link.stats.outages == 1
+            assert link.send(heartbeat()) is not None  # sending meanwhile is dropped, never raises
+            port.plug()
+            deadline = time.monotonic() + 5.0
+            while not link.connected and time.monotonic() < deadline:
+                await asyncio.sleep(0.02)
+            assert link.connected and link.stats.reconnects == 1
+            os.write(port.master, frame_bytes(peer, heartbeat(4)))
+            await asyncio.sleep(0.1)
+            assert got == [3, 4]
+            assert len(restored) == 1 and restored[0] >= 0.4
+            data = b""
+            while len(data) < 12 and time.monotonic() < deadline:  # our heartbeat reaches the new port
+                data += port.read()
+                await asyncio.sleep(0.05)
+            assert any(m.get_type() == "HEARTBEAT" for m in peer_mav(9, 9).parse_buffer(data) or [])
+
+    with caplog.at_level(logging.INFO, logger="companion.mavlink.link"):
+        try:
+            run(main())
+        finally:
+            port.unplug()
+    text = "\n".join(r.getMessage() for r in caplog.records)
+    assert "lost: serial read failed" in text and "reopened after" in text
+    assert "no frame from the flight controller for" in text and "heard again after" in text
+
+
+def test_serial_missing_at_start_is_waited_for(tmp_path) -> None:
+    path = tmp_path / "ttyACM0"
+
+    async def main():
+        async with open_link(LinkConfig(f"{path},115200", **FAST_RECONNECT)) as link:
+            assert not link.connected  # no device yet: no error, the link waits for it
+            await asyncio.sleep(0.2)
+            port = Pty(path)
+            try:
+                deadline = time.monotonic() + 5.0
+                while not link.connected and time.monotonic() < deadline:
+                    await asyncio.sleep(0.02)
+                assert link.connected and link.stats.reconnects == 1
+                os.write(port.master, frame_bytes(peer_mav(), heartbeat(5)))
+                assert await link.wait_for(lambda m: m.get_type() == "HEARTBEAT", 2.0) is not None
+            finally:
+                port.unplug()
+
+    run(main())
+
+
+def test_tcp_dropped_by_the_peer_is_reconnected() -> None:
+    async def main():
+        server = socket.socket()
+        server.bind(("127.0.0.1", 0))
+        server.listen(2)
+        server.settimeout(5.0)
+        port = server.getsockname()[1]
+        try:
+            async with open_link(LinkConfig(f"tcp:127.0.0.1:{port}", **FAST_RECONNECT)) as link:
+                first, _ = await asyncio.to_thread(server.accept)
+                first.close()  # the autopilot's side restarts
+                second, _ = await asyncio.to_thread(server.accept)
+                second.sendall(frame_bytes(peer_mav(), heartbeat(6)))
+                assert await link.wait_for(lambda m: m.get_type() == "HEARTBEAT", 2.0) is not None
+                assert link.stats.reconnects == 1
+                second.close()
+        finally:
+            server.close()
+
+    run(main())
+
+
+def test_udpin_relocks_only_after_the_peer_fell_silent() -> None:
+    """A datagram from a new address is refused while the locked flight controller talks; once it has been silent
+    for peer_relock_s (restarted on a new port), a frame from the flight controller locks the new address."""
+
+    async def main():
+        port = free_udp_port()
+        async with open_link(LinkConfig(f"udpin:127.0.0.1:{port}", heartbeat_hz=10.0, **FAST_RECONNECT)) as link:
+            old, new = (socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(2))
+            peer = peer_mav()
+            try:
+                old.sendto(frame_bytes(peer, heartbeat(1)), ("127.0.0.1", port))
+                await asyncio.sleep(0.05)
+                new.sendto(frame_bytes(peer, heartbeat(2)), ("127.0.0.1", port))
+                await asyncio.sleep(0.05)
+                assert link.stats.rx_refused_sender == 1
+                await asyncio.sleep(0.4)  # the old address silent for longer than peer_relock_s
+                new.sendto(frame_bytes(peer, heartbeat(3)), ("127.0.0.1", port))
+                msg = await link.wait_for(lambda m: m.get_type() == "HEARTBEAT", 1.0)
+                assert msg is not None and msg.system_status == 3
+                new.settimeout(1.0)
+                assert await asyncio.to_thread(new.recv, 65536)  # we now talk to the new address
+            finally:
+                old.close()
+                new.close()
+
+    run(main())

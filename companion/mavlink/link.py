@@ -20,11 +20,20 @@ frame must be correctly signed to reach a listener, a waiter or the telemetry: a
 injects unsigned and which can change no mode, arming state or setpoint; counted in `stats.rx_unsigned`).
 Only a verified frame advances its stream's timestamp, so a forged one cannot make genuine frames "old".
 
+Outages (a flight-controller reboot, a re-plugged USB cable, a radio fade) are survived, never hidden: a serial port
+that fails (EOF, EIO, ENXIO) or is missing at start, and a TCP connection that drops, are reopened every
+`reconnect_interval_s`; on every transport, no frame from the flight controller for `outage_s` is logged as an
+outage and the first frame after it as its end, with the duration (`stats.outages`, `stats.reconnects`,
+`add_restored_listener`). Nothing is reset by a reconnection: the telemetry keeps the ages of its last samples, so
+the safety supervisor sees the gap as stale telemetry and the mission's `link_lost_exit_s` counts it.
+
 On `udpin` the reply address is locked to the first sender of a valid (and, with a key, correctly signed)
 frame from the flight controller (`LinkConfig.autopilot_system`/`autopilot_component`); until then nothing
 is sent and frames of other components are dropped (`stats.rx_before_peer`), after it datagrams from any
-other address are dropped unread (`stats.rx_refused_sender`; each new address logged once). Frames from our
-own system + component (a routing loop echoing us back) are ignored (`stats.rx_echo`).
+other address are dropped unread (`stats.rx_refused_sender`; each new address logged once). Only once the locked
+address has been silent for `peer_relock_s` (the flight controller or its router restarted on a new port) may a
+new one be locked, by the same rule. Frames from our own system + component (a routing loop echoing us back)
+are ignored (`stats.rx_echo`).
 """
 
 from __future__ import annotations
@@ -119,6 +128,15 @@ class LinkConfig:
     heartbeat_hz: float = param(1.0, unit="Hz", min=0.1, max=10.0, doc="rate of our own HEARTBEAT")
     autopilot_system: int = param(1, unit="-", min=1, max=255, doc="the flight controller's system id")
     autopilot_component: int = param(1, unit="-", min=1, max=255, doc="the flight controller's component id")
+    reconnect_interval_s: float = param(
+        1.0, unit="s", min=0.05, max=60.0, doc="serial / TCP: try to reopen a failed or missing port this often"
+    )
+    outage_s: float = param(
+        1.0, unit="s", min=0.1, max=60.0, doc="no frame from the flight controller this long: logged as an outage"
+    )
+    peer_relock_s: float = param(
+        2.0, unit="s", min=0.1, max=60.0, doc="udpin: the flight controller's address silent this long may change"
+    )
 
     def __post_init__(self) -> None:
         validate(self)
@@ -171,6 +189,8 @@ class LinkStats:
     rx_before_peer: int = 0  # udpin: frames of other components dropped before the flight controller was heard
     rx_refused_sender: int = 0  # udpin: datagrams dropped from an address other than the flight controller's
     tx_dropped: int = 0  # frames the transport could not take (no peer, full buffer, closed)
+    outages: int = 0  # times the flight controller fell silent for outage_s
+    reconnects: int = 0  # serial / TCP ports reopened after a failure
     listener_errors: int = 0
     rx_by_type: collections.Counter[str] = dataclasses.field(default_factory=collections.Counter)
 
@@ -260,24 +280,135 @@ class MavlinkLink:
         self._pending_drop = False  # the frame being sent was dropped by the transport
         self._closed = True
         self._heartbeat_task: asyncio.Task[None] | None = None
+        self._reconnect_task: asyncio.Task[None] | None = None
+        self._watch_task: asyncio.Task[None] | None = None
         self._last_tx: Frame | None = None
+        self._last_fc_rx_s: float | None = None  # event-loop time of the last frame from the flight controller
+        self._last_peer_rx_s: float | None = None  # udpin: last datagram from the locked address
+        self._outage_since_s: float | None = None  # the flight controller silent since (None: talking)
+        self._lost_since_s: float | None = None  # serial / TCP: the port failed at (None: open)
+        self._restored_listeners: list[Callable[[float], None]] = []
 
     # ---- lifecycle -----------------------------------------------------------------------------------------
 
     async def __aenter__(self) -> MavlinkLink:
         self._loop = asyncio.get_running_loop()
-        await self._open()
+        if self.endpoint.kind == "serial":
+            # a USB flight controller's device appears only once it is powered: a missing port is waited for
+            try:
+                self._open_serial(self._loop)
+                log.info("MAVLink link open on %s as %d/%d", self.endpoint, *self._ids())
+            except OSError as exc:
+                log.warning("MAVLink %s: cannot open (%s); retrying every %g s", self.endpoint, exc, self._retry_s())
+                self._lost_since_s = self._loop.time()
+        else:
+            await self._open()
         self._closed = False
         self._heartbeat_task = asyncio.create_task(self._heartbeat_loop(), name="mavlink-heartbeat")
+        self._watch_task = asyncio.create_task(self._watch_loop(), name="mavlink-watch")
+        if self._lost_since_s is not None:
+            self._start_reconnect()
         return self
 
     async def __aexit__(self, *exc: object) -> None:
-        task, self._heartbeat_task = self._heartbeat_task, None
-        if task is not None:
-            task.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
-                await task
+        tasks = (self._heartbeat_task, self._watch_task, self._reconnect_task)
+        self._heartbeat_task = self._watch_task = self._reconnect_task = None
+        for task in tasks:
+            if task is not None:
+                task.cancel()
+                with contextlib.suppress(asyncio.CancelledError):
+                    await task
         self._close()
+
+    def _ids(self) -> tuple[int, int]:
+        return self.config.source_system, self.config.source_component
+
+    def _retry_s(self) -> float:
+        return self.config.reconnect_interval_s
+
+    # ---- outages and reconnection ------------------------------------------------------------------------------
+
+    def add_restored_listener(self, fn: Callable[[float], None]) -> None:
+        """Call `fn(outage_s)` when the flight controller is heard again after an outage (a reopened port or
+        frames after a silence of `outage_s`): e.g. to ask again for the streams a rebooted autopilot forgot."""
+        self._restored_listeners.append(fn)
+
+    @property
+    def connected(self) -> bool:
+        """The transport is open (serial / TCP: not waiting to be reopened)."""
+        return not self._closed and self._lost_since_s is None
+
+    def _transport_lost(self, why: str) -> None:
+        """The serial port or the TCP connection failed: close it, log the outage, reopen it in the background."""
+        if self._closed or self._lost_since_s is not None:
+            return
+        if self._serial is not None:
+            if self._loop is not None:
+                self._loop.remove_reader(self._serial_fd)
+            with contextlib.suppress(OSError):
+                self._serial.close()
+            self._serial, self._serial_fd = None, -1
+        if self._transport is not None:
+            self._transport.close()
+            self._transport = None
+        self._reset_parser()
+        self._lost_since_s = self._now()
+        log.warning("MAVLink link %s lost: %s; reopening every %g s", self.endpoint, why, self._retry_s())
+        self._start_reconnect()
+
+    def _start_reconnect(self) -> None:
+        if self._reconnect_task is None or self._reconnect_task.done():
+            self._reconnect_task = asyncio.ensure_future(self._reconnect_loop())
+
+    async def _reconnect_loop(self) -> None:
+        notice_at = self._now() + 60.0
+        while not self._closed and self._lost_since_s is not None:
+            await asyncio.sleep(self._retry_s())
+            try:
+                await self._open()
+            except OSError as exc:
+                if self._now() >= notice_at:  # a cable left out: once a minute, not at every try
+                    notice_at = self._now() + 60.0
+                    log.warning("MAVLink %s still down after %.0f s: %s", self.endpoint, self._down_s(), exc)
+                continue
+            down_s = self._down_s()
+            self._lost_since_s = None
+            self.stats.reconnects += 1
+            log.warning("MAVLink %s reopened after %.1f s", self.endpoint, down_s)
+
+    def _down_s(self) -> float:
+        return 0.0 if self._lost_since_s is None else self._now() - self._lost_since_s
+
+    async def _watch_loop(self) -> None:
+        """Outages: no frame from the flight controller for `outage_s` (after it was heard once)."""
+        period = min(0.25, self.config.outage_s / 2.0)
+        while True:
+            await asyncio.sleep(period)
+            last, now = self._last_fc_rx_s, self._now()
+            if last is not None and self._outage_since_s is None and now - last >= self.config.outage_s:
+                self._outage_since_s = last
+                self.stats.outages += 1
+                log.warning(
+                    "MAVLink %s: no frame from the flight controller for %.1f s (outage %d)",
+                    self.endpoint,
+                    now - last,
+                    self.stats.outages,
+                )
+
+    def _heard_autopilot(self, t: float) -> None:
+        self._last_fc_rx_s = t
+        since = self._outage_since_s
+        if since is None:
+            return
+        self._outage_since_s = None
+        silent_s = t - since
+        log.warning("MAVLink %s: the flight controller is heard again after %.1f s of silence", self.endpoint, silent_s)
+        for fn in list(self._restored_listeners):
+            try:
+                fn(silent_s)
+            except Exception:
+                self.stats.listener_errors += 1
+                log.exception("MAVLink restored-listener %r failed", fn)
 
     async def _open(self) -> None:
         ep, loop = self.endpoint, self._loop
@@ -299,7 +430,8 @@ class MavlinkLink:
                 self._open_serial(loop)
         except OSError as exc:
             raise OSError(f"cannot open MAVLink endpoint {ep}: {exc.strerror or exc}") from exc
-        log.info("MAVLink link open on %s as %d/%d", ep, self.config.source_system, self.config.source_component)
+        if self._lost_since_s is None:
+            log.info("MAVLink link open on %s as %d/%d", ep, *self._ids())
 
     def _open_serial(self, loop: asyncio.AbstractEventLoop) -> None:
         import serial  # pyserial, only needed for this transport
@@ -438,9 +570,25 @@ class MavlinkLink:
 
     def _on_datagram(self, data: bytes, addr: tuple[Any, ...]) -> None:
         if self.endpoint.kind == "udpin":
-            if self._udp_peer is not None and addr != self._udp_peer:
-                self._refuse(addr, self._udp_peer, len(data))
-                return  # unread: not even its signing timestamps reach the codec
+            peer = self._udp_peer
+            if peer is not None and addr != peer:
+                last = self._last_peer_rx_s
+                if last is None or self._now() - last < self.config.peer_relock_s:
+                    self._refuse(addr, peer, len(data))
+                    return  # unread: not even its signing timestamps reach the codec
+                # the locked address fell silent (a restarted flight controller or router, a new port): the next
+                # valid (signed) frame from the flight controller locks the new one, as at start
+                log.warning(
+                    "MAVLink %s: %s:%s silent for %.1f s; a frame from the flight controller may lock a new address",
+                    self.endpoint,
+                    peer[0],
+                    peer[1],
+                    self._now() - last,
+                )
+                self._udp_peer = None
+                self._refused_addrs.discard(addr)
+            elif peer is not None:
+                self._last_peer_rx_s = self._now()
             self._rx_addr = addr
         self._on_bytes(data)
         # a datagram holds whole frames: a frame cut at its end can never be completed
@@ -477,6 +625,7 @@ class MavlinkLink:
 
     def _lock_peer(self, addr: tuple[Any, ...]) -> None:
         self._udp_peer = addr
+        self._last_peer_rx_s = self._now()
         c = self.config
         log.info(
             "MAVLink %s: flight controller %d/%d heard at %s:%s; talking only to that address from now on",
@@ -488,9 +637,8 @@ class MavlinkLink:
         )
 
     def _serial_gone(self, why: str) -> None:
-        log.warning("serial %s: read failed (%s); no longer receiving", self.endpoint, why)
-        if self._loop is not None:
-            self._loop.remove_reader(self._serial_fd)
+        # readable at EOF / EIO for ever: stop watching the old descriptor at once, or the loop would spin
+        self._transport_lost(f"serial read failed: {why}")
 
     def _reset_parser(self) -> None:
         # pymavlink keeps its parse state in these attributes; resetting them discards a partial frame
@@ -559,6 +707,8 @@ class MavlinkLink:
             self._lock_peer(self._rx_addr)
         if self._signed and not msg.get_signed():
             st.rx_unsigned += 1
+        if self._from_autopilot(msg):
+            self._heard_autopilot(t)
         st.rx_frames += 1
         st.rx_by_type[mtype] += 1
         self._notify(Frame(msg, bytes(msg.get_msgbuf()), t, "rx"))
@@ -583,10 +733,10 @@ class MavlinkLink:
                 log.exception("MAVLink listener %r failed on %s", fn, frame.msg.get_type())
 
     def _connection_lost(self, exc: Exception | None) -> None:
-        if self._closed and exc is None:  # our own close (the end of the flight): say so, it is no fault
+        if self._closed:  # our own close (the end of the flight): say so, it is no fault
             log.info("MAVLink link %s closed", self.endpoint)
             return
-        log.warning("MAVLink link %s lost: %s", self.endpoint, exc or "closed by the autopilot's side")
+        self._transport_lost(str(exc or "closed by the autopilot's side"))
 
     # ---- protocols -------------------------------------------------------------------------------------------
 
