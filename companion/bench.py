@@ -72,6 +72,24 @@ def add_arguments(p: argparse.ArgumentParser, parents: Sequence[argparse.Argumen
     r.set_defaults(func=bench_review_main)
 
 
+REFERENCE_MULTIPLY_ADDS = 200
+
+
+def _reference_work() -> float:
+    """A fixed piece of pure-Python float arithmetic, timed beside the control step on the same interpreter and
+    host at the same moments: the figure to read a step time against on a shared or slower machine."""
+    x = 0.0
+    for i in range(REFERENCE_MULTIPLY_ADDS):
+        x = x * 0.999 + i * 1e-3
+    return x
+
+
+def _reference_us() -> float:
+    t0 = time.perf_counter_ns()
+    _reference_work()
+    return (time.perf_counter_ns() - t0) / 1000.0
+
+
 def bench_control(steps: int, method: str = "rbfnn", warmup: int = 2000, bar: Progress | None = None) -> dict[str, Any]:
     from companion.control.controller import ContactForceController, ControllerConfig
     from companion.control.loops import VehicleState
@@ -100,7 +118,7 @@ def bench_control(steps: int, method: str = "rbfnn", warmup: int = 2000, bar: Pr
                 (0.02 * math.sin(0.1 * k), 0.01, 0.0),
             )
         )
-    timings = []
+    timings, reference = [], []
     clock = time.perf_counter_ns
     for k in range(n):
         if k % 1000 == 0:  # outside the timed interval
@@ -111,6 +129,8 @@ def bench_control(steps: int, method: str = "rbfnn", warmup: int = 2000, bar: Pr
         t1 = clock()
         if k >= warmup:
             timings.append((t1 - t0) / 1000.0)
+            if k % 4 == 0:  # interleaved, so both see the same load
+                reference.append(_reference_us())
     bar.update(1.0, f"timed {steps} {method} steps")
     timings.sort()
     median = statistics.median(timings)
@@ -122,6 +142,8 @@ def bench_control(steps: int, method: str = "rbfnn", warmup: int = 2000, bar: Pr
         "step_p99_us": p99,
         "step_mean_us": sum(timings) / len(timings),
         "steps_per_s": 1e6 / median,
+        "reference_median_us": statistics.median(reference),
+        "reference_multiply_adds": REFERENCE_MULTIPLY_ADDS,
         "goal_median_us": 50.0,
         "goal_met": median <= 50.0,
     }
@@ -140,6 +162,11 @@ def bench_control_main(args: argparse.Namespace) -> int:
         print(
             f"  median {res['step_median_us']:.1f} us   p99 {res['step_p99_us']:.1f} us   "
             f"mean {res['step_mean_us']:.1f} us   {res['steps_per_s']:.0f} steps/s"
+        )
+        print(
+            f"  reference, same run: {res['reference_multiply_adds']} Python float multiply-adds take "
+            f"{res['reference_median_us']:.1f} us (median), so a step costs "
+            f"{res['step_median_us'] / res['reference_median_us']:.1f} of them"
         )
         print(f"  goal: median <= {res['goal_median_us']:.0f} us: {'met' if res['goal_met'] else 'MISSED'}")
     return 0
@@ -245,6 +272,7 @@ def bench_companion(rates_hz: list[float], bar: Progress | None = None) -> dict[
             args = parser.parse_args(["--rate-hz", str(rate), "--no-gcs", "--out", str(Path(tmp) / f"r{rate:g}")])
             prefix = f"rehearsal {i + 1}/{len(rates_hz)} at {rate:g} Hz, "
             s = rehearse.run(args, None if bar is None else rehearse.FlightWatch(bar, prefix))
+            reference = statistics.median(_reference_us() for _ in range(2000))  # the host, right after the flight
             out["runs"].append(
                 {
                     "rate_hz": rate,
@@ -256,6 +284,7 @@ def bench_companion(rates_hz: list[float], bar: Progress | None = None) -> dict[
                     "latency_p50_ms": s["latency_p50_ms"],
                     "latency_p99_ms": s["latency_p99_ms"],
                     "hold_force_error_max_n": s["phases"].get("hold", {}).get("force_error_max_n"),
+                    "reference_median_us": reference,
                 }
             )
     out["goal_compute_p99_ms"] = 1.0
@@ -274,6 +303,10 @@ def bench_companion_main(args: argparse.Namespace) -> int:
             f"{r['rate_hz']:5.0f} Hz: loop {r['loop_rate_hz']} Hz, compute p50 {r['compute_p50_ms']} ms, p99 "
             f"{r['compute_p99_ms']} ms; receive-to-send latency p50 {r['latency_p50_ms']} ms, p99 "
             f"{r['latency_p99_ms']} ms; overruns {r['overruns']}; hold error max {r['hold_force_error_max_n']} N"
+        )
+        print(
+            f"       reference right after it: {REFERENCE_MULTIPLY_ADDS} Python float multiply-adds take "
+            f"{r['reference_median_us']:.1f} us (as in uam bench control)"
         )
     print(f"goal p99 compute < 1 ms: {'met' if res['goal_met'] else 'MISSED'}")
     return 0

@@ -15,7 +15,7 @@ def test_bench_control_json_keys():
     assert out.returncode == 0, out.stderr
     res = json.loads(out.stdout)
     assert res["steps"] == 10000
-    for key in ("step_median_us", "step_p99_us", "steps_per_s"):
+    for key in ("step_median_us", "step_p99_us", "steps_per_s", "reference_median_us"):
         assert res[key] > 0
     assert res["step_p99_us"] >= res["step_median_us"]
     assert res["steps_per_s"] == 1e6 / res["step_median_us"]
