@@ -126,6 +126,8 @@ if [[ $WITH_PCA9685 -eq 1 ]]; then
     run "$VENV/bin/pip" install --upgrade smbus2
 fi
 run install -m 0644 "$SRC_DIR/deploy/README.md" "$OPT_DIR/README.md"
+# the flight controller's setup, read back by `uam fly --check --autopilot`
+run install -m 0644 "$SRC_DIR/deploy/ardupilot.param" "$SRC_DIR/deploy/px4.params" "$OPT_DIR/"
 run "$VENV/bin/uam" --version
 
 step "4/7 configuration $CONFIG"
