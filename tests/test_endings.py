@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import importlib.util
 import json
 import subprocess
 import sys
@@ -88,16 +89,20 @@ def _rig(out: Path, *argv: str, signed: bool = False) -> Iterator[Rig]:
         yield Rig(out, list(argv), stack, signed)
 
 
+def _fly_e2e() -> Any:
+    # the fly e2e tests' helpers, used as they are (tests/ is not a package)
+    spec = importlib.util.spec_from_file_location("_fly_e2e_helpers", Path(__file__).with_name("test_fly_e2e.py"))
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+fly_e2e = _fly_e2e()
+
+
 def _wait_for_line(path: Path, text: str, proc: subprocess.Popen[bytes], timeout_s: float = FLIGHT_TIMEOUT_S) -> None:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if path.exists() and text in path.read_text(errors="replace"):
-            return
-        if proc.poll() is not None:
-            break
-        time.sleep(0.05)
-    tail = path.read_text(errors="replace")[-3000:] if path.exists() else "(no log)"
-    pytest.fail(f"{text!r} not seen in {path} (process status {proc.poll()}):\n{tail}")
+    fly_e2e.wait_for_line(path, text, proc, timeout_s)
 
 
 def _command(conn: Any, command: int, timeout_s: float = 10.0) -> Any:

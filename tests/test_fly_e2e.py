@@ -83,7 +83,8 @@ def _after(seq: list[str], first: str) -> list[str]:
     return seq[seq.index(first) + 1 :]
 
 
-def _wait_for_line(path: Path, text: str, proc: subprocess.Popen[bytes], timeout_s: float) -> None:
+def wait_for_line(path: Path, text: str, proc: subprocess.Popen[bytes], timeout_s: float) -> None:
+    """Until `text` is in the file at `path`; fails with its tail when the process ends or time is up."""
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         if path.exists() and text in path.read_text(errors="replace"):
@@ -558,7 +559,7 @@ def test_sigint_mid_hold_aborts_and_exits_within_5_s(tmp_path: Path) -> None:
     """The signal starts the operator abort (release, back off) and ends the program within 5 s of wall time,
     leaving the vehicle to the autopilot's setpoint timeout (the issue's bound on every ending)."""
     with _flight(tmp_path) as (comp, log_path):
-        _wait_for_line(tmp_path / "companion.log", "phase hold", comp, FLIGHT_TIMEOUT_S)
+        wait_for_line(tmp_path / "companion.log", "phase hold", comp, FLIGHT_TIMEOUT_S)
         comp.send_signal(signal.SIGINT)
         t0 = time.monotonic()
         code = comp.wait(timeout=FLIGHT_TIMEOUT_S)
@@ -613,7 +614,7 @@ def test_excess_force_on_the_load_cell_aborts(tmp_path: Path) -> None:
 
 def test_sigkill_mid_hold_leaves_a_readable_log(tmp_path: Path) -> None:
     with _flight(tmp_path) as (comp, log_path):
-        _wait_for_line(tmp_path / "companion.log", "phase hold", comp, FLIGHT_TIMEOUT_S)
+        wait_for_line(tmp_path / "companion.log", "phase hold", comp, FLIGHT_TIMEOUT_S)
         time.sleep(1.0)
         os.kill(comp.pid, signal.SIGKILL)
         killed_ns = time.time_ns()
