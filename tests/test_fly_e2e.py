@@ -628,11 +628,11 @@ def test_sigkill_mid_hold_leaves_a_readable_log(tmp_path: Path) -> None:
 
 
 def test_missing_hardware_stops_at_start_with_a_message(tmp_path: Path) -> None:
-    # a serial device that is not there, and a servo backend whose library is not installed (smbus2 is not a
-    # dependency here): exit 4 with a one-line reason, no traceback, no byte to the vehicle, no flight
+    # a servo backend whose library is not installed (smbus2 is not a dependency here): exit 4 with a one-line
+    # reason, no traceback, no byte to the vehicle, no flight. (A serial device that is not there is waited for: a
+    # USB flight controller's device appears only when it is powered; see the next test.)
     with _fake_autopilot() as autopilot:
         cases = {
-            "serial": ({"link": {"endpoint": str(tmp_path / "ttyNOPE") + ",921600"}}, "ttyNOPE"),
             "pca9685": ({"servo": {"backend": "pca9685"}}, "smbus2"),
         }
         for name, (extra, expect) in cases.items():
@@ -651,3 +651,23 @@ def test_missing_hardware_stops_at_start_with_a_message(tmp_path: Path) -> None:
             assert "cannot start" in proc.stderr and expect in proc.stderr, (name, proc.stderr[-2000:])
             assert "Traceback" not in proc.stderr, (name, proc.stderr[-2000:])
         assert _bytes_received(autopilot, 0.5) == 0
+
+
+def test_missing_serial_device_is_waited_for_and_a_signal_ends_the_wait(tmp_path: Path) -> None:
+    """The flight controller on USB, not powered yet: no /dev/ttyACM0. The companion waits for it (issue 13: 2, 3),
+    says so, and stops at once on SIGTERM."""
+    config = _base_config(free_udp_port())
+    config["link"] = {"endpoint": str(tmp_path / "ttyNOPE") + ",921600"}
+    path = tmp_path / "serial.yaml"
+    path.write_text(yaml.safe_dump(config))
+    cmd = [PY, "-m", "companion.cli", "fly", "--config", str(path), "--log", str(tmp_path / "flight.mcap")]
+    with rehearse._process(cmd, tmp_path / "companion.log") as proc:
+        wait_for_line(tmp_path / "companion.log", "cannot open", proc, 30.0)
+        assert proc.poll() is None  # still waiting
+        t0 = time.monotonic()
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(timeout=15.0)
+        waited_s = time.monotonic() - t0
+    text = (tmp_path / "companion.log").read_text()
+    assert "ttyNOPE" in text and "retrying every" in text and "Traceback" not in text
+    assert waited_s < 3.0 and proc.returncode == 3  # stopped by a signal while not flying
