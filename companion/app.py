@@ -26,6 +26,11 @@ Endings, each bounded in wall time:
 - Before the first HEARTBEAT there is nothing to end: waiting for the flight controller is no failure (it may be
   powered long after the Pi); one log line a minute, and exit 5 only when `autopilot.link_timeout_s` > 0 bounds it.
 
+Ground-station feedback, to the autopilot for forwarding (it routes broadcasts to its other links, as the SITL
+does): a STATUSTEXT on every phase change (an abort's names its cause; severity by kind, `PHASE_SEVERITY`; split
+into MAVLink 2 chunks of 50 characters) and NAMED_VALUE_FLOAT "FCMD" (commanded force, N) and "FEST" (the force the
+loop flies on, N) at `FEEDBACK_PERIOD_S` of vehicle time.
+
 Under systemd (`Type=notify`, companion/sdnotify.py): READY once the link is up and the preflight checks passed,
 STATUS on every phase change, WATCHDOG pings from the control loop itself (a stalled loop stops them).
 """
@@ -113,6 +118,37 @@ FREE_BIAS_TIME_CONSTANT_S = 1.0  # the force estimate's free-flight bias, tracke
 SCENE_EVERY_CYCLES = 5  # the Foxglove scene (/scene) at a fifth of the loop rate: 20 Hz keeps the log small
 SIGNAL_EXIT_S = 4.0  # wall time from the first SIGINT / SIGTERM in flight to the exit (the issue's bound: 5 s)
 WAIT_LINK_NOTICE_S = 60.0  # waiting for the flight controller's first HEARTBEAT: one log line a minute
+FEEDBACK_PERIOD_S = 0.5  # NAMED_VALUE_FLOAT FCMD / FEST to the ground station: 2 Hz of vehicle time
+STATUSTEXT_CHARS = 50  # MAVLink's STATUSTEXT.text
+STATUSTEXT_MAX_CHUNKS = 4  # a longer text is cut (with "...") rather than flood a telemetry radio
+# MAV_SEVERITY by the phase entered: an abort is critical, a refusal or a lost link an error, a hand-over a warning
+MAV_SEVERITY_CRITICAL, MAV_SEVERITY_ERROR, MAV_SEVERITY_WARNING, MAV_SEVERITY_NOTICE, MAV_SEVERITY_INFO = 2, 3, 4, 5, 6
+PHASE_SEVERITY = {
+    Phase.ABORT: MAV_SEVERITY_CRITICAL,
+    Phase.FAILED: MAV_SEVERITY_ERROR,
+    Phase.LINK_LOST: MAV_SEVERITY_ERROR,
+    Phase.PILOT: MAV_SEVERITY_WARNING,
+    Phase.DONE: MAV_SEVERITY_NOTICE,
+}
+
+
+def statustext_chunks(text: str) -> list[bytes]:
+    """`text` as STATUSTEXT texts: ASCII, at most STATUSTEXT_CHARS each, split between words where one is near the
+    end, at most STATUSTEXT_MAX_CHUNKS (the last then ends in "...")."""
+    data = " ".join(text.split()).encode("ascii", "replace")
+    n, chunks = STATUSTEXT_CHARS, []
+    while data and len(chunks) < STATUSTEXT_MAX_CHUNKS:
+        if len(data) <= n:
+            chunks.append(data)
+            break
+        if len(chunks) == STATUSTEXT_MAX_CHUNKS - 1:
+            chunks.append(data[: n - 3] + b"...")
+            break
+        cut = data.rfind(b" ", n // 2, n + 1)
+        cut = n if cut < 0 else cut
+        chunks.append(data[:cut])
+        data = data[cut:].lstrip()
+    return chunks
 
 
 @dataclasses.dataclass
@@ -190,6 +226,8 @@ class CompanionApp:
         self._landed_state: int | None = None  # EXTENDED_SYS_STATE.landed_state
         self._last_reference: FlightReference | None = None
         self.servo_angle_rad: float | None = None  # last joint angle commanded
+        self._next_feedback_t: float | None = None  # vehicle time of the next FCMD / FEST
+        self._statustext_id = 0  # MAVLink 2 STATUSTEXT.id of the last multi-chunk text
 
     # ---- entry -------------------------------------------------------------------------------------------
 
@@ -399,6 +437,13 @@ class CompanionApp:
         )
         if self.autopilot is not None:
             self._link_restored.set()
+        # what the ground station missed while the link was down: where the mission is, and an abort's cause
+        cause = self.mission.abort_cause
+        phase = self.mission.phase
+        self._statustext(
+            MAV_SEVERITY_CRITICAL if cause is not None else PHASE_SEVERITY.get(phase, MAV_SEVERITY_INFO),
+            f"uam {phase.value}: link back after {silent_s:.1f} s" + ("" if cause is None else f"; abort: {cause}"),
+        )
 
     async def _wait_for_autopilot(self, link: MavlinkLink) -> tm.VehicleStatus | None:
         """The flight controller's first HEARTBEAT. Waiting for it is no failure (the Pi may boot minutes before
@@ -680,6 +725,7 @@ class CompanionApp:
                 else LogLevel.INFO,
                 f"phase {mo.phase.value}: {why}",
             )
+            self._statustext(PHASE_SEVERITY.get(mo.phase, MAV_SEVERITY_INFO), f"uam {mo.phase.value}: {why}")
             self._last_phase = mo.phase
         if mo.action is not None:
             self._actions.put_nowait(mo.action)
@@ -828,6 +874,7 @@ class CompanionApp:
         if out is not None:
             rec.update(_output_record(out))
         flog.write(CONTROL_CYCLE, rec)
+        self._force_feedback(t_s, mo.force_ref_n, fused)
         self._last_reference = mo.reference
         if mo.reference is not None:
             flog.write(PLANNER_SETPOINT, _reference_record(t_s, mo.reference))
@@ -974,6 +1021,32 @@ class CompanionApp:
             )
 
         return make_backend(self.config.servo, send_command)
+
+    def _statustext(self, severity: int, text: str) -> None:
+        """STATUSTEXT to the autopilot, which forwards it to the ground station; a long text in MAVLink 2 chunks
+        (one id, chunk_seq 0, 1, ...), as ArduPilot sends its own."""
+        link = self._link
+        if link is None:
+            return
+        chunks = statustext_chunks(text)
+        msg_id = 0
+        if len(chunks) > 1:
+            self._statustext_id = self._statustext_id % 65535 + 1
+            msg_id = self._statustext_id
+        for seq, chunk in enumerate(chunks):
+            link.send(link.mav.statustext_encode(severity, chunk, msg_id, seq))
+
+    def _force_feedback(self, t_s: float, force_cmd_n: float, force_n: float | None) -> None:
+        """NAMED_VALUE_FLOAT FCMD (commanded) and FEST (estimated, when there is one), N, every FEEDBACK_PERIOD_S of
+        vehicle time once the autopilot is known."""
+        link, nxt = self._link, self._next_feedback_t
+        if link is None or self.autopilot is None or (nxt is not None and nxt - FEEDBACK_PERIOD_S <= t_s < nxt):
+            return
+        self._next_feedback_t = t_s + FEEDBACK_PERIOD_S  # also after vehicle time jumped back (a reboot)
+        boot_ms = int(t_s * 1000.0) & 0xFFFFFFFF
+        link.send(link.mav.named_value_float_encode(boot_ms, b"FCMD", float(force_cmd_n)))
+        if force_n is not None and math.isfinite(force_n):
+            link.send(link.mav.named_value_float_encode(boot_ms, b"FEST", float(force_n)))
 
     def _event(self, level: LogLevel, message: str) -> None:
         log.log(

@@ -199,6 +199,15 @@ class Endpoint:
             mav.srcComponent = 1
         self.stats.tx_messages += 1
 
+    def forward(self, buf: bytes) -> None:
+        """Re-send a frame received on another link, byte for byte (its source ids and signature kept)."""
+        try:
+            self.conn.mav.file.write(buf)
+        except OSError as exc:
+            log.debug("link %d (%s): forward failed: %s", self.link, self.spec, exc)
+            return
+        self.stats.tx_messages += 1
+
     def flush(self) -> None:
         """Send what `send` queued (UDP); a no-op for streams, which write at once."""
         if self._batch is not None:

@@ -9,6 +9,13 @@ Time is simulation time everywhere (message time fields, timeouts). It advances 
   vehicle (not yet handed it, or handed it back to the autopilot or a pilot) sends none, and the autopilot
   flies on in real time meanwhile (no deadlock while a client starts, stalls, waits or dies).
 
+Routing follows ArduPilot's (libraries/GCS_MAVLink/MAVLink_routing.cpp, `MavlinkRouter` below): a message is
+handled by the flight controller when it is addressed to it or broadcast, and re-sent unchanged (signature and all)
+on every other link that routes to its target: a broadcast (no target, or target system 0) to every other link on
+which anything has been heard, a message for another system or another component of this one to the links that
+system or component was heard on. So a companion's STATUSTEXT reaches the ground station on the other endpoint, as
+it does through a real autopilot.
+
 Garbage bytes, truncated frames, bad CRCs, unknown or unsigned messages are counted per link and logged
 in a summary; they never stop the physics. Each poll reads a bounded number of messages per link, so a
 flood cannot stall the simulation either.
@@ -31,6 +38,59 @@ log = logging.getLogger(__name__)
 
 MAX_MESSAGES_PER_POLL = 200
 STATS_LOG_PERIOD_S = 5.0
+
+
+# ArduPilot forwards neither radio status (a link's own) nor ADS-B (it has its own stream rate)
+NOT_FORWARDED = frozenset({"RADIO", "RADIO_STATUS", "ADSB_VEHICLE"})
+
+
+class MavlinkRouter:
+    """ArduPilot's routing rule (MAVLink_routing.cpp, check_and_forward): routes (system, component) -> links are
+    learned from what each link sends; `route` says which other links a received message goes on and whether the
+    flight controller handles it itself. Pure: no sockets (the server does the sending)."""
+
+    def __init__(self, system_id: int, component_id: int = 1) -> None:
+        self.system_id, self.component_id = system_id, component_id
+        self._links_of_component: dict[tuple[int, int], set[int]] = {}
+        self._links_of_system: dict[int, set[int]] = {}
+        self._active: set[int] = set()  # links on which anything has been heard
+
+    def learn(self, link: int, src_system: int, src_component: int) -> None:
+        key = (src_system, src_component)
+        links = self._links_of_component.get(key)
+        if links is None or link not in links:
+            if src_system == 0 or key == (self.system_id, self.component_id):
+                return
+            self._links_of_component.setdefault(key, set()).add(link)
+            self._links_of_system.setdefault(src_system, set()).add(link)
+            self._active.add(link)
+
+    def route(
+        self, link: int, mtype: str, src_system: int, src_component: int, target_system: int, target_component: int
+    ) -> tuple[tuple[int, ...], bool]:
+        """(links to re-send it on, handle it locally) for a message received on `link`; a target is -1 when the
+        message has no such field."""
+        self.learn(link, src_system, src_component)
+        if mtype in NOT_FORWARDED:
+            return (), True
+        if mtype == "HEARTBEAT":
+            # every other link except those this sender is known on (ArduPilot: handle_heartbeat)
+            known = self._links_of_component.get((src_system, src_component), ())
+            return tuple(sorted(self._active - {link} - set(known))), True
+        broadcast_system = target_system in (0, -1)
+        broadcast_component = target_component in (0, -1)
+        match_system = broadcast_system or target_system == self.system_id
+        local = match_system and (broadcast_component or target_component == self.component_id)
+        if local and not broadcast_system and not broadcast_component:
+            return (), True  # for the flight controller alone
+        if broadcast_system:
+            out = self._active
+        elif broadcast_component or not match_system:
+            out = self._links_of_system.get(target_system, set())
+        else:
+            out = self._links_of_component.get((target_system, target_component), set())
+        links = tuple(sorted(out - {link}))
+        return links, local or (not links and match_system)
 
 
 class WorldLike(Protocol):
@@ -125,6 +185,7 @@ class SitlServer:
         self._logged_bad = [0] * len(self._links)
         self._last = None  # last TickOutput
         self._setpoints_pending = 0
+        self.router = MavlinkRouter(flavour.system_id)
         cfg = getattr(flavour, "config", None)
         self._own_components = {1} | (
             {cfg.ground_truth_component, cfg.load_cell_component} if cfg is not None else set()
@@ -208,12 +269,27 @@ class SitlServer:
         handled = 0
         sysid = self.flavour.system_id
         own = self._own_components
-        for ep in self._links:
+        links = self._links
+        route = self.router.route if len(links) > 1 else None  # one link: nothing to forward to
+        forwarded = False
+        for ep in links:
             for msg in ep.poll(MAX_MESSAGES_PER_POLL):
-                if msg.get_srcSystem() == sysid and msg.get_srcComponent() in own:
+                src_sys, src_comp = msg.get_srcSystem(), msg.get_srcComponent()
+                if src_sys == sysid and src_comp in own:
                     continue  # our own traffic echoed back (a routing loop); a companion is 1/191 and is served
-                target = getattr(msg, "target_system", 0)
-                if target not in (0, sysid):
+                target = getattr(msg, "target_system", -1)
+                if route is None:
+                    local = target in (-1, 0, sysid)
+                else:
+                    out, local = route(
+                        ep.link, msg.get_type(), src_sys, src_comp, target, getattr(msg, "target_component", -1)
+                    )
+                    if out:
+                        buf = msg.get_msgbuf()
+                        for i in out:
+                            links[i].forward(buf)
+                        forwarded = True
+                if not local:
                     continue
                 replies = self.flavour.handle_message(self.sim_time_s, msg, ep.link)
                 self._send(replies)
@@ -222,6 +298,8 @@ class SitlServer:
                 handled += 1
                 if msg.get_type() == "SET_ATTITUDE_TARGET":
                     self._setpoints_pending += 1
+        if forwarded:
+            self.flush()
         self._log_stats()
         return handled
 

@@ -23,6 +23,7 @@ import tty
 import uuid
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any, Self
 
 import pytest
 import yaml
@@ -32,12 +33,36 @@ from companion.app import EXIT_ABORTED, CompanionApp
 from companion.config import config_from_mapping
 from companion.mission import Phase
 from companion.sdnotify import Notifier, socket_address
+from sitl.endpoints import mavlink2
 from sitl.loopback import free_udp_port
 
 PY = sys.executable
 
 
-class FakeSystemd:
+class _Background:
+    """A thread running `_run` until the `with` block ends, then `_close`."""
+
+    def __init__(self) -> None:
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def __enter__(self) -> Self:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join(timeout=5.0)
+        self._close()
+
+    def _run(self) -> None:
+        raise NotImplementedError
+
+    def _close(self) -> None:
+        raise NotImplementedError
+
+
+class FakeSystemd(_Background):
     """An AF_UNIX datagram socket standing in for systemd's notify socket: (monotonic time, message) received."""
 
     def __init__(self, address: str) -> None:
@@ -46,16 +71,9 @@ class FakeSystemd:
         self.sock.bind(socket_address(address))
         self.sock.settimeout(0.05)
         self.messages: list[tuple[float, str]] = []
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, daemon=True)
+        super().__init__()
 
-    def __enter__(self) -> FakeSystemd:
-        self._thread.start()
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self._stop.set()
-        self._thread.join(timeout=5.0)
+    def _close(self) -> None:
         self.sock.close()
 
     def _run(self) -> None:
@@ -206,6 +224,45 @@ class StallingApp(CompanionApp):
         return await super()._wait_for_attitude(period_s, deadline_periods)
 
 
+class GroundStation(_Background):
+    """A pymavlink ground station on the SITL's second endpoint (the SITL sends to it: `udpin` here), sending a
+    HEARTBEAT a second as QGroundControl does; keeps what the companion (1/191) sent it through the SITL's routing."""
+
+    def __init__(self, port: int) -> None:
+        self.conn = mavlink2().mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=255, source_component=190)
+        self.received: list[tuple[float, Any]] = []  # (monotonic time, message) from the companion
+        super().__init__()
+
+    def _close(self) -> None:
+        self.conn.close()
+
+    def _run(self) -> None:
+        next_hb = 0.0
+        while not self._stop.is_set():
+            if time.monotonic() >= next_hb:
+                with contextlib.suppress(OSError):
+                    self.conn.mav.heartbeat_send(6, 8, 0, 0, 4)  # GCS; nobody to send to before the SITL speaks
+                next_hb = time.monotonic() + 1.0
+            msg = self.conn.recv_match(blocking=True, timeout=0.1)
+            if msg is not None and (msg.get_srcSystem(), msg.get_srcComponent()) == (1, 191):
+                self.received.append((time.monotonic(), msg))
+
+    def of(self, mtype: str) -> list[Any]:
+        return [m for _, m in self.received if m.get_type() == mtype]
+
+    def texts(self) -> list[tuple[int, str]]:
+        """(severity, text) of every STATUSTEXT, MAVLink 2 chunks (one id, chunk_seq 0, 1, ...) joined."""
+        out: list[tuple[int, str]] = []
+        last_id = 0
+        for m in self.of("STATUSTEXT"):
+            if m.id != 0 and m.id == last_id and m.chunk_seq > 0:
+                out[-1] = (out[-1][0], f"{out[-1][1]} {m.text}")
+            else:
+                out.append((m.severity, m.text))
+            last_id = m.id
+        return out
+
+
 @dataclasses.dataclass
 class ServiceFlight:
     code: int
@@ -215,6 +272,7 @@ class ServiceFlight:
     t0: float
     phases_after_unplug: list[str]
     log: str
+    gcs: GroundStation
 
 
 @pytest.fixture(scope="module")
@@ -226,8 +284,8 @@ def flight(tmp_path_factory: pytest.TempPathFactory) -> ServiceFlight:
     tmp = tmp_path_factory.mktemp("service")
     p = argparse.ArgumentParser()
     rehearse.add_arguments(p)
-    sitl_port = free_udp_port()
-    sitl_cfg, comp_cfg = rehearse.build_configs(p.parse_args(["--no-gcs"]), sitl_port, free_udp_port())
+    sitl_port, gcs_port = free_udp_port(), free_udp_port()
+    sitl_cfg, comp_cfg = rehearse.build_configs(p.parse_args(["--no-gcs"]), sitl_port, gcs_port)
     comp_cfg["mission"]["link_timeout_s"] = 1.0
     comp_cfg["safety"]["telemetry_stale_wall_s"] = STALE_WALL_S
     tty_path = tmp / "ttyFC"
@@ -247,7 +305,7 @@ def flight(tmp_path_factory: pytest.TempPathFactory) -> ServiceFlight:
     companion_log.setLevel(logging.INFO)
     companion_log.addHandler(handler)
     phases: list[str] = []
-    with FakeSystemd(address) as sd, SerialBridge(tty_path, sitl_port) as bridge:
+    with FakeSystemd(address) as sd, SerialBridge(tty_path, sitl_port) as bridge, GroundStation(gcs_port) as gcs:
         app = StallingApp(config, text, "companion.yaml", tmp / "flight.mcap", Notifier(address, WATCHDOG_S))
         bridge.unplug_pred = lambda: app.mission.phase == Phase.HOVER
 
@@ -276,7 +334,7 @@ def flight(tmp_path_factory: pytest.TempPathFactory) -> ServiceFlight:
             companion_log.removeHandler(handler)
             companion_log.setLevel(level)
         time.sleep(0.1)
-    return ServiceFlight(code, app, sd, bridge, t0, phases, "\n".join(events))
+    return ServiceFlight(code, app, sd, bridge, t0, phases, "\n".join(events), gcs)
 
 
 def test_the_flight_is_flown_to_the_end(flight: ServiceFlight) -> None:
@@ -327,3 +385,21 @@ def test_the_serial_port_replugged_mid_hover_is_reopened(flight: ServiceFlight) 
     assert "abort in hover: telemetry_stale" in flight.log
     assert flight.log.index("abort in hover") < flight.log.index("reopened after")  # seen while the cable was out
     assert flight.phases_after_unplug[0] == "hover" and flight.phases_after_unplug[-3:] == ["return", "land", "done"]
+
+
+def test_the_ground_station_hears_the_phases_the_abort_and_the_force(flight: ServiceFlight) -> None:
+    """Issue 13: the companion's STATUSTEXT and NAMED_VALUE_FLOAT reach a ground station on the SITL's other
+    endpoint, routed by the SITL as ArduPilot routes them."""
+    texts = flight.gcs.texts()
+    assert any(s == 6 and t.startswith("uam hold:") for s, t in texts), texts
+    assert any(s == 6 and t == "uam goto_standoff: hover calibrated: to the standoff point" for s, t in texts), texts
+    assert any(s == 5 and t.startswith("uam done") for s, t in texts), texts
+    # the abort happened while the cable was out; its cause is told once the link is back, as critical
+    back = [(s, t) for s, t in texts if "link back after" in t]
+    assert back and back[0][0] == 2 and "abort: telemetry_stale" in back[0][1], texts
+    nv = flight.gcs.of("NAMED_VALUE_FLOAT")
+    fcmd = [m for m in nv if m.name == "FCMD"]
+    fest = [m for m in nv if m.name == "FEST"]
+    assert fest and max(m.value for m in fcmd) == pytest.approx(flight.app.config.mission.force_n)
+    gaps = sorted(b.time_boot_ms - a.time_boot_ms for a, b in itertools.pairwise(fcmd))
+    assert gaps[0] >= 490 and gaps[len(gaps) // 2] <= 520, gaps  # 2 Hz of vehicle time (longer: the cable was out)
