@@ -56,6 +56,7 @@ from companion.control.flight import FlightController, FlightOutput, FlightRefer
 from companion.control.force_estimate import contact_force_from_thrust, thrust_vector
 from companion.control.loops import VehicleState
 from companion.control.thrust_model import HoverCalibration, HoverCalibrationRefused, HoverCalibrator, ThrustModel
+from companion.log import retention
 from companion.log.topics import (
     CONTROL_CYCLE,
     ESTIMATOR_CONTACT_FORCE,
@@ -100,6 +101,7 @@ MAV_CMD_DO_PAUSE_CONTINUE = 193
 MAV_CMD_USER_1 = 31010
 MSG_ATTITUDE, MSG_LOCAL_POSITION_NED, MSG_SYS_STATUS, MSG_SERVO_OUTPUT_RAW = 30, 32, 1, 36
 MSG_EXTENDED_SYS_STATE = 245
+MSG_SYSTEM_TIME = 2
 MAV_LANDED_STATE_IN_AIR = 2
 MAV_RESULT_ACCEPTED = 0
 TRACKED_PHASES = frozenset(
@@ -165,6 +167,8 @@ class CycleStats:
 class CompanionApp:
     """One flight. `await run()` returns an exit status (EXIT_*)."""
 
+    wall_clock = staticmethod(time.time)  # s since the epoch: the run folder's time (a test may set it)
+
     def __init__(
         self,
         config: CompanionConfig,
@@ -227,6 +231,8 @@ class CompanionApp:
         self._last_reference: FlightReference | None = None
         self.servo_angle_rad: float | None = None  # last joint angle commanded
         self._next_feedback_t: float | None = None  # vehicle time of the next FCMD / FEST
+        self._started_mono_s = time.monotonic()
+        self._clock_fixed = False  # the start time was taken from SYSTEM_TIME (the Pi's clock is unset)
         self._statustext_id = 0  # MAVLink 2 STATUSTEXT.id of the last multi-chunk text
 
     # ---- entry -------------------------------------------------------------------------------------------
@@ -240,10 +246,20 @@ class CompanionApp:
         gc.collect()
         gc.freeze()
         meta = {"config": config_metadata(self.config_text, self.config_name)}
-        self.log_path.parent.mkdir(parents=True, exist_ok=True)
-        async with FlightLog(self.log_path, meta, self.config.log.writer.flush_interval_s) as flog:
+        run_dir = self.log_path.parent
+        created = not run_dir.exists()
+        run_dir.mkdir(parents=True, exist_ok=True)
+        try:
+            flight_log = FlightLog(self.log_path, meta, self.config.log.writer.flush_interval_s)
+        except BaseException:
+            if created:  # a failed start leaves no empty run folder behind
+                with contextlib.suppress(OSError):
+                    run_dir.rmdir()
+            raise
+        async with flight_log as flog:
             self._flog = flog
             flog.event(LogLevel.INFO, "uam fly", f"uam {__version__} starting; log {self.log_path}")
+            self._log_housekeeping()
             self._servo_backend = self._make_servo_backend()
             async with open_link(self.config.link) as link:
                 self._link = link
@@ -324,6 +340,12 @@ class CompanionApp:
             self._operator_command(msg)
         elif mtype == "EXTENDED_SYS_STATE" and (msg.get_srcSystem(), msg.get_srcComponent()) == self._fc:
             self._landed_state = int(msg.landed_state)
+        elif (
+            mtype == "SYSTEM_TIME"
+            and not self._clock_fixed
+            and (msg.get_srcSystem(), msg.get_srcComponent()) == self._fc
+        ):
+            self._system_time(msg)
 
     def _operator_command(self, msg: Any) -> None:
         lc = self.config.link
@@ -382,6 +404,13 @@ class CompanionApp:
                 self.failure = f"the autopilot refused the attitude/position streams: {sorted(refused)}"
                 return
             await self.autopilot.preflight(link, self.telemetry)
+            refusal = retention.free_space_refusal(self.log_path.parent, c.log.writer.min_free_gb)
+            if refusal is not None:
+                self.failure = f"preflight: {refusal}"
+                return
+            if not retention.clock_is_set(self.wall_clock()):
+                # no clock source on the Pi: ask for the autopilot's time (a real one once it has GPS or a GCS set it)
+                await self.autopilot.request_streams(link, {MSG_SYSTEM_TIME: 1.0})
             self.preflight_ok = True
             self._event(LogLevel.INFO, "preflight checks passed")
             self.notifier.ready(f"link up ({self.flavour} on {link.endpoint}), preflight checks passed")
@@ -1021,6 +1050,38 @@ class CompanionApp:
             )
 
         return make_backend(self.config.servo, send_command)
+
+    def _log_housekeeping(self) -> None:
+        """At start: retention over log.dir (never this run's folder); the events name what was removed."""
+        w = self.config.log.writer
+        removed = retention.apply_retention(
+            Path(self.config.log.dir), self.wall_clock(), w.keep_max_gb, w.keep_days, self.log_path.parent
+        )
+        if removed:
+            names = ", ".join(p.name for p in removed)
+            self._event(
+                LogLevel.INFO,
+                f"log retention (log.writer.keep_max_gb {w.keep_max_gb:g}, keep_days {w.keep_days:g}): removed {names}",
+            )
+
+    def _system_time(self, msg: Any) -> None:
+        """The Pi without a clock source (no network, no RTC: its clock is before 2020): once the autopilot's
+        SYSTEM_TIME carries a real time (GPS, or a ground station set it), the run folder takes that time's name and
+        the log says which clock it is."""
+        t, source = retention.start_time(self.wall_clock(), msg.time_unix_usec / 1e6 or None)
+        if source == "system clock":
+            return
+        self._clock_fixed = True
+        # the start's time on the autopilot's clock: its time now less how long the companion has run
+        t_start = t - (time.monotonic() - self._started_mono_s)
+        moved = retention.rename_run(self.log_path, Path(self.config.log.dir), t_start)
+        note = "" if moved is None else f"; run folder renamed to {moved.parent.name}"
+        if moved is not None:
+            self.log_path = moved
+        self._event(
+            LogLevel.INFO,
+            f"clock: the Pi's clock is unset; started at {retention.run_stamp(t_start)} by {source}{note}",
+        )
 
     def _statustext(self, severity: int, text: str) -> None:
         """STATUSTEXT to the autopilot, which forwards it to the ground station; a long text in MAVLink 2 chunks

@@ -76,6 +76,16 @@ class LogParams:
         min=1.0,
         max=65536.0,
     )
+    # housekeeping of the log directory (companion/log/retention.py), read by `uam fly` at start and before arming
+    keep_max_gb: float = param(
+        16.0, unit="GB", doc="Run folders kept in log.dir at most; the oldest are deleted at start", min=0.01, max=1e4
+    )
+    keep_days: float = param(
+        90.0, unit="d", doc="Run folders older than this are deleted at start (0: no age limit)", min=0.0, max=1e5
+    )
+    min_free_gb: float = param(
+        1.0, unit="GB", doc="Refuse to arm with less free space than this for the log (0: no check)", min=0.0, max=1e4
+    )
 
     def __post_init__(self) -> None:
         validate(self)
