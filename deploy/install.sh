@@ -3,24 +3,31 @@
 #
 #   sudo deploy/install.sh                 install / update from this repository
 #   deploy/install.sh --dry-run            print every action without doing any (no root needed)
+#   sudo deploy/install.sh --uninstall     remove the service and /opt/uam; keeps /etc/uam and the flight logs
 #
 # Idempotent: running it again updates the package in the venv, keeps an existing /etc/uam/companion.yaml,
-# and adds nothing that is already there. See deploy/README.md.
+# rewrites no file whose content is already right and adds nothing that is already there. See deploy/README.md.
 set -euo pipefail
 
 usage() {
     cat <<'EOF'
-usage: install.sh [--dry-run] [--with-pca9685] [--prefix DIR] [--src DIR]
+usage: install.sh [--dry-run] [--with-pca9685] [--root DIR] [--skip-venv] [--src DIR] [--uninstall]
 
   --dry-run        print the actions without doing them (runs as any user)
-  --with-pca9685   also install smbus2 into the venv (servo.backend: pca9685)
-  --prefix DIR     stage every file under DIR instead of / (user, group and systemctl steps are skipped)
+  --with-pca9685   also install smbus2 into the venv (automatic when the config's servo.backend is pca9685)
+  --root DIR       stage every file under DIR instead of / (user, group and systemctl steps are skipped);
+                   --prefix DIR is the same
+  --skip-venv      lay down the files only: the venv and pip steps are printed, not run (staging, tests)
   --src DIR        the repository to install (default: the one this script is in)
+  --uninstall      stop and remove the service, the venv and /opt/uam; keep /etc/uam (the config), the
+                   flight logs in /var/lib/uam and the boot-config lines
 EOF
 }
 
 DRY_RUN=0
 WITH_PCA9685=0
+SKIP_VENV=0
+UNINSTALL=0
 PREFIX=""
 SRC_DIR="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 
@@ -28,8 +35,10 @@ while [[ $# -gt 0 ]]; do
     case "$1" in
         --dry-run) DRY_RUN=1 ;;
         --with-pca9685) WITH_PCA9685=1 ;;
-        --prefix) PREFIX="${2:?--prefix needs a directory}"; shift ;;
-        --prefix=*) PREFIX="${1#--prefix=}" ;;
+        --prefix | --root) PREFIX="${2:?$1 needs a directory}"; shift ;;
+        --prefix=* | --root=*) PREFIX="${1#*=}" ;;
+        --skip-venv) SKIP_VENV=1 ;;
+        --uninstall) UNINSTALL=1 ;;
         --src) SRC_DIR="${2:?--src needs a directory}"; shift ;;
         --src=*) SRC_DIR="${1#--src=}" ;;
         -h | --help) usage; exit 0 ;;
@@ -71,6 +80,18 @@ run() {
         "$@"
     fi
 }
+# Run a Python/pip command unless this is a dry run or --skip-venv (printed either way).
+run_venv() {
+    if [[ $SKIP_VENV -eq 1 ]]; then
+        printf '  + (skipped: --skip-venv)'
+        printf ' %q' "$@"
+        printf '\n'
+    else
+        run "$@"
+    fi
+}
+# Install a file only when its content or mode differs (install -C): a second run rewrites nothing.
+put() { run install -C "$@"; }
 append_line() { # append_line LINE FILE
     printf '  + append %q to %s\n' "$1" "$2"
     if [[ $DRY_RUN -eq 0 ]]; then
@@ -79,7 +100,45 @@ append_line() { # append_line LINE FILE
 }
 
 [[ $DRY_RUN -eq 1 ]] && echo "install.sh: dry run, nothing is changed"
+
+if [[ $UNINSTALL -eq 1 ]]; then
+    echo "install.sh: uninstalling from ${PREFIX:-/}"
+    step "1/3 service $UNIT"
+    if [[ $SYSTEM -eq 1 ]] && systemctl list-unit-files "$UNIT" 2>/dev/null | grep -q "^$UNIT"; then
+        run systemctl disable --now "$UNIT"
+    fi
+    if [[ -e "$UNIT_DIR/$UNIT" ]]; then
+        run rm -f "$UNIT_DIR/$UNIT"
+        [[ $SYSTEM -eq 1 ]] && run systemctl daemon-reload
+    else
+        note "no $UNIT_DIR/$UNIT"
+    fi
+    step "2/3 $OPT_DIR (venv, README, parameter files)"
+    if [[ -e "$OPT_DIR" ]]; then
+        run rm -rf "$OPT_DIR"
+    else
+        note "no $OPT_DIR"
+    fi
+    step "3/3 kept"
+    note "$ETC_DIR (the config), $PREFIX/var/lib/uam (the flight logs), the user $UAM_USER and the boot-config lines"
+    note "remove them by hand if they are no longer wanted"
+    exit 0
+fi
+
 echo "install.sh: installing $SRC_DIR to ${PREFIX:-/}"
+
+# servo.backend of the config in place (or of the example a first install copies): what the boot config and the
+# venv need for it
+servo_backend() { # servo_backend FILE: the value of servo.backend, or nothing
+    awk '/^servo:/ {in_servo = 1; next} /^[^ #]/ {in_servo = 0}
+         in_servo && $1 == "backend:" {print $2; exit}' "$1"
+}
+CONFIG_FOR_BACKEND="$CONFIG"
+[[ -f "$CONFIG_FOR_BACKEND" ]] || CONFIG_FOR_BACKEND="$SRC_DIR/deploy/companion.yaml"
+SERVO_BACKEND="$( [[ -f "$CONFIG_FOR_BACKEND" ]] && servo_backend "$CONFIG_FOR_BACKEND" || true)"
+SERVO_BACKEND="${SERVO_BACKEND:-mavlink}"
+[[ "$SERVO_BACKEND" == pca9685 ]] && WITH_PCA9685=1
+note "servo.backend: $SERVO_BACKEND (from $CONFIG_FOR_BACKEND)"
 
 step "1/7 Python with venv support"
 if python3 -c 'import ensurepip, venv' 2>/dev/null; then
@@ -117,18 +176,31 @@ run install -d -m 0755 "$OPT_DIR"
 if [[ -x "$VENV/bin/python" ]]; then
     note "venv exists: updating the package in it"
 else
-    run python3 -m venv "$VENV"
+    run_venv python3 -m venv "$VENV"
 fi
-run "$VENV/bin/pip" install --upgrade pip
+# What `uam fly` needs: the package's dependencies less those pyproject.toml's [tool.uam] not-on-the-pi names
+# (the rehearsal's MAVSDK, the plots' matplotlib: desktop jobs)
+mapfile -t PI_DEPS < <(python3 - "$SRC_DIR/pyproject.toml" <<'PY'
+import re, sys, tomllib
+with open(sys.argv[1], "rb") as f:
+    project = tomllib.load(f)
+skip = {n.lower() for n in project["tool"]["uam"]["not-on-the-pi"]}
+for req in project["project"]["dependencies"]:
+    if re.split(r"[<>=!~;\[ ]", req, maxsplit=1)[0].lower() not in skip:
+        print(req)
+PY
+)
+run_venv "$VENV/bin/pip" install --upgrade pip
 # Not editable: the service runs what was installed, whatever later happens to this checkout.
-run "$VENV/bin/pip" install --upgrade "$SRC_DIR"
+run_venv "$VENV/bin/pip" install --upgrade --no-deps "$SRC_DIR"
+run_venv "$VENV/bin/pip" install --upgrade "${PI_DEPS[@]}"
 if [[ $WITH_PCA9685 -eq 1 ]]; then
-    run "$VENV/bin/pip" install --upgrade smbus2
+    run_venv "$VENV/bin/pip" install --upgrade smbus2
 fi
-run install -m 0644 "$SRC_DIR/deploy/README.md" "$OPT_DIR/README.md"
+put -m 0644 "$SRC_DIR/deploy/README.md" "$OPT_DIR/README.md"
 # the flight controller's setup, read back by `uam fly --check --autopilot`
-run install -m 0644 "$SRC_DIR/deploy/ardupilot.param" "$SRC_DIR/deploy/px4.params" "$OPT_DIR/"
-run "$VENV/bin/uam" --version
+put -m 0644 "$SRC_DIR/deploy/ardupilot.param" "$SRC_DIR/deploy/px4.params" "$OPT_DIR/"
+run_venv "$VENV/bin/uam" --version
 
 step "4/7 configuration $CONFIG"
 owner=()
@@ -137,7 +209,7 @@ run install -d -m 0750 "${owner[@]}" "$ETC_DIR"
 if [[ -f "$CONFIG" ]]; then
     note "$CONFIG exists: kept as it is (compare with $SRC_DIR/deploy/companion.yaml after an update)"
 elif [[ -f "$SRC_DIR/deploy/companion.yaml" ]]; then
-    run install -m 0640 "${owner[@]}" "$SRC_DIR/deploy/companion.yaml" "$CONFIG"
+    put -m 0640 "${owner[@]}" "$SRC_DIR/deploy/companion.yaml" "$CONFIG"
     note "edit it for this vehicle before the first flight"
 else
     note "the example config $SRC_DIR/deploy/companion.yaml is missing from this checkout"
@@ -146,7 +218,7 @@ fi
 
 step "5/7 systemd unit $UNIT"
 run install -d -m 0755 "$UNIT_DIR"
-run install -m 0644 "$SRC_DIR/deploy/$UNIT" "$UNIT_DIR/$UNIT"
+put -m 0644 "$SRC_DIR/deploy/$UNIT" "$UNIT_DIR/$UNIT"
 if [[ $SYSTEM -eq 1 ]]; then
     run systemctl daemon-reload
     run systemctl enable "$UNIT"
@@ -155,7 +227,12 @@ else
     note "skipped under --prefix: systemctl daemon-reload; systemctl enable $UNIT"
 fi
 
-step "6/7 the Pi's UART to the flight controller (/dev/ttyAMA0)"
+step "6/7 boot config: the Pi's UART to the flight controller (/dev/ttyAMA0), and servo.backend $SERVO_BACKEND"
+BOOT_LINES=(enable_uart=1 dtoverlay=disable-bt)
+case "$SERVO_BACKEND" in
+    pca9685) BOOT_LINES+=(dtparam=i2c_arm=on) ;;       # the PCA9685 board on I2C1 (pins 3, 5)
+    gpio) BOOT_LINES+=(dtoverlay=pwm,pin=18,func=2) ;;  # hardware PWM on GPIO18 (pin 12): /sys/class/pwm/pwmchip0
+esac
 BOOT_CONFIG=""
 for candidate in "$PREFIX/boot/firmware/config.txt" "$PREFIX/boot/config.txt"; do
     if [[ -f "$candidate" ]]; then
@@ -168,7 +245,7 @@ if [[ -z "$BOOT_CONFIG" ]]; then
     note "(raspi-config > Interface Options > Serial Port, or enable_uart=1 and dtoverlay=disable-bt in config.txt)"
 else
     missing=()
-    for line in enable_uart=1 dtoverlay=disable-bt; do
+    for line in "${BOOT_LINES[@]}"; do
         if grep -qxF "$line" "$BOOT_CONFIG"; then
             note "$BOOT_CONFIG has $line"
         else
@@ -183,7 +260,17 @@ else
         done
         REBOOT_NEEDED=1
         note "enable_uart=1 turns the UART on; dtoverlay=disable-bt gives the PL011 (/dev/ttyAMA0) to the header"
-        note "pins 8/10 instead of Bluetooth"
+        note "pins 8/10 instead of Bluetooth; dtparam=i2c_arm=on / dtoverlay=pwm: the servo backend's bus"
+    fi
+    if [[ "$SERVO_BACKEND" == pca9685 ]]; then
+        MODULES="$PREFIX/etc/modules"  # /dev/i2c-1 for smbus2 (raspi-config adds the same line)
+        if [[ -f "$MODULES" ]] && grep -qxF i2c-dev "$MODULES"; then
+            note "$MODULES has i2c-dev"
+        else
+            [[ -d "$(dirname "$MODULES")" ]] || run install -d -m 0755 "$(dirname "$MODULES")"
+            append_line i2c-dev "$MODULES"
+            REBOOT_NEEDED=1
+        fi
     fi
     if [[ $SYSTEM -eq 1 ]] && systemctl list-unit-files hciuart.service 2>/dev/null | grep -q '^hciuart'; then
         run systemctl disable hciuart.service  # it would try to talk to the modem on that UART
@@ -198,7 +285,7 @@ else
 fi
 
 step "7/7 done"
-[[ $REBOOT_NEEDED -eq 1 ]] && note "reboot for the UART settings to take effect: sudo reboot"
+[[ $REBOOT_NEEDED -eq 1 ]] && note "reboot for the UART / I2C / PWM settings to take effect: sudo reboot"
 note "wiring and flight-controller parameters: $OPT_DIR/README.md"
 note "status: systemctl status $UNIT    logs: journalctl -u $UNIT -f"
 [[ $DRY_RUN -eq 1 ]] && note "dry run: nothing was changed"

@@ -2,8 +2,11 @@
 
 import configparser
 import os
+import re
+import shlex
 import shutil
 import subprocess
+import sys
 import tempfile
 from pathlib import Path
 
@@ -24,6 +27,23 @@ def tree(path: Path) -> dict[str, bytes]:
     return {str(p.relative_to(path)): p.read_bytes() for p in sorted(path.rglob("*")) if p.is_file()}
 
 
+def tree_with_modes(path: Path) -> dict[str, tuple[int, bytes | None]]:
+    return {
+        str(p.relative_to(path)): (p.stat().st_mode, p.read_bytes() if p.is_file() else None)
+        for p in sorted(path.rglob("*"))
+    }
+
+
+def pi_dependencies(install_output: str) -> list[str]:
+    """The requirements install.sh hands pip for the Pi's venv (its dry run prints them, shell-quoted)."""
+    for line in install_output.splitlines():
+        words = shlex.split(line.strip().removeprefix("+ "))
+        if len(words) > 3 and words[0].endswith("venv/bin/pip") and words[1:3] == ["install", "--upgrade"]:
+            if words[3] not in ("pip", "--no-deps", "smbus2"):
+                return words[3:]
+    raise AssertionError(f"no dependency install in:\n{install_output}")
+
+
 def test_install_sh_syntax():
     out = subprocess.run(["bash", "-n", str(INSTALL)], capture_output=True, text=True, check=False)
     assert out.returncode == 0, out.stderr
@@ -41,9 +61,13 @@ def test_dry_run_prints_every_step_and_changes_nothing():
         assert f"==> {step}/7" in text
     assert "dry run" in text
     assert "python3 -m venv /opt/uam/venv" in text or "venv exists" in text
-    assert f"/opt/uam/venv/bin/pip install --upgrade {ROOT}" in text
+    assert f"/opt/uam/venv/bin/pip install --upgrade --no-deps {ROOT}" in text
+    # the Pi carries what `uam fly` needs: no MAVSDK (the rehearsal), no matplotlib (the plots)
+    deps = pi_dependencies(text)
+    assert {"numpy", "pyyaml", "pymavlink", "mcap", "pyserial"} <= {re.split(r"[<>=]", d)[0] for d in deps}
+    assert not [d for d in deps if d.startswith(("mavsdk", "matplotlib"))]
     assert "useradd --system" in text or "user uam exists" in text
-    assert "install -m 0644 " + str(UNIT) + " /etc/systemd/system/uam-companion.service" in text
+    assert "install -C -m 0644 " + str(UNIT) + " /etc/systemd/system/uam-companion.service" in text
     assert "systemctl enable uam-companion.service" in text
     assert "companion.yaml" in text
 
@@ -176,3 +200,115 @@ def test_readme_covers_install_logs_update_wiring_and_fc_params():
         "dtoverlay=disable-bt",
     ):
         assert needle in text, needle
+
+
+# ---- a real run under --root (files only: --skip-venv) -------------------------------------------------------------
+
+needs_root = pytest.mark.skipif(os.geteuid() != 0, reason="install.sh needs root outside --dry-run")
+EXAMPLE = DEPLOY / "companion.yaml"
+
+
+def _root_with_boot(tmp_path: Path, backend: str | None = None) -> Path:
+    root = tmp_path / "root"
+    (root / "boot" / "firmware").mkdir(parents=True)
+    (root / "boot" / "firmware" / "config.txt").write_text("[pi4]\narm_boost=1\n")
+    if backend is not None:
+        (root / "etc" / "uam").mkdir(parents=True)
+        text = re.sub(r"(?m)^(  backend:) mavlink", rf"\1 {backend}", EXAMPLE.read_text())
+        assert f"backend: {backend}" in text
+        (root / "etc" / "uam" / "companion.yaml").write_text(text)
+    return root
+
+
+@needs_root
+def test_root_install_lays_down_every_file_and_a_second_run_changes_nothing(tmp_path: Path) -> None:
+    root = _root_with_boot(tmp_path)
+    first = run_install(f"--root={root}", "--skip-venv")
+    assert first.returncode == 0, first.stdout + first.stderr
+    files = {str(p.relative_to(root)) for p in root.rglob("*") if p.is_file()}
+    assert files == {
+        "opt/uam/README.md",
+        "opt/uam/ardupilot.param",
+        "opt/uam/px4.params",
+        "etc/uam/companion.yaml",
+        "etc/systemd/system/uam-companion.service",
+        "boot/firmware/config.txt",
+    }
+    assert (root / "etc/uam/companion.yaml").read_bytes() == EXAMPLE.read_bytes()
+    assert (root / "etc/uam/companion.yaml").stat().st_mode & 0o777 == 0o640
+    boot = (root / "boot/firmware/config.txt").read_text()
+    assert boot == "[pi4]\narm_boost=1\n[all]\nenable_uart=1\ndtoverlay=disable-bt\n"  # mavlink: no bus
+    assert "(skipped: --skip-venv)" in first.stdout
+    before = tree_with_modes(root)
+    second = run_install(f"--root={root}", "--skip-venv")
+    assert second.returncode == 0, second.stdout + second.stderr
+    assert tree_with_modes(root) == before
+    assert "append" not in second.stdout and "reboot" not in second.stdout
+
+
+@needs_root
+@pytest.mark.parametrize(
+    ("backend", "line"), [("pca9685", "dtparam=i2c_arm=on"), ("gpio", "dtoverlay=pwm,pin=18,func=2")]
+)
+def test_the_servo_backend_gets_its_bus_in_the_boot_config_once(tmp_path: Path, backend: str, line: str) -> None:
+    root = _root_with_boot(tmp_path, backend)
+    for _ in range(2):
+        out = run_install(f"--root={root}", "--skip-venv")
+        assert out.returncode == 0, out.stdout + out.stderr
+        lines = (root / "boot/firmware/config.txt").read_text().splitlines()
+        assert lines.count(line) == 1 and lines.count("[all]") == 1
+    assert f"servo.backend: {backend}" in out.stdout
+    modules = root / "etc" / "modules"
+    if backend == "pca9685":
+        assert modules.read_text().splitlines() == ["i2c-dev"]
+        assert "venv/bin/pip install --upgrade smbus2" in out.stdout  # automatic for the backend
+    else:
+        assert not modules.exists() and "smbus2" not in out.stdout
+
+
+@needs_root
+def test_uninstall_keeps_the_logs_and_the_config(tmp_path: Path) -> None:
+    root = _root_with_boot(tmp_path)
+    assert run_install(f"--root={root}", "--skip-venv").returncode == 0
+    log = root / "var/lib/uam/runs/20260417T093012.123456Z/flight.mcap"
+    log.parent.mkdir(parents=True)
+    log.write_bytes(b"flight")
+    out = run_install(f"--root={root}", "--uninstall")
+    assert out.returncode == 0, out.stdout + out.stderr
+    assert not (root / "opt/uam").exists() and not (root / "etc/systemd/system/uam-companion.service").exists()
+    assert log.read_bytes() == b"flight" and (root / "etc/uam/companion.yaml").is_file()
+    assert "kept" in out.stdout
+    again = run_install(f"--root={root}", "--uninstall")
+    assert again.returncode == 0 and "no " in again.stdout  # nothing left to remove: no error
+
+
+# ---- every runtime dependency of the Pi install has a linux aarch64 wheel for Python 3.11 and 3.13 -------------------
+# (Raspberry Pi OS Bookworm and Trixie; those dependencies' own dependencies too): nothing needs a compiler on the Pi.
+# Asks the registry through pip; skipped when it cannot be reached.
+
+UNREACHABLE = (
+    "Failed to establish a new connection",
+    "Could not fetch URL",
+    "Temporary failure in name resolution",
+    "Network is unreachable",
+    "ProxyError",
+    "ConnectTimeoutError",
+    "ReadTimeoutError",
+)
+
+
+@pytest.mark.parametrize("python", ["3.11", "3.13"])
+def test_the_pi_install_has_aarch64_wheels(tmp_path: Path, python: str) -> None:
+    out = run_install("--dry-run")
+    assert out.returncode == 0, out.stderr
+    deps = [*pi_dependencies(out.stdout), "smbus2"]  # smbus2: the pca9685 backend
+    cmd = [sys.executable, "-m", "pip", "download", "--quiet", "--disable-pip-version-check", "--only-binary=:all:"]
+    cmd += ["--platform", "manylinux2014_aarch64", "--python-version", python, "-d", str(tmp_path), *deps]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300, check=False)
+    if proc.returncode != 0 and any(s in proc.stderr for s in UNREACHABLE):
+        pytest.skip(f"the package registry is not reachable: {proc.stderr.strip().splitlines()[-1]}")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    wheels = [p.name for p in tmp_path.iterdir()]
+    assert wheels and all(w.endswith(".whl") for w in wheels), wheels
+    for name in ("numpy", "pymavlink", "PyYAML"):
+        assert any(w.lower().startswith(name.lower()) for w in wheels), (name, wheels)
