@@ -1052,10 +1052,14 @@ class CompanionApp:
         return make_backend(self.config.servo, send_command)
 
     def _log_housekeeping(self) -> None:
-        """At start: retention over log.dir (never this run's folder); the events name what was removed."""
-        w = self.config.log.writer
+        """At start: retention over log.dir (never this run's folder); the events name what was removed. Only for a
+        log in a run folder of log.dir (as `uam fly` names it): a log put elsewhere by `--log` (the rehearsal, a
+        test) leaves log.dir alone."""
+        w, log_dir = self.config.log.writer, Path(self.config.log.dir)
+        if self.log_path.parent.parent.resolve() != log_dir.resolve():
+            return
         removed = retention.apply_retention(
-            Path(self.config.log.dir), self.wall_clock(), w.keep_max_gb, w.keep_days, self.log_path.parent
+            log_dir, self.wall_clock(), w.keep_max_gb, w.keep_days, self.log_path.parent
         )
         if removed:
             names = ", ".join(p.name for p in removed)

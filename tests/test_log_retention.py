@@ -118,3 +118,19 @@ def test_the_run_folder_takes_the_autopilots_time_when_the_pis_clock_is_unset(tm
     ok = _app(tmp_path, app.log_path)
     ok._system_time(types.SimpleNamespace(time_unix_usec=int(1.7e15), time_boot_ms=0))
     assert ok.log_path == app.log_path
+
+
+def test_the_app_applies_retention_to_its_own_log_dir_only(tmp_path: Path) -> None:
+    old = tmp_path / retention.run_stamp(NOW - 400 * DAY)
+    old.mkdir()
+    (old / "flight.mcap").write_bytes(b"x")
+    elsewhere = _app(tmp_path, tmp_path / "out" / "rehearsal" / "flight.mcap")  # --log outside a run folder of log.dir
+    elsewhere.wall_clock = lambda: NOW  # type: ignore[method-assign]
+    elsewhere._log_housekeeping()
+    assert old.exists()
+    current = tmp_path / retention.run_stamp(NOW)
+    current.mkdir()
+    own = _app(tmp_path, current / "flight.mcap")
+    own.wall_clock = lambda: NOW  # type: ignore[method-assign]
+    own._log_housekeeping()  # older than keep_days (90 by default)
+    assert not old.exists() and current.exists()
