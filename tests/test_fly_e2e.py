@@ -40,7 +40,7 @@ from sitl.loopback import free_udp_port
 
 PY = sys.executable
 FLIGHT_TIMEOUT_S = 120.0  # wall time of one whole flight; ~10-20 s here, generous for a loaded CI machine
-HOLD_T_S = 34.0  # simulated time inside the hold phase on defaults (hold starts at ~33.1 s and lasts 5 s)
+HOLD_T_S = 35.0  # simulated time inside the hold phase on defaults (hold starts at ~34.3 s and lasts 5 s)
 MAV_CMD_COMPONENT_ARM_DISARM = 400
 MAV_CMD_USER_1 = 31010
 COMPANION_SYSTEM, COMPANION_COMPONENT = 1, 191  # the companion's default source ids (link config)

@@ -234,4 +234,15 @@ def test_a_good_file_passes_the_check(tmp_path):
     path = tmp_path / "companion.yaml"
     path.write_text("link: {endpoint: 'udpout:127.0.0.1:9'}  # caf\u00e9, UTF-8\n", encoding="utf-8")
     proc = fly(path, "--check")
-    assert proc.returncode == 0 and proc.stdout.strip() == f"{path}: valid", proc.stderr
+    lines = proc.stdout.splitlines()
+    assert proc.returncode == 0 and lines[0] == f"{path}: valid", proc.stderr
+    # it says what it validated (issue 12)
+    assert [line.split()[0] for line in lines[1:]] == [
+        "link",
+        "flavour",
+        "control",
+        "mission",
+        "limits",
+        "servo",
+        "log",
+    ]

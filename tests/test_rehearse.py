@@ -141,8 +141,8 @@ def test_mass_error_without_load_cell_shows_up_as_a_force_error_and_a_warning(tm
 
 
 def test_target_retreat_in_hold_is_a_contact_loss_abort(tmp_path: Path) -> None:
-    # the hold starts at about 33 s of simulated time on defaults; the target gives way 1 s into it
-    code, s = rehearse(tmp_path, "--sitl-extra", "{scenario: {target_retreat_start_s: 34.0, target_retreat_m: 0.3}}")
+    # the hold starts at about 34.3 s of simulated time on defaults; the target gives way ~1 s into it
+    code, s = rehearse(tmp_path, "--sitl-extra", "{scenario: {target_retreat_start_s: 35.3, target_retreat_m: 0.3}}")
     assert s["passed"] is False and code == 1
     causes = [a["cause"] for a in s["aborts"]]
     assert causes == ["contact_lost"], s["aborts"]
