@@ -4,10 +4,11 @@ Time is simulation time everywhere (message time fields, timeouts). It advances 
 - paced: simulation time runs at `speedup` times wall time (1 = real time);
 - lockstep: one control period of simulation time per SET_ATTITUDE_TARGET received, so a client that
   answers every telemetry sample with one setpoint gets identical results run after run; if no setpoint
-  arrives for `lockstep_guard_s` of wall time the clock advances one period anyway and then runs paced at
-  `speedup` times wall time until setpoints flow again: a client that is not flying the
-  vehicle (not yet handed it, or handed it back to the autopilot or a pilot) sends none, and the autopilot
-  flies on in real time meanwhile (no deadlock while a client starts, stalls, waits or dies).
+  arrives for `lockstep_guard_s` of wall time the clock advances one period anyway (a client that sends now
+  and then, e.g. a companion starved of telemetry, keeps that slow step), and once none has come for
+  `LOCKSTEP_IDLE_S` it runs paced at `speedup` times wall time until setpoints flow again: a client that is
+  not flying the vehicle (not yet handed it, or handed it back to the autopilot or a pilot) sends none, and
+  the autopilot flies on meanwhile (no deadlock while a client starts, stalls, waits or dies).
 
 Routing follows ArduPilot's (libraries/GCS_MAVLink/MAVLink_routing.cpp, `MavlinkRouter` below): a message is
 handled by the flight controller when it is addressed to it or broadcast, and re-sent unchanged (signature and all)
@@ -37,6 +38,7 @@ from sitl.endpoints import Endpoint, EndpointSpec, LinkStats
 log = logging.getLogger(__name__)
 
 MAX_MESSAGES_PER_POLL = 200
+LOCKSTEP_IDLE_S = 1.0  # lockstep: wall time without any setpoint after which the clock runs paced
 STATS_LOG_PERIOD_S = 5.0
 
 
@@ -330,6 +332,7 @@ class SitlServer:
         end = clock.duration_s
         step_s = self.world.physics_step_s
         guard_deadline = wall0 + clock.lockstep_guard_s
+        last_setpoint_wall = wall0
         while not self._stop and (end is None or self.sim_time_s < end - 1e-12):
             if clock.lockstep:
                 # every SET_ATTITUDE_TARGET (accepted by the flight controller or not: it is the client's
@@ -340,11 +343,15 @@ class SitlServer:
                     self._setpoints_pending -= 1
                     self.advance(clock.control_period_s)
                     self.poll(0.0)
-                    guard_deadline = time.monotonic() + clock.lockstep_guard_s
+                    last_setpoint_wall = time.monotonic()
+                    guard_deadline = last_setpoint_wall + clock.lockstep_guard_s
                 elif time.monotonic() >= guard_deadline:
                     self.advance(clock.control_period_s)
-                    # no setpoints: paced from here (the guard's first wait is paid once per pause)
-                    guard_deadline = max(guard_deadline + clock.control_period_s / clock.speedup, time.monotonic())
+                    now = time.monotonic()
+                    if now - last_setpoint_wall >= LOCKSTEP_IDLE_S:  # nobody is flying it: paced
+                        guard_deadline = max(guard_deadline + clock.control_period_s / clock.speedup, now)
+                    else:
+                        guard_deadline = now + clock.lockstep_guard_s
             else:
                 target = (time.monotonic() - wall0) * clock.speedup
                 behind = target - self.sim_time_s

@@ -495,8 +495,10 @@ def test_stale_attitude_aborts(tmp_path: Path) -> None:
     ev = _topic(records, SAFETY_EVENT)[0]
     assert ev["t_vehicle_s"] <= gap["t_sim_s"]
     assert "attitude_age" in ev["message"]
-    # the stream came back: the abort sequence flew on to a landing
-    assert _after(_phases(records), "abort")[-3:] == ["return", "land", "done"]
+    # blind for blind_handover_s in the abort: handed to the autopilot's land mode, which landed it
+    assert _after(_phases(records), "abort")[-2:] == ["land", "done"]
+    land = next(p for p in _topic(records, MISSION_PHASE) if p["phase"] == "land")
+    assert "no valid position" in land["why"] and "handing over to the autopilot's land mode" in land["why"]
     assert summary["exit_code"] == 3 and code != 0
 
 
@@ -623,7 +625,8 @@ def test_sigkill_mid_hold_leaves_a_readable_log(tmp_path: Path) -> None:
     assert truncated
     hold = [r for r in records if r.topic == CONTROL_CYCLE and r.payload["phase"] == "hold"]
     assert hold
-    last_ns = max(r.log_time_ns for r in records)
+    # the wall clock of the writes (publish time; log times follow the vehicle's clock)
+    last_ns = max(r.publish_time_ns for r in records)
     assert killed_ns - 1.5e9 <= last_ns <= killed_ns
 
 
