@@ -48,12 +48,18 @@ def add_arguments(p: argparse.ArgumentParser, parents: Sequence[argparse.Argumen
         parents=list(parents),
         help="per-cycle compute time and receive-to-send latency of `uam fly` against the lockstep SITL",
         description="Fly the default rehearsal (the companion and the SITL as separate processes on loopback UDP, "
-        "lockstep) at 100 Hz and at 250 Hz and print the companion's per-cycle compute time (telemetry in to "
-        "setpoint out, measured inside the companion) and its receive-to-send latency (ATTITUDE datagram received "
-        "to SET_ATTITUDE_TARGET handed to the socket), p50 and p99 over every cycle of the flight. Goal: p99 compute "
-        "under 1 ms.",
+        "lockstep, or paced with --realtime) at 100 Hz and at 250 Hz and print the companion's per-cycle compute "
+        "time (telemetry in to setpoint out, measured inside the companion) and its receive-to-send latency "
+        "(ATTITUDE datagram received to SET_ATTITUDE_TARGET handed to the socket), p50 and p99 over every cycle of "
+        "the flight. Goal: p99 compute under 1 ms.",
     )
     c2.add_argument("--rates", type=float, nargs="+", default=[100.0, 250.0], help="control rates (Hz)")
+    c2.add_argument(
+        "--realtime",
+        action="store_true",
+        help="pace the SITL at real time instead of lockstep: the loop rate this host reaches (lockstep waits for "
+        "every setpoint, so its loop rate is the configured one on any host)",
+    )
     c2.add_argument("--json", action="store_true", help="print the figures as JSON")
     c2.set_defaults(func=bench_companion_main)
     r = sub.add_parser(
@@ -258,7 +264,7 @@ def bench_sitl_main(args: argparse.Namespace) -> int:
     return 0
 
 
-def bench_companion(rates_hz: list[float], bar: Progress | None = None) -> dict[str, Any]:
+def bench_companion(rates_hz: list[float], bar: Progress | None = None, realtime: bool = False) -> dict[str, Any]:
     import tempfile
     from pathlib import Path
 
@@ -266,10 +272,12 @@ def bench_companion(rates_hz: list[float], bar: Progress | None = None) -> dict[
 
     parser = argparse.ArgumentParser()
     rehearse.add_arguments(parser)
-    out: dict[str, Any] = {"runs": []}
+    out: dict[str, Any] = {"clock": "realtime" if realtime else "lockstep", "runs": []}
+    clock = ["--realtime"] if realtime else []
     with tempfile.TemporaryDirectory() as tmp:
         for i, rate in enumerate(rates_hz):
-            args = parser.parse_args(["--rate-hz", str(rate), "--no-gcs", "--out", str(Path(tmp) / f"r{rate:g}")])
+            argv = ["--rate-hz", str(rate), "--no-gcs", *clock, "--out", str(Path(tmp) / f"r{rate:g}")]
+            args = parser.parse_args(argv)
             prefix = f"rehearsal {i + 1}/{len(rates_hz)} at {rate:g} Hz, "
             s = rehearse.run(args, None if bar is None else rehearse.FlightWatch(bar, prefix))
             reference = statistics.median(_reference_us() for _ in range(2000))  # the host, right after the flight
@@ -294,10 +302,11 @@ def bench_companion(rates_hz: list[float], bar: Progress | None = None) -> dict[
 
 def bench_companion_main(args: argparse.Namespace) -> int:
     with Progress("uam bench companion", on_terminal(args.json)) as bar:
-        res = bench_companion(list(args.rates), bar)
+        res = bench_companion(list(args.rates), bar, realtime=args.realtime)
     if args.json:
         print(json.dumps(res, indent=2))
         return 0
+    print(f"uam fly against the {res['clock']} SITL")
     for r in res["runs"]:
         print(
             f"{r['rate_hz']:5.0f} Hz: loop {r['loop_rate_hz']} Hz, compute p50 {r['compute_p50_ms']} ms, p99 "

@@ -16,6 +16,7 @@ import logging
 import os
 import re
 import select
+import time
 from typing import Any
 
 from companion.mavlink.signing import SigningKey, enable_signing
@@ -23,6 +24,8 @@ from companion.mavlink.signing import SigningKey, enable_signing
 log = logging.getLogger(__name__)
 
 KINDS = ("udpin", "udpout", "tcpin", "serial")
+# wall time one link's receive may take per poll: ArduPilot's update_receive(max_time_us) default is 1000 us
+RECEIVE_BUDGET_S = 0.001
 
 # Messages that command the vehicle: with --require-signing these must carry a valid signature.
 COMMAND_MESSAGES = frozenset(
@@ -114,6 +117,7 @@ class Endpoint:
         mavutil = mavlink2()
         self.spec, self.link = spec, link
         self.stats = LinkStats()
+        self.backlog = False  # the last poll stopped at its budget with input left
         kwargs: dict[str, Any] = {"source_system": system_id, "source_component": 1, "autoreconnect": True}
         if spec.kind == "serial":
             kwargs["baud"] = spec.baud
@@ -149,22 +153,30 @@ class Endpoint:
     def fileno(self) -> int:
         return int(self.conn.fd)
 
-    def poll(self, max_messages: int) -> list[Any]:
-        """Drain what has arrived without blocking (at most `max_messages`, so a flood cannot stall
-        the physics). Bad frames are counted, not returned."""
+    def poll(self, max_messages: int, budget_s: float = RECEIVE_BUDGET_S) -> list[Any]:
+        """Drain what has arrived without blocking: at most `max_messages`, and parsing stops once `budget_s`
+        of wall time is spent, as ArduPilot's GCS_MAVLINK::update_receive stops at its time budget (checked
+        per parsed packet or 100 bytes). What is left waits in the socket for the next poll, and a flood beyond
+        that overflows the socket's buffer: the link loses frames, the physics keeps its pace. Bad frames are
+        counted, not returned. `backlog` tells afterwards whether it stopped with input left (frames may then
+        wait in the parser's buffer, where no select() sees them)."""
         out: list[Any] = []
         conn = self.conn
+        end = time.perf_counter() + budget_s
+        self.backlog = True
         for _ in range(max_messages * 4):
-            if len(out) >= max_messages:
+            if len(out) >= max_messages or time.perf_counter() > end:
                 break
             try:
                 msg = conn.recv_msg()
             except Exception as exc:  # a broken device or socket: count it, keep serving the other links
                 self.stats.rx_bad += 1
                 self.stats.bad_reasons[f"receive error: {exc}"] += 1
+                self.backlog = False
                 break
             if msg is None:
                 if not self._readable():
+                    self.backlog = False
                     break
                 continue
             mtype = msg.get_type()

@@ -261,6 +261,8 @@ class SitlServer:
                 fds.append(ep.fileno())
             except (OSError, TypeError, ValueError):
                 continue
+        if any(ep.backlog for ep in self._links):
+            timeout_s = 0.0  # the last poll left input (perhaps in a parser's buffer): no waiting on select
         if timeout_s > 0.0 and fds:
             try:
                 select.select(fds, [], [], timeout_s)

@@ -112,11 +112,19 @@ def test_every_supported_control_rate_flies_the_default_mission(
     tmp_path: Path, rate: str, flavor: str, clock: str
 ) -> None:
     code, s = rehearse(tmp_path, "--rate-hz", rate, "--flavor", flavor, clock)
-    # the loop runs on each ATTITUDE sample: at 250 Hz the measured rate is 223-239 Hz (lockstep and paced alike),
-    # so the 5 s hold holds at least 70 % of rate * 5 s samples
     hz = float(rate)
-    assert_flight_met_limits(code, s, 0.7 * 5.0 * hz)
-    assert 0.8 * hz < s["loop_rate_hz"] < 1.05 * hz, s["loop_rate_hz"]
+    if clock == "--lockstep":
+        # lockstep: the SITL waits for each setpoint, so the loop runs on each ATTITUDE sample whatever the host's
+        # speed (223-239 Hz measured at 250 Hz): the 5 s hold holds at least 70 % of rate * 5 s samples
+        assert_flight_met_limits(code, s, 0.7 * 5.0 * hz)
+        assert 0.8 * hz < s["loop_rate_hz"] < 1.05 * hz, s["loop_rate_hz"]
+    else:
+        # paced at real time the rate the loop reaches is the host's speed, not a property of the code: CI's host
+        # ran this 250 Hz loop at 123 Hz (616 hold samples) and still held the force. That figure is a benchmark's
+        # (`uam bench companion --realtime`); the test asks the flight to hold, at no less than the 50 Hz floor of
+        # the supported range's samples
+        assert_flight_met_limits(code, s, 0.7 * 5.0 * 50.0)
+        assert s["loop_rate_hz"] <= 1.05 * hz, s["loop_rate_hz"]
 
 
 @pytest.mark.parametrize("mass_error", ["0.2", "-0.2"])

@@ -19,8 +19,6 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
-import pytest
-
 from sitl.endpoints import mavlink2
 from sitl.loopback import Client, free_udp_port, read_log, sitl_process
 
@@ -227,12 +225,6 @@ def _request_attitude(c: Client) -> None:
     raise AssertionError("the SITL never acknowledged SET_MESSAGE_INTERVAL")
 
 
-@pytest.mark.xfail(
-    reason="OPEN DEFECT (issue 10 notes): on this machine today the good client's 50 Hz stream falls to 24-78 % of "
-    "its rate under the flood, also at the session's starting commit abf72e3 (which passed CI before): not yet "
-    "understood; kept running and reported, not hidden",
-    strict=False,
-)
 def test_fuzzed_link_does_not_disturb_the_stream_the_clock_or_the_commands():
     rng = random.Random(SEED)
     good_port, fuzz_port = free_udp_port(), free_udp_port()
