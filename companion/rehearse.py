@@ -30,6 +30,7 @@ import yaml
 
 from companion.config import ConfigError, ControlConfig, TargetConfig, config_from_mapping
 from companion.control.params import param, validate
+from companion.extras import missing
 from companion.mission import MissionParams, Phase
 from companion.progress import Progress, on_terminal
 from companion.review.metrics import (
@@ -521,6 +522,10 @@ def _child_failure(name: str, code: int | None, log_file: Path) -> str:
 def run(args: argparse.Namespace, watch: FlightWatch | None = None) -> dict[str, Any]:
     """Fly one rehearsal; raises RehearsalError (before anything starts) for a flag or config that is refused.
     `watch` is handed the companion's new phase, safety and error lines about every 0.2 s of the flight."""
+    if not args.no_gcs:
+        no_mavsdk = missing("mavsdk", "the watching ground station", "or pass --no-gcs")
+        if no_mavsdk is not None:
+            raise RehearsalError(no_mavsdk)
     check_flags(args)
     companion_port = args.companion_port if args.companion_port is not None else free_udp_port()
     gcs_port = args.gcs_port if args.gcs_port is not None else free_udp_port()

@@ -178,22 +178,11 @@ if [[ -x "$VENV/bin/python" ]]; then
 else
     run_venv python3 -m venv "$VENV"
 fi
-# What `uam fly` needs: the package's dependencies less those pyproject.toml's [tool.uam] not-on-the-pi names
-# (the rehearsal's MAVSDK, the plots' matplotlib: desktop jobs)
-mapfile -t PI_DEPS < <(python3 - "$SRC_DIR/pyproject.toml" <<'PY'
-import re, sys, tomllib
-with open(sys.argv[1], "rb") as f:
-    project = tomllib.load(f)
-skip = {n.lower() for n in project["tool"]["uam"]["not-on-the-pi"]}
-for req in project["project"]["dependencies"]:
-    if re.split(r"[<>=!~;\[ ]", req, maxsplit=1)[0].lower() not in skip:
-        print(req)
-PY
-)
 run_venv "$VENV/bin/pip" install --upgrade pip
-# Not editable: the service runs what was installed, whatever later happens to this checkout.
-run_venv "$VENV/bin/pip" install --upgrade --no-deps "$SRC_DIR"
-run_venv "$VENV/bin/pip" install --upgrade "${PI_DEPS[@]}"
+# What `uam fly` needs: the package with pyproject.toml's dependencies and no extras (its desktop extra, MAVSDK for
+# the rehearsal and matplotlib for the plots, stays on the desktop). Not editable: the service runs what was
+# installed, whatever later happens to this checkout. Eager: an update brings the dependencies up to date too.
+run_venv "$VENV/bin/pip" install --upgrade --upgrade-strategy eager "$SRC_DIR"
 if [[ $WITH_PCA9685 -eq 1 ]]; then
     run_venv "$VENV/bin/pip" install --upgrade smbus2
 fi

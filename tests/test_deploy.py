@@ -8,6 +8,7 @@ import shutil
 import subprocess
 import sys
 import tempfile
+import tomllib
 from pathlib import Path
 
 import pytest
@@ -34,14 +35,24 @@ def tree_with_modes(path: Path) -> dict[str, tuple[int, bytes | None]]:
     }
 
 
-def pi_dependencies(install_output: str) -> list[str]:
-    """The requirements install.sh hands pip for the Pi's venv (its dry run prints them, shell-quoted)."""
+def pi_dependencies() -> list[str]:
+    """The requirements of the Pi's venv besides the package: its base dependencies (install.sh installs the package
+    without extras, as `package_install` checks)."""
+    with open(ROOT / "pyproject.toml", "rb") as f:
+        return tomllib.load(f)["project"]["dependencies"]
+
+
+def package_install(install_output: str) -> list[str]:
+    """The pip command install.sh runs to put this repository into the Pi's venv (the dry run prints it quoted)."""
     for line in install_output.splitlines():
         words = shlex.split(line.strip().removeprefix("+ "))
-        if len(words) > 3 and words[0].endswith("venv/bin/pip") and words[1:3] == ["install", "--upgrade"]:
-            if words[3] not in ("pip", "--no-deps", "smbus2"):
-                return words[3:]
-    raise AssertionError(f"no dependency install in:\n{install_output}")
+        if len(words) > 3 and words[0].endswith("venv/bin/pip") and words[1] == "install" and words[-1] == str(ROOT):
+            return words
+    raise AssertionError(f"no install of {ROOT} in:\n{install_output}")
+
+
+def requirement_names(requirements: list[str]) -> set[str]:
+    return {re.split(r"[<>=!~;\[ ]", r, maxsplit=1)[0].lower() for r in requirements}
 
 
 def test_install_sh_syntax():
@@ -61,11 +72,18 @@ def test_dry_run_prints_every_step_and_changes_nothing():
         assert f"==> {step}/7" in text
     assert "dry run" in text
     assert "python3 -m venv /opt/uam/venv" in text or "venv exists" in text
-    assert f"/opt/uam/venv/bin/pip install --upgrade --no-deps {ROOT}" in text
-    # the Pi carries what `uam fly` needs: no MAVSDK (the rehearsal), no matplotlib (the plots)
-    deps = pi_dependencies(text)
-    assert {"numpy", "pyyaml", "pymavlink", "mcap", "pyserial"} <= {re.split(r"[<>=]", d)[0] for d in deps}
-    assert not [d for d in deps if d.startswith(("mavsdk", "matplotlib"))]
+    # the Pi carries what `uam fly` needs: the package with its dependencies (the same install updates them) and no
+    # extras, so no MAVSDK (the rehearsal), no matplotlib (the plots): the desktop extra
+    pip = ["/opt/uam/venv/bin/pip", "install", "--upgrade", "--upgrade-strategy", "eager"]
+    assert package_install(text) == [*pip, str(ROOT)]
+    assert "--no-deps" not in text and "[desktop]" not in text
+    deps = requirement_names(pi_dependencies())
+    assert {"numpy", "pyyaml", "pymavlink", "mcap", "pyserial"} <= deps
+    assert not deps & {"mavsdk", "matplotlib"}
+    with open(ROOT / "pyproject.toml", "rb") as f:
+        extras = tomllib.load(f)["project"]["optional-dependencies"]
+    assert requirement_names(extras["desktop"]) == {"mavsdk", "matplotlib"}
+    assert "uam-contact[desktop]" in extras["dev"]  # the tests need the desktop jobs too
     assert "useradd --system" in text or "user uam exists" in text
     assert "install -C -m 0644 " + str(UNIT) + " /etc/systemd/system/uam-companion.service" in text
     assert "systemctl enable uam-companion.service" in text
@@ -301,7 +319,8 @@ UNREACHABLE = (
 def test_the_pi_install_has_aarch64_wheels(tmp_path: Path, python: str) -> None:
     out = run_install("--dry-run")
     assert out.returncode == 0, out.stderr
-    deps = [*pi_dependencies(out.stdout), "smbus2"]  # smbus2: the pca9685 backend
+    assert "[" not in package_install(out.stdout)[-1]  # no extras: the package's base dependencies are the Pi's
+    deps = [*pi_dependencies(), "smbus2"]  # smbus2: the pca9685 backend
     cmd = [sys.executable, "-m", "pip", "download", "--quiet", "--disable-pip-version-check", "--only-binary=:all:"]
     cmd += ["--platform", "manylinux2014_aarch64", "--python-version", python, "-d", str(tmp_path), *deps]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300, check=False)

@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import Any
 
 from companion.control.controller import CONTROLLER_METHODS, LATERAL_MODES
+from companion.extras import missing
 from companion.paper.metrics import claims, torque_ratios
 from companion.paper.scenario import BOUND_LIMITS, MAX_PLANT_STEP_S, Scenario
 from companion.paper.study import SWEEP_PERIODS_S, Task, comparison_tasks, default_jobs, run_tasks
@@ -467,6 +468,11 @@ def main(args: argparse.Namespace) -> int:
     if args.jobs < 1:
         print(f"uam paper: --jobs = {args.jobs}; allowed: 1 or more", file=sys.stderr)
         return 2
+    if args.out is not None:  # before the simulations
+        no_figures = missing("matplotlib", "--out (PNG figures)", "the printed study and --json need nothing more")
+        if no_figures is not None:
+            print(f"uam paper: {no_figures}", file=sys.stderr)
+            return 2
     report, runs = build_report(args)
     if args.out is not None:
         from companion.paper.figures import write_figures, write_series

@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from companion.extras import missing
 from companion.progress import Progress, on_terminal
 
 DESCRIPTION = (
@@ -79,6 +80,12 @@ def main(args: argparse.Namespace) -> int:
     from companion.review.limits import LimitsError
     from companion.review.load import NotAFlightLog
 
+    if args.out is not None:  # before the log is read
+        without = "the table, --json and --check need nothing more"
+        no_plots = missing("matplotlib", "--out (PNG plots, report.html)", without)
+        if no_plots is not None:
+            print(f"uam review: {no_plots}", file=sys.stderr)
+            return EXIT_NOT_A_LOG  # 2: refused before reading anything, as a file that is not a flight log
     try:
         code, doc, lines = run(args)
     except (NotAFlightLog, LimitsError, FileNotFoundError, IsADirectoryError) as exc:
