@@ -16,7 +16,8 @@ DESCRIPTION = (
     "the commanded profile (from the on-board estimate, the load cell where fitted, the ground truth where the log "
     "has it), settling, overshoot, contact, tilt, position error along and across the surface, servo tracking, "
     "saturation, RBF weight norms, control timing, link health, safety events and the configuration flown. "
-    "Exit status 0, 1 when --check finds a limit broken, 2 for a file that is not a flight log."
+    "Exit status 0, 1 when --check finds a limit broken, 2 for a file that is not a flight log (or --out without "
+    "the desktop extra's matplotlib)."
 )
 EXIT_OK, EXIT_CHECK_FAILED, EXIT_NOT_A_LOG = 0, 1, 2
 

@@ -1,0 +1,43 @@
+"""Suite-wide set-up: byte-compiled modules for the many `uam` processes the tests start.
+
+Most end-to-end tests start `uam sitl`, `uam fly` and `uam rehearse` as real processes, a few hundred in all. Where
+the environment forbids writing bytecode (PYTHONDONTWRITEBYTECODE, as on some CI hosts and sandboxes), every one of
+them compiles the project's sources again (about 0.4 s of CPU each). The suite imports every module of the project
+once, in a process allowed to write bytecode into a pycache prefix of its own in a temporary folder (nothing is
+written into the tree or the venv), and hands that prefix to the processes it starts through PYTHONPYCACHEPREFIX.
+A module that warm-up did not import is compiled by whoever imports it, as before."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+import pytest
+
+WARM_UP = """
+import importlib, pkgutil
+import companion, sitl
+for pkg in (companion, sitl):
+    for m in pkgutil.walk_packages(pkg.__path__, pkg.__name__ + "."):
+        importlib.import_module(m.name)
+"""
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    if not (sys.flags.dont_write_bytecode or os.environ.get("PYTHONDONTWRITEBYTECODE")):
+        return  # bytecode is written and reused as usual
+    if os.environ.get("PYTHONPYCACHEPREFIX"):
+        return  # the caller chose a prefix: leave it
+    prefix = Path(tempfile.mkdtemp(prefix="uam-pycache-"))
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONDONTWRITEBYTECODE"}
+    env["PYTHONPYCACHEPREFIX"] = str(prefix)
+    proc = subprocess.run([sys.executable, "-c", WARM_UP], env=env, capture_output=True, text=True, timeout=300)
+    if proc.returncode != 0:
+        shutil.rmtree(prefix, ignore_errors=True)
+        raise pytest.UsageError(f"importing every project module failed:\n{proc.stderr[-3000:]}")
+    os.environ["PYTHONPYCACHEPREFIX"] = str(prefix)
+    config.add_cleanup(lambda: shutil.rmtree(prefix, ignore_errors=True))
