@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import importlib
 import logging
 import sys
 from collections.abc import Sequence
@@ -17,9 +18,22 @@ def _add_logging_flags(p: argparse.ArgumentParser, default: Any) -> None:
     )
 
 
-def build_parser() -> argparse.ArgumentParser:
-    from companion import __version__, bench
-    from companion.paper import command as paper
+# (name, module, one-line help): a subcommand's module is imported only when that subcommand runs (or for the whole
+# parser, `build_parser()`), so `uam fly` on the Pi loads neither the simulator nor the paper study
+COMMANDS: tuple[tuple[str, str, str], ...] = (
+    ("paper", "companion.paper.command", "reproduce the paper's simulation study, both controllers side by side"),
+    ("sitl", "sitl.app", "MAVLink-speaking UAM simulator with ArduPilot or PX4 emulation"),
+    ("fly", "companion.fly", "the onboard companion: fly the contact mission"),
+    ("rehearse", "companion.rehearse", "fly the whole contact mission against the SITL, scored on ground truth"),
+    ("keygen", "companion.keygen", "write a new MAVLink 2 signing key file (mode 0600)"),
+    ("review", "companion.review.command", "metrics, plots and a report of a flight log; --check gates on limits"),
+    ("bench", "companion.bench", "benchmarks that print figures"),
+)
+
+
+def build_parser(only: str | None = None) -> argparse.ArgumentParser:
+    """The whole command line; with `only`, the other subcommands are listed by name and help line alone."""
+    from companion import __version__
 
     parser = argparse.ArgumentParser(
         prog="uam",
@@ -31,60 +45,36 @@ def build_parser() -> argparse.ArgumentParser:
     common = argparse.ArgumentParser(add_help=False)
     _add_logging_flags(common, argparse.SUPPRESS)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
-
-    def add_parser(name: str, **kw: Any) -> argparse.ArgumentParser:
-        return sub.add_parser(name, parents=[common], **kw)
-
-    p = add_parser(
-        "paper",
-        help="reproduce the paper's simulation study, both controllers side by side",
-        description=paper.DESCRIPTION,
-    )
-    paper.add_arguments(p)
-    p.set_defaults(func=paper.main)
-    from sitl import app as sitl_app
-
-    s = add_parser(
-        "sitl", help="MAVLink-speaking UAM simulator with ArduPilot or PX4 emulation", description=sitl_app.DESCRIPTION
-    )
-    sitl_app.add_arguments(s)
-    s.set_defaults(func=sitl_app.main)
-    from companion import fly
-
-    f = add_parser("fly", help="the onboard companion: fly the contact mission", description=fly.DESCRIPTION)
-    fly.add_arguments(f)
-    f.set_defaults(func=fly.main)
-    from companion import rehearse
-
-    r = add_parser(
-        "rehearse",
-        help="fly the whole contact mission against the SITL, scored on ground truth",
-        description=rehearse.DESCRIPTION,
-    )
-    rehearse.add_arguments(r)
-    r.set_defaults(func=rehearse.main)
-    from companion import keygen
-
-    k = add_parser("keygen", help="write a new MAVLink 2 signing key file (mode 0600)", description=keygen.DESCRIPTION)
-    keygen.add_arguments(k)
-    k.set_defaults(func=keygen.main)
-    from companion.review import command as review
-
-    v = add_parser(
-        "review",
-        help="metrics, plots and a report of a flight log; --check gates on limits",
-        description=review.DESCRIPTION,
-    )
-    review.add_arguments(v)
-    v.set_defaults(func=review.main)
-    b = add_parser("bench", help="benchmarks that print figures", description=bench.DESCRIPTION)
-    bench.add_arguments(b, parents=[common])
+    for name, module_name, help_line in COMMANDS:
+        if only is not None and name != only:
+            sub.add_parser(name, parents=[common], help=help_line)
+            continue
+        module = importlib.import_module(module_name)
+        p = sub.add_parser(name, parents=[common], help=help_line, description=module.DESCRIPTION)
+        if name == "bench":
+            module.add_arguments(p, parents=[common])  # its own subcommands take the flags too
+        else:
+            module.add_arguments(p)
+            p.set_defaults(func=module.main)
     return parser
 
 
+def _command_in(argv: Sequence[str]) -> str | None:
+    """The subcommand named in `argv` (the first word that is one), or None."""
+    names = {name for name, _, _ in COMMANDS}
+    for word in argv:
+        if word in names:
+            return word
+        if not word.startswith("-"):
+            return None  # a word that is no subcommand: argparse says so
+    return None
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
+    words = sys.argv[1:] if argv is None else list(argv)
+    command = _command_in(words)
+    parser = build_parser(command) if command is not None else build_parser()
+    args = parser.parse_args(words)
     if args.verbose and args.quiet:  # one before the subcommand, the other after it
         parser.error("-v/--verbose and --quiet exclude each other")
     level = logging.DEBUG if args.verbose else logging.WARNING if args.quiet else logging.INFO

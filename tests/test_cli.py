@@ -164,3 +164,27 @@ def test_the_flags_set_the_log_level_and_exclude_each_other(tmp_path: Path):
     )
     assert both.returncode == 2 and "exclude each other" in both.stderr
     assert not (tmp_path / "k").exists()
+
+
+def test_a_subcommand_imports_only_its_own_module():
+    # `uam fly` on the Pi loads neither the simulator nor the paper study nor the review (nor, through them,
+    # matplotlib): each subcommand's module is imported when that subcommand runs
+    script = "import sys\nfrom companion import cli\ncli.main(['fly', '--help'])\n"
+    probe = (
+        "import sys\n"
+        "try:\n"
+        f"    exec({script!r})\n"
+        "except SystemExit:\n"
+        "    pass\n"
+        "print(sorted({m.split('.')[0] if m.startswith('sitl') else '.'.join(m.split('.')[:2]) for m in sys.modules\n"
+        "              if m.startswith(('sitl', 'companion.paper', 'companion.review', 'companion.rehearse',\n"
+        "                               'matplotlib', 'mavsdk'))}))\n"
+    )
+    proc = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0, proc.stderr
+    assert "usage: uam fly" in proc.stdout
+    assert proc.stdout.strip().splitlines()[-1] == "[]", proc.stdout[-500:]
+    # the whole parser still knows every subcommand
+    assert {"paper", "sitl", "fly", "rehearse", "keygen", "review", "bench"} <= set(
+        build_parser()._subparsers._group_actions[0].choices  # type: ignore[union-attr]
+    )
