@@ -151,20 +151,23 @@ def target_point_ned(slope_deg: float) -> list[float]:
 
 
 def build_configs(
-    args: argparse.Namespace, companion_port: int, gcs_port: int
+    args: argparse.Namespace, companion_port: int, gcs_port: int | None
 ) -> tuple[dict[str, Any], dict[str, Any]]:
+    """The SITL's and the companion's configs; `gcs_port` None: the SITL has the companion's link alone."""
     lockstep = args.speedup is None and not args.realtime
     # lockstep: the pace of the simulation while the companion sends no setpoints (before it takes the vehicle,
     # while the autopilot lands it): faster than real time, as the lockstep flight itself is
     speedup = 1.0 if args.realtime else (args.speedup if args.speedup is not None else LOCKSTEP_IDLE_SPEEDUP)
     point = target_point_ned(args.slope_deg)
     servo_map = {"angle_at_min_rad": -math.pi / 2.0, "angle_at_max_rad": math.pi / 2.0}
-    gcs = f"udpout:127.0.0.1:{gcs_port}" if args.flavor == "ardupilot" else f"udpin:127.0.0.1:{gcs_port}"
+    links = [f"udpin:127.0.0.1:{companion_port}"]
+    if gcs_port is not None:
+        links.append(f"udpout:127.0.0.1:{gcs_port}" if args.flavor == "ardupilot" else f"udpin:127.0.0.1:{gcs_port}")
     sitl: dict[str, Any] = {
         "vehicle": "x680",
         "flavor": args.flavor,
         "seed": args.seed,
-        "mavlink": [f"udpin:127.0.0.1:{companion_port}", gcs],
+        "mavlink": links,
         # lockstep: one control period of simulation time per setpoint, at the companion's rate
         "clock": {"lockstep": lockstep, "speedup": speedup, "control_period_s": 1.0 / args.rate_hz},
         "scenario": {
@@ -528,7 +531,10 @@ def run(args: argparse.Namespace, watch: FlightWatch | None = None) -> dict[str,
             raise RehearsalError(no_mavsdk)
     check_flags(args)
     companion_port = args.companion_port if args.companion_port is not None else free_udp_port()
-    gcs_port = args.gcs_port if args.gcs_port is not None else free_udp_port()
+    # no ground station and no port asked for: the SITL gets no GCS link (nobody would read what it sent there)
+    gcs_port: int | None = args.gcs_port
+    if gcs_port is None and not args.no_gcs:
+        gcs_port = free_udp_port()
     sitl_cfg, comp_cfg = build_configs(args, companion_port, gcs_port)
     check_configs(sitl_cfg, comp_cfg)
     stamp = datetime.datetime.now(datetime.UTC).strftime("%Y%m%dT%H%M%SZ")
@@ -545,7 +551,7 @@ def run(args: argparse.Namespace, watch: FlightWatch | None = None) -> dict[str,
     code: int | None = None
     sitl_code: int | None = None
     with _process([py, "-m", "companion.cli", "sitl", "--config", str(out / "sitl.yaml")], out / "sitl.log") as sitl:
-        if not args.no_gcs:
+        if not args.no_gcs and gcs_port is not None:
             url = f"udpin://127.0.0.1:{gcs_port}" if args.flavor == "ardupilot" else f"udpout://127.0.0.1:{gcs_port}"
             gcs = GroundStation(url)
             gcs.start()
