@@ -210,7 +210,8 @@ def test_a_companion_restarted_in_the_air_stays_passive_and_sends_no_setpoint(tm
 
 @pytest.mark.parametrize("clock", ["lockstep", "paced"])
 def test_link_death_ends_the_companion_within_15_s_with_a_complete_log(tmp_path: Path, clock: str) -> None:
-    argv = [] if clock == "lockstep" else ["--speedup", "2"]  # paced: 2x keeps the loop near its 100 Hz on a busy host
+    # paced at real time, the vehicle's own pace (at 2x a loaded host starved the loop: hover calibration timed out)
+    argv = [] if clock == "lockstep" else ["--realtime"]
     with _rig(tmp_path, *argv) as rig:
         comp, log_path, text = rig.companion()
         _wait_for_line(text, "phase hold", comp)

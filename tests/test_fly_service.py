@@ -395,8 +395,11 @@ def test_the_ground_station_hears_the_phases_the_abort_and_the_force(flight: Ser
     assert any(s == 6 and t == "uam goto_standoff: hover calibrated: to the standoff point" for s, t in texts), texts
     assert any(s == 5 and t.startswith("uam done") for s, t in texts), texts
     # the abort happened while the cable was out; its cause is told once the link is back, as critical
+    # (a loaded host may also drop the link for a second before the flight: that "link back" is news, severity 6)
     back = [(s, t) for s, t in texts if "link back after" in t]
-    assert back and back[0][0] == 2 and "abort: telemetry_stale" in back[0][1], texts
+    with_abort = [(s, t) for s, t in back if "; abort:" in t]
+    assert with_abort and with_abort[0][0] == 2 and "abort: telemetry_stale" in with_abort[0][1], texts
+    assert all(s == 6 for s, t in back if "; abort:" not in t), texts
     nv = flight.gcs.of("NAMED_VALUE_FLOAT")
     fcmd = [m for m in nv if m.name == "FCMD"]
     fest = [m for m in nv if m.name == "FEST"]
