@@ -481,12 +481,14 @@ class CompanionApp:
         meanwhile, and the mission is not stepped (its own waits start with the link)."""
         limit_s = self.config.autopilot.link_timeout_s
         waited_s = 0.0
+        t0 = asyncio.get_running_loop().time()
         while True:
             chunk_s = WAIT_LINK_NOTICE_S if limit_s <= 0.0 else min(WAIT_LINK_NOTICE_S, limit_s - waited_s)
             status = await wait_for_autopilot(link, self.telemetry, chunk_s, target=self._fc)
             if status is not None:
                 if waited_s > 0.0:
-                    self._event(LogLevel.INFO, f"flight controller heard after {waited_s + chunk_s:.0f} s")
+                    heard_s = asyncio.get_running_loop().time() - t0
+                    self._event(LogLevel.INFO, f"flight controller heard after {heard_s:.0f} s")
                 return status
             waited_s += chunk_s
             if 0.0 < limit_s <= waited_s + 1e-9:

@@ -14,6 +14,7 @@ import gc
 import itertools
 import logging
 import os
+import re
 import select
 import socket
 import sys
@@ -132,7 +133,7 @@ def test_a_missing_socket_is_no_error(tmp_path: Path) -> None:
 
 # ---- one flight of the app under a fake systemd, over a re-plugged serial port, against the SITL ------------------
 
-SITL_DELAY_S = 4.0  # the SITL starts this long after the companion: twice the mission's shortest wait bound below
+SITL_DELAY_S = 62.0  # the SITL starts this long after the companion: over a minute (issue 13's acceptance)
 STALL_S = 1.5  # the control loop stalls this long (asynchronously: the link and the procedures keep running)
 WATCHDOG_S = 0.4  # WatchdogSec of the fake service: a ping every 0.1 s
 # the cable is out this long, mid-hover: longer than the supervisor's wall-time staleness limit set below, so it aborts
@@ -280,7 +281,8 @@ def flight(tmp_path_factory: pytest.TempPathFactory) -> ServiceFlight:
     """The flight controller (the SITL) comes up SITL_DELAY_S after the companion. The mission's own wait for the
     link is set to its shortest bound (1 s of vehicle time, 2 s of wall time), which used to end the program (exit 4
     via the mission's FAILED, or the autopilot's 10 s link timeout): a companion started a minute before the flight
-    controller failed the same way, so a delay of twice the bound shows what a minute would."""
+    controller failed the same way. Here it comes up just over a minute late, past the companion's first
+    once-a-minute notice."""
     tmp = tmp_path_factory.mktemp("service")
     p = argparse.ArgumentParser()
     rehearse.add_arguments(p)
@@ -321,7 +323,7 @@ def flight(tmp_path_factory: pytest.TempPathFactory) -> ServiceFlight:
             await asyncio.sleep(SITL_DELAY_S)
             try:
                 with rehearse._process(sitl_cmd, tmp / "sitl.log"):
-                    return await asyncio.wait_for(task, 120.0)
+                    return await asyncio.wait_for(task, 180.0)
             finally:
                 watcher.cancel()
 
@@ -354,6 +356,11 @@ def test_a_late_flight_controller_is_waited_for_with_the_watchdog_pinged(flight:
     assert max(b - a for a, b in itertools.pairwise(before)) < WATCHDOG_S
     assert "phase wait_link: waiting for the flight controller's HEARTBEAT" in flight.log  # no empty reason
     assert "phase failed" not in flight.log
+    # one notice a minute while it waits (to the journal and as the service's STATUS), then when it is heard
+    assert flight.log.count("waiting 1 min for the flight controller's HEARTBEAT") == 1, flight.log[:2000]
+    assert any(m.startswith("STATUS=waiting 1 min") for _, m in flight.sd.messages)
+    heard = re.search(r"flight controller heard after (\d+) s", flight.log)
+    assert heard is not None and SITL_DELAY_S <= int(heard.group(1)) <= SITL_DELAY_S + 10.0, flight.log[:2000]
 
 
 def test_a_stalled_loop_stops_the_watchdog_pings(flight: ServiceFlight) -> None:
