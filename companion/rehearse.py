@@ -54,6 +54,7 @@ DESCRIPTION = (
 
 LOCKSTEP_IDLE_SPEEDUP = 4.0  # sim time per wall time in lockstep while no setpoints flow (sitl/server.py)
 HOLD_LIMIT_N = 0.5  # issue 4: in the hold phase the true force stays within 0.5 N of the target
+MAX_STATUS_TEXTS = 200  # the ground station keeps the first ones (a flight sends about 20)
 
 
 EXIT_REFUSED = 2  # a flag or a configuration refused: nothing was started
@@ -254,6 +255,7 @@ class GroundStation:
         self.max_tilt_deg = 0.0
         self.error: str | None = None
         self.log_lines = 0  # MAVSDK core log lines routed to Python logging
+        self.status_texts: list[list[str]] = []  # [severity name, text] as MAVSDK delivered them
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="mavsdk-gcs", daemon=True)
 
@@ -318,7 +320,14 @@ class GroundStation:
                     )
                     self.max_tilt_deg = max(self.max_tilt_deg, tilt)
 
-            tasks = [asyncio.ensure_future(f()) for f in (armed, mode, attitude)]
+            async def status_text() -> None:
+                # what the pilot's ground station shows: the autopilot's own texts and the companion's (1/191),
+                # which the SITL routes here as ArduPilot does
+                async for st in tel.subscribe_status_text():
+                    if len(self.status_texts) < MAX_STATUS_TEXTS:
+                        self.status_texts.append([getattr(st.type, "name", str(st.type)), str(st.text)])
+
+            tasks = [asyncio.ensure_future(f()) for f in (armed, mode, attitude, status_text)]
             while not self._stop.is_set():
                 await asyncio.sleep(0.1)
             for t in tasks:
@@ -332,6 +341,7 @@ class GroundStation:
             "modes": self.modes,
             "attitude_samples": self.attitude_samples,
             "max_tilt_deg": round(self.max_tilt_deg, 2),
+            "status_texts": self.status_texts,
             "error": self.error,
         }
 

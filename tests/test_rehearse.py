@@ -60,6 +60,10 @@ def test_default_rehearsal_holds_10_n_within_half_a_newton(tmp_path: Path) -> No
     assert g["armed_seen"] == [False, True], g
     assert g["modes"][0] == "STABILIZED" and "LAND" in g["modes"], g  # boot mode, then the landing
     assert g["attitude_samples"] > 100 and 25.0 < g["max_tilt_deg"] < 35.0, g
+    # issue 13: the pilot's ground station (MAVSDK, a real third-party client) hears the companion's phases,
+    # which the companion sends to the autopilot and the SITL routes on as ArduPilot does
+    texts = [t for _, t in g["status_texts"]]
+    assert "uam hold: holding 10 N" in texts and any(t.startswith("uam done") for t in texts), g["status_texts"]
     phases = [p["phase"] for p in s["phase_log"]]
     assert phases == [
         "wait_link", "preflight", "arm", "takeoff", "calibrate", "goto_standoff", "approach", "contact", "ramp",
