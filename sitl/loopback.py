@@ -102,6 +102,8 @@ class Client:
         t = msg.get_type()
         if hasattr(msg, "time_boot_ms"):  # every component stamps simulation time
             self.last_boot_ms = max(self.last_boot_ms, int(msg.time_boot_ms))
+        elif hasattr(msg, "time_usec"):  # (the truth rig's DEBUG_FLOAT_ARRAY: microseconds since boot)
+            self.last_boot_ms = max(self.last_boot_ms, int(msg.time_usec) // 1000)
         if t == "STATUSTEXT":
             self.statustexts.append(msg.text)
         elif t == "COMMAND_ACK":
@@ -159,7 +161,7 @@ class Flight:
             self._send()
             return
         t = msg.get_type()
-        if t not in ("NAMED_VALUE_FLOAT", "DEBUG_VECT"):
+        if t not in ("NAMED_VALUE_FLOAT", "DEBUG_VECT", "DEBUG_FLOAT_ARRAY"):
             self.log.append((self.sim_s(), msg))
         if t == "ATTITUDE":
             self.attitude = msg

@@ -22,7 +22,6 @@ from companion.mavlink.telemetry import (
     STATUSTEXT,
     VEHICLE_STATUS,
     Attitude,
-    GroundTruth,
     Telemetry,
     TelemetrySources,
 )
@@ -170,7 +169,7 @@ def test_sources_for_link_take_only_the_configured_flight_controller():
     assert tel.update(rx(attitude(200), 2.0, system=7, component=3)) == ATTITUDE
     # the load cell and the truth rig are components of the flight controller's system
     assert tel.update(rx(nvf(200, b"TIPF", 4.0), 2.0, system=7, component=158)) == LOAD_CELL
-    assert tel.update(rx(nvf(200, b"CFN", 9.0), 2.0, system=7, component=25)) == GROUND_TRUTH
+    assert tel.update(rx(truth(200_000, fn=9.0), 2.0, system=7, component=25)) == GROUND_TRUTH
     assert tel.update(rx(nvf(200, b"TIPF", 5.0), 2.0, system=1, component=158)) is None
     assert tel.latest(LOAD_CELL).value.force_n == pytest.approx(4.0)
 
@@ -179,20 +178,33 @@ def nvf(ms: int, name: bytes, value: float):
     return mavlink.MAVLink_named_value_float_message(ms, name, value)
 
 
-def test_ground_truth_merges_separate_messages_and_load_cell():
+def truth(t_us: int, force=(0.0, 0.0, 0.0), pen=0.0, fn=0.0, slip=0.0, name=b"CTRUTH"):
+    data = [*force, pen, fn, slip] + [0.0] * 52
+    return mavlink.MAVLink_debug_float_array_message(t_us, name, 1, data)
+
+
+def test_ground_truth_is_one_frame_a_sample_and_load_cell():
     tel = Telemetry()
-    assert tel.update(rx(nvf(100, b"CFN", 9.5), 1.0, component=25)) == GROUND_TRUTH
-    assert tel.latest(GROUND_TRUTH).value == GroundTruth(None, None, 9.5, None)
-    tel.update(rx(mavlink.MAVLink_debug_vect_message(b"CFORCE", 110_000, 1.0, -2.0, 8.0), 1.01, component=25))
-    tel.update(rx(nvf(110, b"CPEN", 0.002), 1.01, component=25))
-    tel.update(rx(nvf(110, b"CSLIP", 1.0), 1.01, component=25))
+    assert tel.latest(GROUND_TRUTH) is None
+    assert tel.update(rx(truth(110_000, (1.0, -2.0, 8.0), 0.002, 9.5, 1.0), 1.01, component=25)) == GROUND_TRUTH
     gt = tel.latest(GROUND_TRUTH)
     assert gt.value.force_ned_n == pytest.approx((1.0, -2.0, 8.0)) and gt.value.normal_force_n == pytest.approx(9.5)
     assert gt.value.penetration_m == pytest.approx(0.002) and gt.value.slipping is True
     assert gt.t_vehicle_s == pytest.approx(0.11)
-    assert tel.update(rx(nvf(120, b"CFN", NAN), 1.02, component=25)) is None
-    assert tel.rejected_non_finite[GROUND_TRUTH] == 1 and tel.last_rejected(GROUND_TRUTH).field == "CFN"
-    assert tel.latest(GROUND_TRUTH).value.normal_force_n == pytest.approx(9.5)
+    # the MAVLink 2 frame as the SITL sends it: the trailing zeros of `data` trimmed off the wire, restored on decode
+    enc = mavlink.MAVLink(None, srcSystem=1, srcComponent=25)
+    frame = truth(120_000, (0.5, 0.0, 0.0), 0.0, 0.0, 0.0).pack(enc)
+    assert len(frame) < 60  # not the 246-byte full array
+    (decoded,) = mavlink.MAVLink(None).parse_buffer(frame)
+    assert tel.update(rx(decoded, 1.02, component=25)) == GROUND_TRUTH
+    assert tel.latest(GROUND_TRUTH).value.slipping is False
+    assert tel.latest(GROUND_TRUTH).value.force_ned_n == pytest.approx((0.5, 0.0, 0.0))
+    # a non-finite part rejects the whole sample, naming the part; the last good one stays
+    assert tel.update(rx(truth(130_000, fn=NAN), 1.03, component=25)) is None
+    assert tel.rejected_non_finite[GROUND_TRUTH] == 1 and tel.last_rejected(GROUND_TRUTH).field == "fn"
+    assert tel.latest(GROUND_TRUTH).value.force_ned_n == pytest.approx((0.5, 0.0, 0.0))
+    # another array name from the rig's component is not truth
+    assert tel.update(rx(truth(140_000, fn=3.0, name=b"OTHER"), 1.04, component=25)) is None
     # load cell: TIPF from component 158 only
     assert tel.update(rx(nvf(130, b"TIPF", 4.25), 1.03, component=158)) == LOAD_CELL
     assert tel.update(rx(nvf(130, b"TIPF", 9.0), 1.03, component=25)) is None

@@ -49,7 +49,7 @@ DOCUMENTED_OURS_ONLY_TEXTS = {"Frame: QUAD/X"}
 # the 33 boot PARAM_VALUEs (calibration results, device ids) and those at the origin (MIS_TOTAL, BARO*)
 CALIBRATION_PARAM_PREFIXES = ("ESC_", "RELAY", "COMPASS_", "CAM", "BARO", "INS_", "EK3_", "MIS_")
 TRUTH_COMPONENT = 25  # FlavourConfig.ground_truth_component: the truth rig, absent on the real vehicle
-TRUTH_TYPES = {"HEARTBEAT", "NAMED_VALUE_FLOAT", "DEBUG_VECT"}
+TRUTH_TYPES = {"HEARTBEAT", "DEBUG_FLOAT_ARRAY"}
 
 
 def text_of(msg: Any) -> str:

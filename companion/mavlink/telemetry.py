@@ -100,10 +100,9 @@ class LoadCell:
 
 @dataclasses.dataclass(frozen=True, slots=True)
 class GroundTruth:
-    """The truth rig (component 25): merged from DEBUG_VECT "CFORCE" (force the tip exerts on the target, NED,
-    N) and NAMED_VALUE_FLOAT "CPEN" (penetration, m), "CFN" (normal force, N), "CSLIP" (1 = sliding), which
-    arrive as separate messages. A part not received yet is None. For logging and scoring only: the
-    companion must not fly on it."""
+    """The truth rig (component 25): DEBUG_FLOAT_ARRAY "CTRUTH", `data` = force the tip exerts on the target
+    (NED, N, three floats), penetration (m), normal force (N), sliding (1 = sliding); see sitl/autopilot/truth.py.
+    None before the first sample. For logging and scoring only: the companion must not fly on it."""
 
     force_ned_n: Vec3 | None
     penetration_m: float | None
@@ -167,6 +166,12 @@ class TelemetrySources:
         return cls(system, component, load_cell_component, ground_truth_component)
 
 
+# the truth rig's one frame a sample (the SITL sends it: sitl/autopilot/truth.py)
+TRUTH_NAME = "CTRUTH"  # DEBUG_FLOAT_ARRAY.name
+TRUTH_ARRAY_ID = 1
+TRUTH_FIELDS = ("fx", "fy", "fz", "pen", "fn", "slip")  # the first len(TRUTH_FIELDS) of its 58 `data` floats
+
+
 def _first_non_finite(names: tuple[str, ...], values: tuple[float, ...]) -> str | None:
     for name, v in zip(names, values, strict=True):
         if not math.isfinite(v):
@@ -184,7 +189,6 @@ class Telemetry:
         self.rejected_non_finite: collections.Counter[str] = collections.Counter()
         self.statustexts: collections.deque[StatusText] = collections.deque(maxlen=STATUSTEXT_HISTORY)
         self.vehicle_time_s: float | None = None  # newest autopilot time stamp seen, s
-        self._truth = GroundTruth(None, None, None, None)  # merged from the rig's separate messages
         s = self.sources
         self._autopilot: dict[str, Callable[[Any, float], str | None]] = {
             "ATTITUDE": self._attitude,
@@ -328,24 +332,13 @@ class Telemetry:
         return self._store(LOAD_CELL, LoadCell(float(m.value)), t, tv)
 
     def _ground_truth(self, m: Any, t: float) -> str | None:
-        mtype = m.get_type()
-        if mtype not in ("DEBUG_VECT", "NAMED_VALUE_FLOAT"):
+        if m.get_type() != "DEBUG_FLOAT_ARRAY" or str(m.name) != TRUTH_NAME:
             return None  # e.g. the rig's HEARTBEAT
-        name = str(m.name)
-        if mtype == "DEBUG_VECT" and name == "CFORCE":
-            tv = m.time_usec * 1e-6
-            bad = _first_non_finite(("CFORCE.x", "CFORCE.y", "CFORCE.z"), (m.x, m.y, m.z))
-            value: Any = (float(m.x), float(m.y), float(m.z))
-            part = "force_ned_n"
-        elif mtype == "NAMED_VALUE_FLOAT" and name in ("CPEN", "CFN", "CSLIP"):
-            tv = m.time_boot_ms * 1e-3
-            bad = None if math.isfinite(m.value) else name
-            part = {"CPEN": "penetration_m", "CFN": "normal_force_n", "CSLIP": "slipping"}[name]
-            value = float(m.value) if name != "CSLIP" else m.value >= 0.5
-        else:
-            return None
+        tv = m.time_usec * 1e-6
+        fx, fy, fz, pen, fn, slip = m.data[:6]
+        bad = _first_non_finite(TRUTH_FIELDS, (fx, fy, fz, pen, fn, slip))
         if bad is not None:
             self._reject(GROUND_TRUTH, bad, t, tv)
             return None
-        self._truth = dataclasses.replace(self._truth, **{part: value})
-        return self._store(GROUND_TRUTH, self._truth, t, tv)
+        truth = GroundTruth((float(fx), float(fy), float(fz)), float(pen), float(fn), slip >= 0.5)
+        return self._store(GROUND_TRUTH, truth, t, tv)

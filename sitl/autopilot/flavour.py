@@ -169,7 +169,7 @@ class FlavourConfig:
     )
     battery: BatteryParams = dataclasses.field(default_factory=BatteryParams)  # sag off by default
     ground_truth_component: int = param(25, unit="-", min=2, max=255, doc="component id of the truth rig")
-    ground_truth_rate_hz: float = param(100.0, unit="Hz", min=1.0, max=1000.0, doc="CFORCE/CPEN/CFN/CSLIP rate")
+    ground_truth_rate_hz: float = param(100.0, unit="Hz", min=1.0, max=1000.0, doc="ground-truth (CTRUTH) rate")
     load_cell_component: int = param(158, unit="-", min=2, max=255, doc="component id of the load-cell board")
     param_values: tuple[tuple[str, float], ...] = ()  # initial parameter values (name, value); a mapping is accepted
 

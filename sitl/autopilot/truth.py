@@ -1,12 +1,14 @@
 """Ground truth and the optional tip load cell, each published from its own MAVLink component.
 
 Ground truth plays the paper's pressure-sensor rig on the target side: it is not part of the vehicle,
-so the companion may log it but must not fly on it. Component 25 (MAV_COMP_ID_USER1) by default:
-  DEBUG_VECT "CFORCE"       force the tip exerts on the target, NED, N (x = north, y = east, z = down)
-  NAMED_VALUE_FLOAT "CPEN"  penetration depth, m (>= 0)
-  NAMED_VALUE_FLOAT "CFN"   normal force magnitude, N (>= 0)
-  NAMED_VALUE_FLOAT "CSLIP" 1 while the tip slides (Coulomb limit), else 0
-at 100 Hz sim time, plus its own HEARTBEAT at 1 Hz.
+so the companion may log it but must not fly on it. Component 25 (MAV_COMP_ID_USER1) by default sends one
+DEBUG_FLOAT_ARRAY "CTRUTH" (array_id 1) per sample, `data` = TRUTH_FIELDS:
+  fx, fy, fz   force the tip exerts on the target, NED, N (x = north, y = east, z = down)
+  pen          penetration depth, m (>= 0)
+  fn           normal force magnitude, N (>= 0)
+  slip         1 while the tip slides (Coulomb limit), else 0
+at 100 Hz sim time, plus its own HEARTBEAT at 1 Hz. One frame a sample, not four: at the control rate the rig's
+frames were most of what the companion received and logged in a rehearsal.
 
 The load cell is a vehicle sensor board (component 158, MAV_COMP_ID_PERIPHERAL by default): HEARTBEAT
 at 1 Hz and NAMED_VALUE_FLOAT "TIPF" (axial force at the tip, N, positive = pushing) once per new
@@ -17,9 +19,12 @@ from __future__ import annotations
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from companion.mavlink.telemetry import TRUTH_ARRAY_ID, TRUTH_FIELDS, TRUTH_NAME
 from sitl.physics.types import LoadCellSample, WorldState
 
 HEARTBEAT_INTERVAL_US = 1_000_000
+_TRUTH_NAME = TRUTH_NAME.encode()
+_TRUTH_PAD = (0.0,) * (58 - len(TRUTH_FIELDS))  # MAVLink 2 trims the zeros off the end of the payload
 
 
 def _heartbeat() -> mavlink.MAVLink_message:
@@ -30,7 +35,7 @@ def _heartbeat() -> mavlink.MAVLink_message:
 
 
 class GroundTruthPublisher:
-    """CFORCE / CPEN / CFN / CSLIP at a fixed sim-time rate from `component`."""
+    """CTRUTH at a fixed sim-time rate from `component`."""
 
     __slots__ = ("_interval_us", "_next_hb_us", "_next_us", "component", "next_due_us")
 
@@ -55,15 +60,9 @@ class GroundTruthPublisher:
             self._next_hb_us = max(self._next_hb_us + HEARTBEAT_INTERVAL_US, now_us + 1)
         if now_us >= self._next_us:
             c = world.contact
-            ms = now_us // 1000
             fx, fy, fz = c.force_on_target_ned_n
-            for msg in (
-                mavlink.MAVLink_debug_vect_message(b"CFORCE", now_us, fx, fy, fz),
-                mavlink.MAVLink_named_value_float_message(ms, b"CPEN", c.penetration_m),
-                mavlink.MAVLink_named_value_float_message(ms, b"CFN", c.normal_force_n),
-                mavlink.MAVLink_named_value_float_message(ms, b"CSLIP", 1.0 if c.slipping else 0.0),
-            ):
-                out.append(msg)
+            data = [fx, fy, fz, c.penetration_m, c.normal_force_n, 1.0 if c.slipping else 0.0, *_TRUTH_PAD]
+            out.append(mavlink.MAVLink_debug_float_array_message(now_us, _TRUTH_NAME, TRUTH_ARRAY_ID, data))
             self._next_us += self._interval_us
             if self._next_us <= now_us:
                 self._next_us = now_us + self._interval_us

@@ -298,12 +298,11 @@ def test_ground_truth_and_load_cell_components() -> None:
     s.run(1.0)
     s.load_cell = LoadCellSample(1.0, 2.5)
     s.run(1.001)  # through t = 2.000
-    cforce = s.sent("DEBUG_VECT", component=42)
-    assert len(cforce) == 200 and all(msg.name == "CFORCE" for _, msg in cforce)
-    names = [msg.name for _, msg in s.sent("NAMED_VALUE_FLOAT", component=42)]
-    assert {n: names.count(n) for n in set(names)} == {"CPEN": 200, "CFN": 200, "CSLIP": 200}
+    truth = s.sent("DEBUG_FLOAT_ARRAY", component=42)
+    assert len(truth) == 200 and all(msg.name == "CTRUTH" and msg.array_id == 1 for _, msg in truth)
+    assert not s.sent("NAMED_VALUE_FLOAT", component=42) and not s.sent("DEBUG_VECT", component=42)  # one a sample
     assert len(s.sent("HEARTBEAT", component=42)) == 2
-    assert not s.sent("DEBUG_VECT") and not s.sent("NAMED_VALUE_FLOAT")  # not from the autopilot
+    assert not s.sent("DEBUG_FLOAT_ARRAY") and not s.sent("NAMED_VALUE_FLOAT")  # not from the autopilot
     tipf = [msg for _, msg in s.sent("NAMED_VALUE_FLOAT", component=158)]
     assert [(x.name, x.value, x.time_boot_ms) for x in tipf] == [("TIPF", 1.5, 0), ("TIPF", 2.5, 1000)]
     assert len(s.sent("HEARTBEAT", component=158)) == 2

@@ -61,7 +61,7 @@ def test_lazy_state_gives_the_same_flight_and_messages(flavour: str) -> None:
     assert len(wire_e) > 1000
     assert wire_e == wire_l
     types = {o.msg.get_type() for _, o in lazy.log}
-    assert {"ATTITUDE", "LOCAL_POSITION_NED", "SERVO_OUTPUT_RAW", "DEBUG_VECT", "PARAM_VALUE"} <= types
+    assert {"ATTITUDE", "LOCAL_POSITION_NED", "SERVO_OUTPUT_RAW", "DEBUG_FLOAT_ARRAY", "PARAM_VALUE"} <= types
     assert eager.last.motor_pwm_us == lazy.last.motor_pwm_us
     assert eager.last.servo_pwm_us == lazy.last.servo_pwm_us == {**lazy.last.servo_pwm_us, 9: 1500}
 
