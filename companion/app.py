@@ -80,6 +80,7 @@ from companion.mavlink.autopilot import (
     wait_for_autopilot,
 )
 from companion.mavlink.link import Frame, MavlinkLink, open_link
+from companion.mavlink.transport import Transport
 from companion.mission import (
     CONTACT_PHASES,
     END_PHASES,
@@ -176,8 +177,12 @@ class CompanionApp:
         config_name: str,
         log_path: Path,
         notifier: Notifier | None = None,
+        transport: Transport | None = None,
     ) -> None:
+        """`transport`: the link's transport instead of the config's endpoint (an in-memory pair's end, for a
+        rehearsal with the SITL in this process); None on the vehicle."""
         self.config = config
+        self._transport = transport
         # systemd (Type=notify): READY after the preflight, WATCHDOG from the control loop; nothing without systemd
         self.notifier = notifier if notifier is not None else Notifier.from_env()
         self.config_text, self.config_name = config_text, config_name
@@ -261,7 +266,7 @@ class CompanionApp:
             flog.event(LogLevel.INFO, "uam fly", f"uam {__version__} starting; log {self.log_path}")
             self._log_housekeeping()
             self._servo_backend = self._make_servo_backend()
-            async with open_link(self.config.link) as link:
+            async with open_link(self.config.link, self._transport) as link:
                 self._link = link
                 link.add_listener(self._on_frame)
                 link.add_restored_listener(self._on_link_restored)

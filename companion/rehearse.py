@@ -3,6 +3,9 @@
 Three parts, as on the vehicle: the SITL (its own process: physics, target, wind and fan, ArduPilot or PX4
 emulation), the companion (`uam fly`, its own process, the same code as on the Raspberry Pi) and a ground station
 (MAVSDK in this process, on a second SITL endpoint, watching armed state, mode and attitude as an operator would).
+With `--in-process` the SITL and the companion run in this process instead, back to back over an in-memory MAVLink
+transport (the same frames and bytes, no sockets, no processes, no ground station; lockstep only; sitl/inprocess.py):
+the same configs, log, summary and scoring, in less wall time.
 Writes `runs/<UTC time>/` (flight.mcap, sitl.yaml, companion.yaml, companion.log, sitl.log, summary.json) and
 prints a summary scored against the SITL's ground truth (component 25), which the companion logs but never flies on.
 """
@@ -49,7 +52,9 @@ DESCRIPTION = (
     "Rehearse a contact flight: start `uam sitl` (x680, ArduPilot, 30 deg slope, friction, fan gusts) and the "
     "companion (`uam fly`) as separate processes on loopback UDP with a MAVSDK ground station watching, fly "
     "take-off, approach, contact, ramp to the force, hold, release, retract and landing, and score the force "
-    "against the simulator's ground truth. Exit status 0 when the flight met its limits, 1 when not."
+    "against the simulator's ground truth. With --in-process both run in this process over an in-memory MAVLink "
+    "transport instead (no sockets, no ground station, lockstep). Exit status 0 when the flight met its limits, 1 "
+    "when not, 2 when refused."
 )
 
 LOCKSTEP_IDLE_SPEEDUP = 4.0  # sim time per wall time in lockstep while no setpoints flow (sitl/server.py)
@@ -57,6 +62,12 @@ HOLD_LIMIT_N = 0.5  # issue 4: in the hold phase the true force stays within 0.5
 
 
 EXIT_REFUSED = 2  # a flag or a configuration refused: nothing was started
+# --in-process: the port named in the configs written (nothing opens it: the link is the in-memory transport)
+IN_PROCESS_PORT = 14550
+IN_PROCESS_NOTE = (
+    "# uam rehearse --in-process: the SITL and the companion ran in one process over an in-memory MAVLink transport;\n"
+    "# the endpoints below were not opened\n"
+)
 
 
 class RehearsalError(ValueError):
@@ -129,6 +140,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.add_argument("--timeout-s", type=float, default=240.0, help="wall-time limit of the flight (default 240 s)")
     p.add_argument("--no-gcs", action="store_true", help="no MAVSDK ground station")
+    p.add_argument(
+        "--in-process",
+        action="store_true",
+        help="run the SITL and the companion in this process, over an in-memory MAVLink transport (the same bytes, "
+        "no sockets, no processes; faster): lockstep only, and no MAVSDK ground station (implies --no-gcs)",
+    )
     p.add_argument("--sitl-extra", type=str, default=None, help=argparse.SUPPRESS)  # tests: YAML merged into sitl.yaml
     p.add_argument("--companion-extra", type=str, default=None, help=argparse.SUPPRESS)  # tests: merged into companion
     # tests: fixed loopback ports instead of free ones (e.g. a proxy between the companion and the SITL)
@@ -522,31 +539,110 @@ def _child_failure(name: str, code: int | None, log_file: Path) -> str:
     return f"{name} exited with status {code}" + (f": {reason}" if reason else "")
 
 
-def run(args: argparse.Namespace, watch: FlightWatch | None = None) -> dict[str, Any]:
-    """Fly one rehearsal; raises RehearsalError (before anything starts) for a flag or config that is refused.
-    `watch` is handed the companion's new phase, safety and error lines about every 0.2 s of the flight."""
-    if not args.no_gcs:
-        no_mavsdk = missing("mavsdk", "the watching ground station", "or pass --no-gcs")
-        if no_mavsdk is not None:
-            raise RehearsalError(no_mavsdk)
-    check_flags(args)
-    companion_port = args.companion_port if args.companion_port is not None else free_udp_port()
-    # no ground station and no port asked for: the SITL gets no GCS link (nobody would read what it sent there)
-    gcs_port: int | None = args.gcs_port
-    if gcs_port is None and not args.no_gcs:
-        gcs_port = free_udp_port()
-    sitl_cfg, comp_cfg = build_configs(args, companion_port, gcs_port)
-    check_configs(sitl_cfg, comp_cfg)
-    stamp = datetime.datetime.now(datetime.UTC).strftime("%Y%m%dT%H%M%SZ")
-    out = args.out if args.out is not None else Path("runs") / stamp
-    log_path = out / "flight.mcap"
-    if log_path.exists():
-        raise RehearsalError(f"{log_path} exists; choose another --out")
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "sitl.yaml").write_text(yaml.safe_dump(sitl_cfg, sort_keys=False))
-    (out / "companion.yaml").write_text(yaml.safe_dump(comp_cfg, sort_keys=False))
+def check_in_process(args: argparse.Namespace) -> None:
+    """`--in-process` flies in lockstep on no socket: refuse the flags that say otherwise."""
+    if args.speedup is not None or args.realtime:
+        flag = "--realtime" if args.realtime else "--speedup"
+        raise RehearsalError(f"--in-process flies in lockstep only: {flag} needs the SITL as its own process")
+    if args.companion_port is not None or args.gcs_port is not None:
+        raise RehearsalError("--in-process opens no sockets: --companion-port and --gcs-port do not apply")
+
+
+@contextlib.contextmanager
+def _log_to(path: Path, logger_name: str) -> Iterator[None]:
+    """In-process: what `logger_name` logs goes to `path` as its process's output would (INFO and up, the
+    children's format), not to the terminal."""
+    logger = logging.getLogger(logger_name)
+    handler = logging.FileHandler(path)
+    handler.setFormatter(logging.Formatter("%(levelname)s %(name)s: %(message)s"))
+    saved = logger.propagate, logger.level
+    logger.addHandler(handler)
+    logger.propagate = False
+    logger.setLevel(logging.INFO)
+    try:
+        yield
+    finally:
+        logger.removeHandler(handler)
+        logger.propagate, logger.level = saved
+        handler.close()
+
+
+def _fly_in_process(
+    args: argparse.Namespace, out: Path, log_path: Path, watch: FlightWatch | None
+) -> tuple[int | None, str | None]:
+    """The flight with the SITL and the companion in this process over an in-memory pair: (the companion's exit
+    status or None when it did not finish in time, the SITL's failure or None)."""
+    from companion.config import load_config
+    from companion.mavlink.transport import InMemoryPair
+    from sitl.config import load_config as load_sitl_config
+    from sitl.inprocess import InProcessSitl
+
+    # read back from the files written, as `uam fly` and `uam sitl` read them
+    config, text = load_config(out / "companion.yaml")
+    sitl_cfg = load_sitl_config(out / "sitl.yaml")
+    pair = InMemoryPair("companion", "sitl")
+    with _log_to(out / "sitl.log", "sitl"), _log_to(out / "companion.log", "companion"):
+        sitl = InProcessSitl(sitl_cfg, pair.b)
+        try:
+            return asyncio.run(_in_process_flight(args, config, text, out, log_path, sitl, pair.a, watch))
+        finally:
+            sitl.close()
+
+
+async def _in_process_flight(
+    args: argparse.Namespace,
+    config: Any,
+    text: str,
+    out: Path,
+    log_path: Path,
+    sitl: Any,
+    transport: Any,
+    watch: FlightWatch | None,
+) -> tuple[int | None, str | None]:
+    from companion.app import CompanionApp
+    from companion.fly import EXIT_START
+    from companion.servo import BackendUnavailableError
+
+    loop = asyncio.get_running_loop()
+    app = CompanionApp(config, text, str(out / "companion.yaml"), log_path, transport=transport)
+    sitl.start()
+    flight = asyncio.ensure_future(app.run())
+    deadline = loop.time() + args.timeout_s
+    seen = 0
+    try:
+        while True:
+            ended = flight.done() or sitl.failed.done() or loop.time() >= deadline
+            if watch is not None:
+                lines, seen = _new_lines(out / "companion.log", seen)
+                watch(lines)
+            if ended:
+                break
+            await asyncio.wait({flight, sitl.failed}, timeout=0.2, return_when=asyncio.FIRST_COMPLETED)
+    finally:
+        if not flight.done():
+            flight.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await flight
+    failure = sitl.failed.result() if sitl.failed.done() else None
+    if flight.cancelled():
+        return None, failure
+    clog = logging.getLogger("companion.fly")
+    try:
+        return flight.result(), failure
+    except (BackendUnavailableError, OSError) as exc:  # as `uam fly`: it could not start
+        clog.error("uam fly: cannot start: %s", exc)
+        return EXIT_START, failure
+    except Exception:  # as a `uam fly` process that died of it: status 1, its traceback in companion.log
+        clog.exception("uam fly failed")
+        return 1, failure
+
+
+def _fly_processes(
+    args: argparse.Namespace, out: Path, log_path: Path, gcs_port: int | None, wall0: float, watch: FlightWatch | None
+) -> tuple[int | None, str | None, GroundStation | None]:
+    """The flight with `uam sitl` and `uam fly` as processes on loopback UDP (and MAVSDK watching unless --no-gcs):
+    (the companion's exit status or None when it did not finish in time, the SITL's failure or None, the GCS)."""
     py = sys.executable
-    wall0 = time.monotonic()
     gcs = None
     code: int | None = None
     sitl_code: int | None = None
@@ -571,20 +667,62 @@ def run(args: argparse.Namespace, watch: FlightWatch | None = None) -> dict[str,
             sitl_code = sitl.poll()  # None: still running, as it should be until the companion is done
         if gcs is not None:
             gcs.stop()
+    failure = None
+    if sitl_code is not None:
+        failure = _child_failure("the SITL", sitl_code, out / "sitl.log") + " before the flight ended"
+    return code, failure, gcs
+
+
+def run(args: argparse.Namespace, watch: FlightWatch | None = None) -> dict[str, Any]:
+    """Fly one rehearsal; raises RehearsalError (before anything starts) for a flag or config that is refused.
+    `watch` is handed the companion's new phase, safety and error lines about every 0.2 s of the flight."""
+    if args.in_process:
+        check_in_process(args)
+    elif not args.no_gcs:
+        no_mavsdk = missing("mavsdk", "the watching ground station", "or pass --no-gcs")
+        if no_mavsdk is not None:
+            raise RehearsalError(no_mavsdk)
+    check_flags(args)
+    if args.in_process:
+        companion_port: int = IN_PROCESS_PORT
+    else:
+        companion_port = args.companion_port if args.companion_port is not None else free_udp_port()
+    # no ground station and no port asked for: the SITL gets no GCS link (nobody would read what it sent there)
+    gcs_port: int | None = args.gcs_port
+    if gcs_port is None and not args.no_gcs and not args.in_process:
+        gcs_port = free_udp_port()
+    sitl_cfg, comp_cfg = build_configs(args, companion_port, gcs_port)
+    check_configs(sitl_cfg, comp_cfg)
+    stamp = datetime.datetime.now(datetime.UTC).strftime("%Y%m%dT%H%M%SZ")
+    out = args.out if args.out is not None else Path("runs") / stamp
+    log_path = out / "flight.mcap"
+    if log_path.exists():
+        raise RehearsalError(f"{log_path} exists; choose another --out")
+    out.mkdir(parents=True, exist_ok=True)
+    note = IN_PROCESS_NOTE if args.in_process else ""
+    (out / "sitl.yaml").write_text(note + yaml.safe_dump(sitl_cfg, sort_keys=False))
+    (out / "companion.yaml").write_text(note + yaml.safe_dump(comp_cfg, sort_keys=False))
+    wall0 = time.monotonic()
+    gcs = None
+    if args.in_process:
+        code, sitl_failure = _fly_in_process(args, out, log_path, watch)
+    else:
+        code, sitl_failure, gcs = _fly_processes(args, out, log_path, gcs_port, wall0, watch)
     if watch is not None:
         watch.stage("scoring the flight against the ground truth")
     summary = summarize(log_path, args, code)
     summary["wall_time_s"] = round(time.monotonic() - wall0, 2)
     summary["run_dir"] = str(out)
     summary["ground_station"] = gcs.report() if gcs is not None else None
+    summary["in_process"] = bool(args.in_process)
     failures = summary["failures"]
-    if code not in (0, 3) or sitl_code is not None:  # 3: aborted safely, its cause is in the aborts
+    if code not in (0, 3) or sitl_failure is not None:  # 3: aborted safely, its cause is in the aborts
         failures[:] = [f for f in failures if not f.startswith("the companion exited with status")]
     if code not in (None, 0, 3):
         failures.insert(0, _child_failure("the companion", code, out / "companion.log"))
-    if sitl_code is not None:
+    if sitl_failure is not None:
         summary["passed"] = False
-        failures.insert(0, _child_failure("the SITL", sitl_code, out / "sitl.log") + " before the flight ended")
+        failures.insert(0, sitl_failure)
     elif code is None:
         summary["passed"] = False
         failures.insert(0, f"the flight did not finish within {args.timeout_s:g} s of wall time")

@@ -1,10 +1,14 @@
-"""MAVLink endpoints of the SITL: UDP (listen or connect), TCP server, serial device.
+"""MAVLink endpoints of the SITL: UDP (listen or connect), TCP server, serial device, or a given in-memory transport.
 
 Framing, CRC and signing are pymavlink's (`mavutil` connections); this module only opens them from
 pymavlink's connection-string syntax, keeps per-link counters, drains them without blocking and
 sends messages from a chosen component id. Signing is set up by `companion.mavlink.signing`, as in the
 companion: a signature is verified before its timestamp may count, and the endpoints given one `SigningKey`
 share one stream-timestamp table, so a signed frame replayed on another link is refused as old.
+
+An endpoint given a `companion.mavlink.transport.Transport` (kind "memory", `MEMORY_SPEC`: one end of an in-memory
+pair, no socket) reads and writes whole datagrams on it, with the same pymavlink parsing, signing, counters and
+batching as a UDP endpoint: the same bytes as over UDP.
 """
 
 from __future__ import annotations
@@ -17,9 +21,11 @@ import os
 import re
 import select
 import time
+from collections.abc import Callable
 from typing import Any
 
 from companion.mavlink.signing import SigningKey, enable_signing
+from companion.mavlink.transport import Address, Transport
 
 log = logging.getLogger(__name__)
 
@@ -70,6 +76,10 @@ class EndpointSpec:
         return f"{self.address},{self.baud}" if self.kind == "serial" else self.connection_string
 
 
+# an endpoint carried by a given in-memory transport (never parsed from a config: it has no address to open)
+MEMORY_SPEC = EndpointSpec("memory", "in-process")
+
+
 def parse_endpoint(text: str) -> EndpointSpec:
     """`udpin:HOST:PORT`, `udpout:HOST:PORT`, `tcpin:HOST:PORT` or `DEVICE,BAUD` (pymavlink syntax)."""
     for kind in ("udpin", "udpout", "tcpin"):
@@ -111,23 +121,30 @@ class Endpoint:
         system_id: int,
         signing_key: SigningKey | bytes | None = None,
         require_signing: bool = False,
+        transport: Transport | None = None,
     ) -> None:
         """`signing_key`: a `SigningKey` shared by all the server's endpoints (one replay table), or raw key
-        bytes for an endpoint of its own."""
+        bytes for an endpoint of its own. `transport`: carry this link on it (an in-memory pair's end) instead
+        of opening `spec`."""
         mavutil = mavlink2()
         self.spec, self.link = spec, link
         self.stats = LinkStats()
         self.backlog = False  # the last poll stopped at its budget with input left
-        kwargs: dict[str, Any] = {"source_system": system_id, "source_component": 1, "autoreconnect": True}
-        if spec.kind == "serial":
-            kwargs["baud"] = spec.baud
-        try:
-            self.conn = mavutil.mavlink_connection(spec.connection_string, **kwargs)
-        except Exception as exc:  # pymavlink raises plain exceptions for bad addresses/devices
-            raise OSError(f"cannot open endpoint {spec}: {exc}") from exc
+        if transport is not None:
+            self.conn: Any = _TransportConnection(mavutil, transport, system_id)
+        else:
+            if spec.kind == "memory":
+                raise ValueError(f"endpoint {spec}: a memory endpoint needs a transport")
+            kwargs: dict[str, Any] = {"source_system": system_id, "source_component": 1, "autoreconnect": True}
+            if spec.kind == "serial":
+                kwargs["baud"] = spec.baud
+            try:
+                self.conn = mavutil.mavlink_connection(spec.connection_string, **kwargs)
+            except Exception as exc:  # pymavlink raises plain exceptions for bad addresses/devices
+                raise OSError(f"cannot open endpoint {spec}: {exc}") from exc
         self.conn.mav.robust_parsing = True
         self._batch: _DatagramBatch | None = None
-        if spec.kind in ("udpin", "udpout"):
+        if spec.kind in ("udpin", "udpout") or transport is not None:
             # frames sent within one step go out as one datagram (MAVLink over UDP allows several frames per
             # datagram; pymavlink, MAVSDK and MAVProxy parse them): far fewer syscalls at 1 kHz
             self._batch = _DatagramBatch(self.conn)
@@ -193,6 +210,8 @@ class Endpoint:
         return out
 
     def _readable(self) -> bool:
+        if isinstance(self.conn, _TransportConnection):
+            return self.conn.readable()
         try:
             r, _, _ = select.select([self.conn.fd], [], [], 0)
         except (OSError, ValueError):
@@ -255,6 +274,38 @@ class _DatagramBatch:
             self._parts.clear()
             self._size = 0
             self._conn.write(data)
+
+
+class _TransportConnection:
+    """The part of a pymavlink UDP connection (`mavutil.mavudp`) an `Endpoint` uses, over a given transport: each
+    received datagram is queued whole and parsed as `mavudp.recv_msg` parses it (one `parse_char` per call);
+    `write` sends one datagram. No descriptor: `fd` is None (the server's select skips it)."""
+
+    fd = None
+
+    def __init__(self, mavutil: Any, transport: Transport, system_id: int) -> None:
+        self.transport = transport
+        self.mav = mavutil.mavlink.MAVLink(self, srcSystem=system_id, srcComponent=1)
+        self._rx: collections.deque[bytes] = collections.deque()
+        self.on_input: Callable[[], None] | None = None  # called after each datagram is queued (a driver's wake-up)
+        transport.start(self._received)
+
+    def _received(self, data: bytes, _source: Address) -> None:
+        self._rx.append(data)
+        if self.on_input is not None:
+            self.on_input()
+
+    def readable(self) -> bool:
+        return bool(self._rx)
+
+    def recv_msg(self) -> Any:
+        return self.mav.parse_char(self._rx.popleft() if self._rx else b"")
+
+    def write(self, buf: bytes) -> None:
+        self.transport.send(bytes(buf))
+
+    def close(self) -> None:
+        self.transport.close()
 
 
 class _NonBlockingSerial:

@@ -30,9 +30,10 @@ import math
 import select
 import signal
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from typing import Any, Protocol
 
+from companion.mavlink.transport import Transport
 from sitl.endpoints import Endpoint, EndpointSpec, LinkStats
 
 log = logging.getLogger(__name__)
@@ -164,7 +165,10 @@ class SitlServer:
         clock: ClockConfig,
         signing_key: bytes | None = None,
         require_signing: bool = False,
+        transports: Mapping[int, Transport] | None = None,
     ) -> None:
+        """`transports`: endpoint index -> a transport that carries that link instead of opening its spec (an
+        in-memory pair's end, sitl/inprocess.py)."""
         if require_signing and signing_key is None:
             raise ValueError("require_signing needs a signing key")
         if not endpoints:
@@ -177,7 +181,8 @@ class SitlServer:
         self._links: list[Endpoint] = []
         try:
             for i, spec in enumerate(endpoints):
-                self._links.append(Endpoint(spec, i, flavour.system_id, signing_key, require_signing))
+                given = (transports or {}).get(i)
+                self._links.append(Endpoint(spec, i, flavour.system_id, signing_key, require_signing, given))
         except OSError:
             self.close()
             raise
@@ -325,6 +330,16 @@ class SitlServer:
                     st.rejected_signing,
                 )
 
+    def pay_setpoint(self) -> bool:
+        """Lockstep: one received setpoint buys one control period (then what arrived meanwhile is read); False
+        when none is pending."""
+        if self._setpoints_pending == 0:
+            return False
+        self._setpoints_pending -= 1
+        self.advance(self.clock.control_period_s)
+        self.poll(0.0)
+        return True
+
     # -- the loop --------------------------------------------------------------------------------
     def run(self) -> RunSummary:
         """Run until the duration is reached, a stop is requested, or the vehicle crashed and the
@@ -341,10 +356,7 @@ class SitlServer:
                 # clock tick) buys one control period; the guard keeps time moving without a client
                 if self._setpoints_pending == 0:
                     self.poll(max(0.0, min(0.005, guard_deadline - time.monotonic())))
-                if self._setpoints_pending > 0:
-                    self._setpoints_pending -= 1
-                    self.advance(clock.control_period_s)
-                    self.poll(0.0)
+                if self.pay_setpoint():
                     last_setpoint_wall = time.monotonic()
                     guard_deadline = last_setpoint_wall + clock.lockstep_guard_s
                 elif time.monotonic() >= guard_deadline:

@@ -7,7 +7,8 @@
 Transports (pymavlink connection-string syntax): `udpin:HOST:PORT` listens and talks to the flight controller
 once it is heard (see below), `udpout:HOST:PORT` sends to that address and receives its replies,
 `tcp:HOST:PORT` connects as a TCP client, `DEVICE,BAUD` or `DEVICE` opens a serial port (non-blocking, watched
-with `loop.add_reader`).
+with `loop.add_reader`). `MavlinkLink(config, transport=...)` carries the frames on a given
+`companion.mavlink.transport.Transport` instead (an in-memory pair: SITL and companion in one process).
 Receiving never blocks and never polls; sending never waits: a frame the transport cannot take now (no UDP
 peer yet, a full serial buffer, a TCP buffer over `WRITE_BUFFER_LIMIT_BYTES`) is dropped and counted.
 
@@ -55,6 +56,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from companion.control.params import param, validate
 from companion.mavlink.signing import SigningKey, enable_signing, load_signing_key
+from companion.mavlink.transport import Transport
 
 log = logging.getLogger(__name__)
 
@@ -254,10 +256,14 @@ class _MavFile:
 
 
 class MavlinkLink:
-    """The link. Use `open_link(config)` (or `async with MavlinkLink(config) as link`)."""
+    """The link. Use `open_link(config)` (or `async with MavlinkLink(config) as link`).
 
-    def __init__(self, config: LinkConfig) -> None:
+    `transport`: carry the frames on this `Transport` (e.g. one end of an in-memory pair) instead of opening the
+    config's endpoint; its datagrams are handled as UDP datagrams of that endpoint's kind (udpin: peer locking)."""
+
+    def __init__(self, config: LinkConfig, transport: Transport | None = None) -> None:
         self.config = config
+        self._given_transport = transport
         self.endpoint = config.parsed_endpoint
         self.stats = LinkStats()
         self.mav = mavlink.MAVLink(_MavFile(self), config.source_system, config.source_component)
@@ -293,7 +299,11 @@ class MavlinkLink:
 
     async def __aenter__(self) -> MavlinkLink:
         self._loop = asyncio.get_running_loop()
-        if self.endpoint.kind == "serial":
+        given = self._given_transport
+        if given is not None:
+            given.start(self._on_datagram)
+            log.info("MAVLink link open on %s (instead of %s) as %d/%d", given.name, self.endpoint, *self._ids())
+        elif self.endpoint.kind == "serial":
             # a USB flight controller's device appears only once it is powered: a missing port is waited for
             try:
                 self._open_serial(self._loop)
@@ -448,6 +458,8 @@ class MavlinkLink:
 
     def _close(self) -> None:
         self._closed = True
+        if self._given_transport is not None:
+            self._given_transport.close()
         if self._serial is not None:
             if self._loop is not None:
                 self._loop.remove_reader(self._serial_fd)
@@ -535,6 +547,8 @@ class MavlinkLink:
     def _write(self, data: bytes) -> bool:
         if self._closed:
             return False
+        if self._given_transport is not None:
+            return self._given_transport.send(data)
         if self._serial is not None:
             try:
                 n = os.write(self._serial_fd, data)
@@ -900,7 +914,7 @@ class _StreamProtocol(asyncio.Protocol):
 
 
 @contextlib.asynccontextmanager
-async def open_link(config: LinkConfig) -> AsyncIterator[MavlinkLink]:
-    """Open the link, start its heartbeat; both end with the block."""
-    async with MavlinkLink(config) as link:
+async def open_link(config: LinkConfig, transport: Transport | None = None) -> AsyncIterator[MavlinkLink]:
+    """Open the link (on `transport` when given, see MavlinkLink), start its heartbeat; both end with the block."""
+    async with MavlinkLink(config, transport) as link:
         yield link

@@ -1,0 +1,129 @@
+"""The SITL driven from an asyncio event loop, in the companion's process (`uam rehearse --in-process`).
+
+The companion is asyncio, the SITL's own loop (`SitlServer.run`) is synchronous and waits in select(). In lockstep
+the simulation advances only when a setpoint arrives (or when the guard timer fires), so it needs no loop of its own:
+each datagram the companion sends on the in-memory pair wakes `InProcessSitl`, which handles what arrived
+(`SitlServer.poll`) and pays each pending setpoint with one control period (`SitlServer.pay_setpoint`); the frames
+that period emitted reach the companion through the pair (`loop.call_soon`), so the companion's receive path runs as
+it does for a socket. The guard is an asyncio timer with `SitlServer.run`'s rule: `lockstep_guard_s` of wall time
+without a setpoint advances one period, and after `LOCKSTEP_IDLE_S` without one the clock runs paced at `speedup`.
+
+Not a thread: with the GIL's 5 ms switch interval a SITL thread and the companion would hand the interpreter to each
+other in 5 ms slices, and lockstep would stall on every setpoint. Paced clocks are refused (lockstep only), and
+`clock.duration_s` does not apply: the flight ends when the companion is done.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+from pathlib import Path
+
+from companion.mavlink.signing import SigningKey, load_signing_key
+from companion.mavlink.transport import Transport
+from sitl.app import build_world_and_flavour
+from sitl.config import SitlConfig
+from sitl.endpoints import MEMORY_SPEC
+from sitl.server import LOCKSTEP_IDLE_S, SitlServer
+
+log = logging.getLogger(__name__)
+
+
+class InProcessSitl:
+    """The SITL a config describes, behind one link carried by `transport` (its config's endpoints are not
+    opened). `start()` in a running event loop, `close()` at the end; `failed` is done (with the reason) if the
+    simulation raised."""
+
+    def __init__(self, cfg: SitlConfig, transport: Transport) -> None:
+        if not cfg.clock.lockstep:
+            raise ValueError(
+                "the in-process SITL runs in lockstep only (clock.lockstep: true); a paced one needs uam sitl"
+            )
+        key = SigningKey(load_signing_key(Path(cfg.signing.key_file))) if cfg.signing.key_file is not None else None
+        world, flavour = build_world_and_flavour(cfg)
+        self.cfg = cfg
+        self.server = SitlServer(world, flavour, (MEMORY_SPEC,), cfg.clock, key, cfg.signing.require, {0: transport})
+        self.server.links[0].conn.on_input = self._on_input
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._timer: asyncio.TimerHandle | None = None
+        self._guard_deadline = 0.0
+        self._last_setpoint = 0.0
+        self._wall0 = 0.0
+        self.failed: asyncio.Future[str] | None = None
+        self.guard_periods = 0  # control periods advanced without a setpoint
+
+    def start(self) -> None:
+        loop = self._loop = asyncio.get_running_loop()
+        self.failed = loop.create_future()
+        self._wall0 = self._last_setpoint = loop.time()
+        self._guard_deadline = self._wall0 + self.cfg.clock.lockstep_guard_s
+        self._timer = loop.call_at(self._guard_deadline, self._on_guard)
+        log.info(
+            "uam sitl (in-process): %s flavour, vehicle %s, lockstep, seed %d, over %s",
+            self.cfg.flavor,
+            self.cfg.vehicle,
+            self.cfg.seed,
+            self.server.links[0].conn.transport.name,
+        )
+
+    def close(self) -> None:
+        if self._timer is not None:
+            self._timer.cancel()
+            self._timer = None
+        server = self.server
+        if self._loop is not None:
+            wall_s = self._loop.time() - self._wall0
+            log.info(
+                "stopped at sim time %.3f s after %.3f s wall (%.3f s of it stepping; %d periods on the guard)",
+                server.sim_time_s,
+                wall_s,
+                server.step_wall_s,
+                self.guard_periods,
+            )
+            for ep in server.links:
+                st = ep.stats
+                log.info("link %s: rx %d, tx %d, bad %d", ep.spec, st.rx_messages, st.tx_messages, st.rx_bad)
+        server.close()
+
+    def _fail(self, exc: BaseException) -> None:
+        log.exception("the in-process SITL failed")
+        if self._timer is not None:
+            self._timer.cancel()
+            self._timer = None
+        if self.failed is not None and not self.failed.done():
+            self.failed.set_result(f"{type(exc).__name__}: {exc}")
+
+    def _on_input(self) -> None:
+        """A datagram arrived: handle it; each setpoint among what arrived buys one control period."""
+        if self.failed is None or self.failed.done():
+            return
+        try:
+            self.server.poll(0.0)
+            paid = False
+            while self.server.pay_setpoint():
+                paid = True
+        except Exception as exc:  # the simulation's failure ends the rehearsal with its reason
+            self._fail(exc)
+            return
+        if paid:
+            assert self._loop is not None
+            self._last_setpoint = self._loop.time()
+            self._guard_deadline = self._last_setpoint + self.cfg.clock.lockstep_guard_s
+
+    def _on_guard(self) -> None:
+        """SitlServer.run's lockstep guard: time moves without setpoints (paced once nobody is flying it)."""
+        loop, clock = self._loop, self.cfg.clock
+        assert loop is not None
+        if loop.time() >= self._guard_deadline:
+            try:
+                self.server.advance(clock.control_period_s)
+                self.guard_periods += 1
+            except Exception as exc:
+                self._fail(exc)
+                return
+            now = loop.time()
+            if now - self._last_setpoint >= LOCKSTEP_IDLE_S:
+                self._guard_deadline = max(self._guard_deadline + clock.control_period_s / clock.speedup, now)
+            else:
+                self._guard_deadline = now + clock.lockstep_guard_s
+        self._timer = loop.call_at(self._guard_deadline, self._on_guard)
