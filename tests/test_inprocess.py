@@ -6,8 +6,6 @@ from __future__ import annotations
 
 import asyncio
 import importlib.util
-import subprocess
-import sys
 from pathlib import Path
 from typing import Any
 
@@ -74,12 +72,12 @@ def test_the_link_and_a_sitl_endpoint_speak_mavlink_over_the_pair() -> None:
 
 
 # hold figures, default mission, seed 1 (force error max / rms / mean, samples): in-process 0.1406 / 0.0481 / -0.0050 N,
-# 500 (the same in two runs, one of them under cProfile); UDP 0.1362 / 0.0467 / -0.0021 N and 0.1406 / 0.0481 /
-# -0.0049 N, 500 in two runs. Not bit-identical over UDP: the steps before setpoints flow (link-up, preflight,
-# arming) run on the SITL's wall-time guard, paced at 4x real time, so the simulation time at which the companion
-# takes the vehicle, and with it the phase of the fan's gusts, depends on scheduling. The tolerance is ten times the
-# spread of the UDP runs and a tenth of the 0.5 N limit.
-HOLD_MAX_TOLERANCE_N = 0.05
+# 500, the same in three runs; UDP 0.1362 / 0.0467 / -0.0021, 0.1406 / 0.0481 / -0.0049 and 0.1069 / 0.0486 / +0.0179
+# N, 500, in three runs. Not bit-identical over UDP: the steps before setpoints flow (link-up, preflight, arming) run
+# on the SITL's wall-time guard, paced at 4x real time, so the simulation time at which the companion takes the
+# vehicle, and with it the phase of the fan's gusts, depends on scheduling. The tolerances are about three times the
+# spread of the UDP runs (0.034 N in the max, 0.002 N in the rms), well inside the 0.5 N limit.
+HOLD_MAX_TOLERANCE_N = 0.1
 HOLD_RMS_TOLERANCE_N = 0.02
 HOLD_SAMPLES_TOLERANCE = 5
 
@@ -113,12 +111,5 @@ def test_in_process_rehearsal_holds_as_the_udp_one(tmp_path: Path) -> None:
     ],
 )
 def test_in_process_refuses_flags_that_need_processes_or_sockets(args: tuple[str, ...], pattern: str) -> None:
-    proc = subprocess.run(
-        [sys.executable, "-m", "companion.cli", "rehearse", "--in-process", "--out", "/nonexistent/never", *args],
-        capture_output=True,
-        text=True,
-        timeout=60,
-    )
-    lines = proc.stderr.strip().splitlines()
-    assert proc.returncode == 2 and len(lines) == 1 and proc.stdout == "", (proc.returncode, proc.stdout, proc.stderr)
-    assert lines[0] == f"uam rehearse: {pattern}" or lines[0].startswith(f"uam rehearse: {pattern}"), lines[0]
+    line = _rehearsal_helpers().refused_by_subprocess("--in-process", *args)  # exit 2, one line, nothing started
+    assert line.startswith(f"uam rehearse: {pattern}"), line
