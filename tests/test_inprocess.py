@@ -13,7 +13,10 @@ import pytest
 
 from companion.mavlink.link import LinkConfig, MavlinkLink
 from companion.mavlink.transport import InMemoryPair
+from sitl.config import SitlConfig
 from sitl.endpoints import MEMORY_SPEC, Endpoint
+from sitl.inprocess import InProcessSitl
+from sitl.server import ClockConfig
 
 
 def _rehearsal_helpers() -> Any:
@@ -69,6 +72,34 @@ def test_the_link_and_a_sitl_endpoint_speak_mavlink_over_the_pair() -> None:
     assert stats.rx_truncated == 0 and stats.rx_bad_crc == 0 and stats.tx_dropped == 0, stats
     assert got and {m.get_type() for m in got} == {"HEARTBEAT"} and ep.stats.rx_bad == 0
     assert all((m.get_srcSystem(), m.get_srcComponent()) == (1, 191) for m in got)
+
+
+def test_the_in_process_sitl_steps_per_setpoint_and_on_its_guard_without_one() -> None:
+    """Lockstep as `SitlServer.run`: one control period per SET_ATTITUDE_TARGET; without setpoints one period per
+    0.2 s guard for the first second, then paced at the configured speedup."""
+    clock = ClockConfig(lockstep=True, speedup=4.0, control_period_s=0.01, lockstep_guard_s=0.2)
+    pair = InMemoryPair("companion", "sitl")
+    sitl = InProcessSitl(SitlConfig(clock=clock), pair.b)
+
+    async def main() -> tuple[float, float]:
+        sitl.start()
+        async with MavlinkLink(LinkConfig("udpout:127.0.0.1:14550"), pair.a) as link:
+            t0 = sitl.server.sim_time_s
+            for _ in range(50):
+                link.send(link.mav.set_attitude_target_encode(0, 1, 1, 0b00000111, (1.0, 0.0, 0.0, 0.0), 0, 0, 0, 0.5))
+                await asyncio.sleep(0.002)
+            by_setpoints = sitl.server.sim_time_s - t0
+            t1 = sitl.server.sim_time_s
+            await asyncio.sleep(1.5)  # 1 s on the guard (5 periods), then 0.5 s paced at 4x (2 s)
+            return by_setpoints, sitl.server.sim_time_s - t1
+
+    try:
+        by_setpoints, on_guard = asyncio.run(asyncio.wait_for(main(), 30.0))
+    finally:
+        sitl.close()
+    assert by_setpoints == pytest.approx(0.5, abs=0.011)  # 50 setpoints (a guard period may fall in between)
+    assert 1.0 < on_guard < 2.3, on_guard
+    assert sitl.failed is not None and not sitl.failed.done()
 
 
 # hold figures, default mission, seed 1 (force error max / rms / mean, samples): in-process 0.1406 / 0.0481 / -0.0050 N,
