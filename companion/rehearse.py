@@ -27,7 +27,7 @@ import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import yaml
 
@@ -47,6 +47,11 @@ from companion.review.metrics import (
 from companion.yamlfile import parse_yaml, yaml_error_line
 from sitl.loopback import free_udp_port, stop_process
 from sitl.physics.world import WorldScenario
+
+if TYPE_CHECKING:
+    from companion.config import CompanionConfig
+    from companion.mavlink.transport import Transport
+    from sitl.inprocess import InProcessSitl
 
 DESCRIPTION = (
     "Rehearse a contact flight: start `uam sitl` (x680, ArduPilot, 30 deg slope, friction, fan gusts) and the "
@@ -591,12 +596,12 @@ def _fly_in_process(
 
 async def _in_process_flight(
     args: argparse.Namespace,
-    config: Any,
+    config: CompanionConfig,
     text: str,
     out: Path,
     log_path: Path,
-    sitl: Any,
-    transport: Any,
+    sitl: InProcessSitl,
+    transport: Transport,
     watch: FlightWatch | None,
 ) -> tuple[int | None, str | None]:
     from companion.app import CompanionApp
@@ -606,24 +611,26 @@ async def _in_process_flight(
     loop = asyncio.get_running_loop()
     app = CompanionApp(config, text, str(out / "companion.yaml"), log_path, transport=transport)
     sitl.start()
+    failed = sitl.failed
+    assert failed is not None  # made by start()
     flight = asyncio.ensure_future(app.run())
     deadline = loop.time() + args.timeout_s
     seen = 0
     try:
         while True:
-            ended = flight.done() or sitl.failed.done() or loop.time() >= deadline
+            ended = flight.done() or failed.done() or loop.time() >= deadline
             if watch is not None:
                 lines, seen = _new_lines(out / "companion.log", seen)
                 watch(lines)
             if ended:
                 break
-            await asyncio.wait({flight, sitl.failed}, timeout=0.2, return_when=asyncio.FIRST_COMPLETED)
+            await asyncio.wait({flight, failed}, timeout=0.2, return_when=asyncio.FIRST_COMPLETED)
     finally:
         if not flight.done():
             flight.cancel()
             with contextlib.suppress(asyncio.CancelledError):
                 await flight
-    failure = sitl.failed.result() if sitl.failed.done() else None
+    failure = failed.result() if failed.done() else None
     if flight.cancelled():
         return None, failure
     clog = logging.getLogger("companion.fly")
