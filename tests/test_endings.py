@@ -158,9 +158,16 @@ def test_a_ground_stations_signed_land_command_mid_hold_stops_the_setpoints_with
     assert not truncated
     phases = _phases(records)
     names = [p["phase"] for p in phases]
-    assert names[names.index("hold") :] == ["hold", "pilot", "done"], names
+    # the companion learns of the mode change from the autopilot's 1 Hz HEARTBEAT. Until then the autopilot flies
+    # its LAND and may move the tip off the surface; the companion's contact check may see that first (an abort,
+    # whose setpoints the autopilot no longer takes): either way the vehicle is handed over within that second
+    after = names[names.index("hold") :]
+    assert after in (["hold", "pilot", "done"], ["hold", "abort", "pilot", "done"]), names
+    if "abort" in after:
+        abort = next(p for p in phases if p["phase"] == "abort")
+        assert "contact_lost" in abort["why"], abort
     pilot = next(p for p in phases if p["phase"] == "pilot")
-    assert "the autopilot left the attitude mode in hold" in pilot["why"]
+    assert f"the autopilot left the attitude mode in {after[-3]}" in pilot["why"], pilot
     assert phases[-1]["why"] == "landed and disarmed by the autopilot / pilot"
     sps = _setpoints(records)
     handed_t = pilot["t_vehicle_s"]

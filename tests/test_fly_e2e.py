@@ -573,7 +573,10 @@ def test_sigint_mid_hold_aborts_and_exits_within_5_s(tmp_path: Path) -> None:
     hold_t = [p["t_vehicle_s"] for p in _topic(records, MISSION_PHASE) if p["phase"] == "hold"]
     _assert_abort_after_hold(records, "operator", hold_t[0])
     assert "SIGINT" in _topic(records, SAFETY_EVENT)[0]["message"]
-    assert _phases(records)[-1] == "abort"
+    # it stops SIGNAL_EXIT_S of wall time after the signal, somewhere in the abort's own sequence (release and back
+    # off, then the return to land): how far it got depends on the host's speed (lockstep runs faster than real time)
+    after = _after(_phases(records), "hold")
+    assert after[0] == "abort" and set(after) <= {"abort", "return", "land"}, after
     # the force was released and the vehicle backing off when it stopped: the last setpoints are out of contact
     cycles = _topic(records, CONTROL_CYCLE)
     assert cycles[-1]["force_ref_n"] == 0.0
