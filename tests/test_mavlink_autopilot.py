@@ -195,12 +195,15 @@ def test_px4_offboard_needs_streaming_first_then_arm_and_land(tmp_path):
             assert r.result == mavlink.MAV_RESULT_TEMPORARILY_REJECTED
             assert "Switching to Offboard is currently not available" in r.statustexts
             async with driving(link) as d:
+                assert await link.wait_for(lambda m: m.get_type() == "ATTITUDE", 5.0) is not None  # default stream
+                # right after the first setpoints went out (the driver answers each ATTITUDE, so simulated time
+                # runs fast from here: checked later, the stream may already be a second old)
+                with pytest.raises(NotReady):
+                    await px4.enter_attitude_mode(link, tel, d.streamed_s)
                 st = await wait_for_autopilot(link, tel, 10.0)
                 assert st is not None and detect_flavour(st) == "px4"
                 await px4.preflight(link, tel)  # nothing to check
-                assert await link.wait_for(lambda m: m.get_type() == "ATTITUDE", 5.0) is not None  # default stream
-                with pytest.raises(NotReady):
-                    await px4.enter_attitude_mode(link, tel, d.streamed_s)
+                assert d.first_ms is not None
                 assert await until_vehicle_ms(link, d.first_ms + 1200) is not None
                 await px4.enter_attitude_mode(link, tel, d.streamed_s)
                 st = tel.latest(VEHICLE_STATUS).value
