@@ -5,16 +5,20 @@ the environment forbids writing bytecode (PYTHONDONTWRITEBYTECODE, as on some CI
 them compiles the project's sources again (about 0.4 s of CPU each). The suite imports every module of the project
 once, in a process allowed to write bytecode into a pycache prefix of its own in a temporary folder (nothing is
 written into the tree or the venv), and hands that prefix to the processes it starts through PYTHONPYCACHEPREFIX.
-A module that warm-up did not import is compiled by whoever imports it, as before."""
+A module that warm-up did not import is compiled by whoever imports it, as before.
+
+It also holds the one flight several modules read: the default rehearsal over UDP (`default_udp_flight`)."""
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import subprocess
 import sys
 import tempfile
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -41,3 +45,15 @@ def pytest_configure(config: pytest.Config) -> None:
         raise pytest.UsageError(f"importing every project module failed:\n{proc.stderr[-3000:]}")
     os.environ["PYTHONPYCACHEPREFIX"] = str(prefix)
     config.add_cleanup(lambda: shutil.rmtree(prefix, ignore_errors=True))
+
+
+@pytest.fixture(scope="session")
+def default_udp_flight(tmp_path_factory: pytest.TempPathFactory) -> tuple[dict[str, Any], int, Path]:
+    """`uam rehearse --no-gcs --json` on its defaults (lockstep, seed 1) as a process, flown once per test session
+    (per worker: its tests carry `pytest.mark.xdist_group("default-udp-flight")`): (summary, exit status, run
+    folder). The flight's log is `<run folder>/flight.mcap`; tests read it and must not change it."""
+    out = tmp_path_factory.mktemp("default-udp") / "run"
+    cmd = [sys.executable, "-m", "companion.cli", "rehearse", "--out", str(out), "--no-gcs", "--json"]
+    proc = subprocess.run(cmd, capture_output=True, timeout=400, check=False)
+    assert proc.stdout, f"no summary printed; stderr:\n{proc.stderr.decode(errors='replace')[-3000:]}"
+    return json.loads(proc.stdout), proc.returncode, out

@@ -353,13 +353,15 @@ def test_signal_before_the_autopilot_answers_exits_promptly(tmp_path: Path) -> N
 # ---- 6. (fixture) one default rehearsal, used by several tests --------------------------------------------------
 
 
-@pytest.fixture(scope="module")
-def default_flight(tmp_path_factory: pytest.TempPathFactory) -> tuple[dict[str, Any], int, Path]:
-    out = tmp_path_factory.mktemp("default") / "run"
-    summary, code = _rehearse(out)
-    return summary, code, out
+@pytest.fixture
+def default_flight(default_udp_flight: tuple[dict[str, Any], int, Path]) -> tuple[dict[str, Any], int, Path]:
+    return default_udp_flight  # `uam rehearse --no-gcs --json`, flown once for the session (tests/conftest.py)
 
 
+ON_THE_DEFAULT_FLIGHT = pytest.mark.xdist_group("default-udp-flight")  # one worker flies it for all its readers
+
+
+@ON_THE_DEFAULT_FLIGHT
 def test_default_flight_passes(default_flight: tuple[dict[str, Any], int, Path]) -> None:
     summary, code, _ = default_flight
     assert code == 0 and summary["passed"], summary["failures"]
@@ -367,6 +369,7 @@ def test_default_flight_passes(default_flight: tuple[dict[str, Any], int, Path])
     assert [p["phase"] for p in summary["phase_log"]][-1] == "done"
 
 
+@ON_THE_DEFAULT_FLIGHT
 def test_default_flight_arms_with_command_400(default_flight: tuple[dict[str, Any], int, Path]) -> None:
     """The control for the GUID_OPTIONS test: a flight that arms shows COMMAND_LONG 400 in /mavlink/tx."""
     _, _, out = default_flight
@@ -376,6 +379,7 @@ def test_default_flight_arms_with_command_400(default_flight: tuple[dict[str, An
     assert arms and arms[0]["fields"]["param1"] == 1.0
 
 
+@ON_THE_DEFAULT_FLIGHT
 def test_default_flight_takes_off_without_wind_up(default_flight: tuple[dict[str, Any], int, Path]) -> None:
     """Issue 11, finding 3: the climb's reference starts at lift-off, after the autopilot's spool-up (the SITL holds
     the motors at their minimum ~2 s after arming, as ArduPilot does). Before: lift-off at 1.7 m/s against a
@@ -399,6 +403,7 @@ class _JsonDecoderFactory(DecoderFactory):
         return json.loads if message_encoding == "json" else None
 
 
+@ON_THE_DEFAULT_FLIGHT
 def test_mcap_holds_every_topic(default_flight: tuple[dict[str, Any], int, Path]) -> None:
     _, _, out = default_flight
     with open(out / "flight.mcap", "rb") as f:

@@ -37,6 +37,9 @@ from companion.sdnotify import Notifier, socket_address
 from sitl.endpoints import mavlink2
 from sitl.loopback import free_udp_port
 
+# one xdist worker runs this module's tests: the service flight, flown once for the tests of this module
+pytestmark = pytest.mark.xdist_group("service-flight")
+
 PY = sys.executable
 
 

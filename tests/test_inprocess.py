@@ -113,7 +113,10 @@ HOLD_RMS_TOLERANCE_N = 0.02
 HOLD_SAMPLES_TOLERANCE = 5
 
 
-def test_in_process_rehearsal_holds_as_the_udp_one(tmp_path: Path) -> None:
+@pytest.mark.xdist_group("default-udp-flight")  # the worker that flies the session's default UDP rehearsal
+def test_in_process_rehearsal_holds_as_the_udp_one(
+    tmp_path: Path, default_udp_flight: tuple[dict[str, Any], int, Path]
+) -> None:
     h = _rehearsal_helpers()
     code, s = h.rehearse(tmp_path / "memory", "--in-process", "--seed", "1")
     h.assert_flight_met_limits(code, s)
@@ -123,7 +126,7 @@ def test_in_process_rehearsal_holds_as_the_udp_one(tmp_path: Path) -> None:
     # the SITL's and the companion's lines are in their logs, as from the processes
     assert "in-process" in (tmp_path / "memory" / "run" / "sitl.log").read_text()
     assert " phase hold" in (tmp_path / "memory" / "run" / "companion.log").read_text()
-    code_udp, udp = h.rehearse(tmp_path / "udp", "--seed", "1")
+    udp, code_udp, _ = default_udp_flight  # the same mission and seed (1, the default) over UDP
     h.assert_flight_met_limits(code_udp, udp)
     mem_hold, udp_hold = s["phases"]["hold"], udp["phases"]["hold"]
     detail = f"in-process {mem_hold} ({s['wall_time_s']} s), UDP {udp_hold} ({udp['wall_time_s']} s)"

@@ -14,6 +14,9 @@ from companion.paper.figures import FIGURES, write_figures, write_series
 from companion.paper.metrics import run_metrics
 from companion.paper.scenario import Scenario, disturbance_table, run
 
+# one xdist worker runs this module's tests: the study `uam paper --json` runs once for the tests that read it
+pytestmark = pytest.mark.xdist_group("paper-study")
+
 
 @pytest.fixture(scope="module")
 def paper_json():

@@ -25,6 +25,9 @@ from companion.log.topics import CONTROL_CYCLE, TIMING_CYCLE
 from companion.review.limits import LimitsError, check, load_limits
 from companion.review.metrics import frames_lost, percentile, settling_time_s
 
+# one xdist worker runs this module's tests: the `good` and `moved` rehearsals are flown once for all of them
+pytestmark = pytest.mark.xdist_group("review-flights")
+
 ROOT = Path(__file__).resolve().parents[1]
 LIMITS = ROOT / "deploy" / "review-limits.yaml"
 

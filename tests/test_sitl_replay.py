@@ -28,6 +28,9 @@ from sitl.physics.contact import TargetParams
 from sitl.physics.world import WorldScenario
 from sitl.replay import Capture, ReplayResult, TimedMessage, load_capture, replay
 
+# one xdist worker runs this module's tests: the capture replayed once for the tests of this module
+pytestmark = pytest.mark.xdist_group("reference-replay")
+
 # the reference capture ships with the tests (a copy of the real ArduPilot flight; its notes beside it)
 CAPTURE = Path(__file__).resolve().parent / "data" / "reference" / "ardupilot-guided-nogps.tlog"
 ARMING_SETTLE_S = 23.57
