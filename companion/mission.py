@@ -41,6 +41,7 @@ import dataclasses
 import enum
 import math
 
+from companion.control.equilibrium import equilibrium
 from companion.control.flight import FlightReference
 from companion.control.frames import Vec3
 from companion.control.params import param, validate
@@ -213,20 +214,15 @@ class Geometry:
 
     def thrust_axis(self, force_n: float) -> Vec3:
         """Unit direction of the equilibrium thrust m g e3 - f n (SPEC section 3)."""
-        n = self.normal
-        tx, ty, tz = -force_n * n[0], -force_n * n[1], self.weight_n - force_n * n[2]
-        r = math.sqrt(tx * tx + ty * ty + tz * tz)
-        return (tx / r, ty / r, tz / r)
+        return equilibrium(force_n, self.normal, self.weight_n).axis
 
     def pitch(self, force_n: float) -> float:
         """Pitch of the equilibrium pushing `force_n` (positive tilts the thrust towards +x)."""
-        b = self.thrust_axis(force_n)
-        return math.atan2(b[0], b[2])
+        return equilibrium(force_n, self.normal, self.weight_n).pitch_rad
 
     def arm_joint_rad(self, force_n: float) -> float:
         """Joint angle that puts the arm along -n at the equilibrium pitch for `force_n` (SPEC section 3)."""
-        n = self.normal
-        return math.atan2(n[2], -n[0]) - self.pitch(force_n)
+        return equilibrium(force_n, self.normal, self.weight_n).arm_joint_rad
 
     def tip_offset(self, joint_rad: float, pitch_rad: float) -> Vec3:
         """Tip minus centre, mission frame, for a joint angle and a pitch (roll and yaw 0): the tip sits at

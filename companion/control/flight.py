@@ -29,6 +29,7 @@ import dataclasses
 import math
 from typing import Literal
 
+from companion.control.equilibrium import equilibrium, pitch_rate_per_force_rad_n
 from companion.control.frames import Vec3
 from companion.control.loops import VehicleState
 from companion.control.model import RbfParams, SlidingModeGains
@@ -255,8 +256,7 @@ class FlightController:
                 # collective the equilibrium needs: little thrust (a slope pushed from above carries part of the
                 # weight) leaves the motors near their low end, where the autopilot's attitude authority is least,
                 # so the gain is raised by W / |T_plan| (capped at 2).
-                f_plan = max(ref.force_n, 0.0)
-                t_plan = math.hypot(f_plan * n[0], f_plan * n[1], p.weight_n - f_plan * n[2])
+                t_plan = equilibrium(max(ref.force_n, 0.0), n, p.weight_n).thrust_n
                 # The loop's gain from commanded to measured force is force_scale: divided out, it stays the one
                 # the trim was tuned for.
                 gain = p.force_trim_gain_1_s * min(2.0, p.weight_n / max(t_plan, 1e-6)) / force_scale
@@ -292,13 +292,11 @@ class FlightController:
         # The arm follows the pitch of the PLANNED equilibrium (m g e3 - f n), not the commanded pitch: with the
         # tip pinned on the target, every twitch of the joint drags the tip through the stick spring (1 us of
         # servo PWM is ~1.6 mm at the tip), and the commanded pitch carries the loop's sensor noise.
-        plan_x, plan_z = -ref.force_n * n[0], w - ref.force_n * n[2]
-        arm = math.atan2(n[2], -n[0]) - math.atan2(plan_x, plan_z)
-        # d theta_plan / dt = (d theta_plan / d f) f' with theta_plan = atan2(-f n_x, w - f n_z): lets the
-        # autopilot's attitude loop move with the force ramp instead of lagging it (ArduPilot's input shaping
-        # takes SET_ATTITUDE_TARGET's body rates as feed-forward). Body y (FLU) is the pitch axis at yaw 0, roll 0.
-        den = plan_x * plan_x + plan_z * plan_z
-        pitch_rate_ff = -n[0] * w / den * ref.force_rate_n_s if den > 0.0 else 0.0
+        arm = equilibrium(ref.force_n, n, w).arm_joint_rad
+        # d theta_plan / dt = (d theta_plan / d f) f': lets the autopilot's attitude loop move with the force ramp
+        # instead of lagging it (ArduPilot's input shaping takes SET_ATTITUDE_TARGET's body rates as feed-forward).
+        # Body y (FLU) is the pitch axis at yaw 0, roll 0.
+        pitch_rate_ff = pitch_rate_per_force_rad_n(ref.force_n, n, w) * ref.force_rate_n_s
         return FlightOutput(
             thrust_vec_n=(tx, ty, tz),
             thrust_n=thrust,

@@ -25,6 +25,7 @@ import dataclasses
 import math
 from typing import Literal
 
+from companion.control.equilibrium import arm_direction_rad, equilibrium, paper_normal
 from companion.control.frames import Vec3
 from companion.control.model import VehicleParams
 from companion.control.params import param, validate
@@ -135,14 +136,13 @@ class ForcePlanner:
             raise ValueError(f"planner formula = {formula!r}; allowed: 'physical' or 'paper'")
         self.surface, self.profile, self.formula = surface, profile, formula
         self._n = surface.normal
-        nx, ny, nz = self._n
         # The paper's Eq. 6 is the same equilibrium with the normal's vertical part flipped.
-        self._n_eq = (nx, ny, -nz) if formula == "paper" else self._n
+        self._n_eq = paper_normal(self._n) if formula == "paper" else self._n
         self._mg = vehicle.weight_n
         self._l, self._d = vehicle.arm_length_m, vehicle.arm_base_offset_m
         self._p_t = surface.point_m
-        # Arm along -n in the x-z plane: theta + delta = atan2(n_z, -n_x).
-        self._arm_dir = math.atan2(nz, -nx)
+        # Arm along -n in the x-z plane (the surface's own normal, whichever formula forms the force).
+        self._arm_dir = arm_direction_rad(self._n)
         tz_min = self._mg - profile.force_n * self._n_eq[2]
         if tz_min <= 0.0:
             raise ValueError(
@@ -155,11 +155,10 @@ class ForcePlanner:
         f, df, ddf = self.profile.sample(t_s)
         nx, ny, nz = self._n_eq
         # T = m g e3 - f n_eq, T' = -f' n_eq, T'' = -f'' n_eq
-        tx, ty, tz = -f * nx, -f * ny, self._mg - f * nz
+        eq = equilibrium(f, self._n_eq, self._mg)
+        (tx, ty, tz), r, (bx, by, bz) = eq.thrust_vec_n, eq.thrust_n, eq.axis
         dtx, dty, dtz = -df * nx, -df * ny, -df * nz
         ddtx, ddty, ddtz = -ddf * nx, -ddf * ny, -ddf * nz
-        r = math.sqrt(tx * tx + ty * ty + tz * tz)
-        bx, by, bz = tx / r, ty / r, tz / r
         # derivatives of the unit vector b = T / |T|
         dr = bx * dtx + by * dty + bz * dtz
         dbx, dby, dbz = (dtx - bx * dr) / r, (dty - by * dr) / r, (dtz - bz * dr) / r
@@ -170,12 +169,12 @@ class ForcePlanner:
         # theta = atan2(T_x, T_z) and its derivatives
         den = tx * tx + tz * tz
         num = tz * dtx - tx * dtz
-        theta = math.atan2(tx, tz)
+        theta = eq.pitch_rad
         dtheta = num / den
         dnum = tz * ddtx - tx * ddtz
         dden = 2.0 * (tx * dtx + tz * dtz)
         ddtheta = (dnum * den - num * dden) / (den * den)
-        roll_ff = math.asin(max(-1.0, min(1.0, -by)))
+        roll_ff = eq.roll_rad
         d, arm_l = self._d, self._l
         pnx, pny, pnz = self._n
         ptx, pty, ptz = self._p_t
@@ -202,8 +201,7 @@ def desired_pitch(
 ) -> float:
     """Closed form of the planner's pitch for a slope: physical atan2(f sin, m g - f cos), or the
     paper's Eq. 6 atan(f sin / (f cos + m g))."""
-    mg = vehicle.weight_n
-    s, c = math.sin(inclination_rad), math.cos(inclination_rad)
+    normal: Vec3 = (-math.sin(inclination_rad), 0.0, math.cos(inclination_rad))  # ContactSurface.normal
     if formula == "paper":
-        return math.atan2(force_n * s, force_n * c + mg)
-    return math.atan2(force_n * s, mg - force_n * c)
+        normal = paper_normal(normal)
+    return equilibrium(force_n, normal, vehicle.weight_n).pitch_rad
