@@ -45,6 +45,7 @@ from companion.control.equilibrium import equilibrium
 from companion.control.flight import FlightReference
 from companion.control.frames import Vec3
 from companion.control.params import param, validate
+from companion.control.planner import smoothstep5
 
 # a wait's wall-time bound is this many times its vehicle-time bound (a lockstep simulation may run slower than
 # real time; the wall bound exists for when vehicle time stops, not to race it)
@@ -278,16 +279,6 @@ class MissionOutput:
     liftoff_s: float | None = None
 
 
-def _quintic(x: float) -> tuple[float, float, float]:
-    """Smoothstep 10x^3 - 15x^4 + 6x^5 and its first two derivatives (in x), clamped to [0, 1]."""
-    if x <= 0.0:
-        return (0.0, 0.0, 0.0)
-    if x >= 1.0:
-        return (1.0, 0.0, 0.0)
-    x2 = x * x
-    return (x2 * x * (10.0 - 15.0 * x + 6.0 * x2), 30.0 * x2 * (1.0 - x) ** 2, 60.0 * x * (1.0 - 3.0 * x + 2.0 * x2))
-
-
 @dataclasses.dataclass(frozen=True, slots=True)
 class Segment:
     """A straight line from `start_m` to `end_m` with a quintic time law peaking at `peak_speed_m_s`."""
@@ -308,7 +299,7 @@ class Segment:
         return self.t0_s + self.duration_s
 
     def sample(self, t_s: float) -> tuple[Vec3, Vec3, Vec3]:
-        s, ds, dds = _quintic((t_s - self.t0_s) / self.duration_s)
+        s, ds, dds = smoothstep5((t_s - self.t0_s) / self.duration_s)
         d = self.duration_s
         a, b = self.start_m, self.end_m
         delta = (b[0] - a[0], b[1] - a[1], b[2] - a[2])
@@ -518,7 +509,7 @@ class Mission:
         ):
             self._force_ref_n = 0.0
             return self._start_return(inp, f"abort ({self.abort_cause}): returning to land")
-        frac = 1.0 - _quintic(self._elapsed(inp.t_s) / p.abort_release_s)[0]
+        frac = 1.0 - smoothstep5(self._elapsed(inp.t_s) / p.abort_release_s)[0]
         self._force_ref_n = self._force_at_phase_n * frac
         if inp.pos_m is None:
             return self._out(None, self._pose if self._force_ref_n > 0.0 else self._stow, None, msg)
@@ -736,7 +727,7 @@ class Mission:
             return self._out(self._contact(p.preload_n), self._pose, None, None)
 
         if ph == Phase.RAMP:
-            s, ds, _ = _quintic(self._elapsed(t) / p.ramp_s)
+            s, ds, _ = smoothstep5(self._elapsed(t) / p.ramp_s)
             self._force_ref_n = p.preload_n + (p.force_n - p.preload_n) * s
             rate = (p.force_n - p.preload_n) * ds / p.ramp_s
             if self._elapsed(t) >= p.ramp_s:
@@ -753,7 +744,7 @@ class Mission:
             return self._out(self._contact(p.force_n), self._pose, None, None)
 
         if ph == Phase.RELEASE:
-            s, ds, _ = _quintic(self._elapsed(t) / p.release_s)
+            s, ds, _ = smoothstep5(self._elapsed(t) / p.release_s)
             self._force_ref_n = p.force_n - (p.force_n - p.preload_n) * s
             rate = -(p.force_n - p.preload_n) * ds / p.release_s
             if self._elapsed(t) >= p.release_s:

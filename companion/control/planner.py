@@ -73,12 +73,21 @@ class ForceProfile:
         return self.start_s + self.ramp_s + self.hold_s
 
 
-def _quintic(x: float, scale: float, duration_s: float) -> tuple[float, float, float]:
+def smoothstep5(x: float) -> tuple[float, float, float]:
+    """The quintic smoothstep 10x^3 - 15x^4 + 6x^5 and its first two derivatives in x, clamped to [0, 1]: zero slope
+    and curvature at both ends. The force profile's ramps and the mission's segments, releases and joint moves."""
+    if x <= 0.0:
+        return (0.0, 0.0, 0.0)
+    if x >= 1.0:
+        return (1.0, 0.0, 0.0)
     x2 = x * x
-    v = x2 * x * (10.0 - 15.0 * x + 6.0 * x2)
-    dv = 30.0 * x2 * (1.0 - 2.0 * x + x2) / duration_s
-    ddv = 60.0 * x * (1.0 - 3.0 * x + 2.0 * x2) / (duration_s * duration_s)
-    return (scale * v, scale * dv, scale * ddv)
+    return (x2 * x * (10.0 - 15.0 * x + 6.0 * x2), 30.0 * x2 * (1.0 - x) ** 2, 60.0 * x * (1.0 - 3.0 * x + 2.0 * x2))
+
+
+def _quintic(x: float, scale: float, duration_s: float) -> tuple[float, float, float]:
+    """`scale` times the smoothstep over `duration_s`, derivatives in time."""
+    v, dv, ddv = smoothstep5(x)
+    return (scale * v, scale * dv / duration_s, scale * ddv / (duration_s * duration_s))
 
 
 @dataclasses.dataclass(frozen=True, slots=True)
