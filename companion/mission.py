@@ -40,6 +40,7 @@ from __future__ import annotations
 import dataclasses
 import enum
 import math
+from collections.abc import Callable
 
 from companion.control.equilibrium import equilibrium
 from companion.control.flight import FlightReference
@@ -571,208 +572,244 @@ class Mission:
         ):
             self._outside_seen = True  # a later arming / attitude mode is one this companion saw happen
 
-        if ph == Phase.WAIT_LINK:
-            if inp.link_up:
-                self._enter(Phase.PREFLIGHT, t)
-                return self._out(None, self._stow, None, "autopilot heartbeat received")
-            if self._waited(t, p.link_timeout_s):
-                return self._start_abort(inp, f"no autopilot heartbeat within {p.link_timeout_s:g} s")
-            return self._out(None, self._stow, None, self._waiting(t, "the autopilot's HEARTBEAT"))
-
-        if ph == Phase.PREFLIGHT:
-            if inp.preflight_ok and inp.pos_m is not None:
-                self._enter(Phase.ARM, t)
-                return self._out(None, self._stow, None, "preflight checks passed")
-            what = "the preflight checks" if not inp.preflight_ok else "a position (LOCAL_POSITION_NED)"
-            if self._waited(t, p.preflight_timeout_s):
-                return self._start_abort(
-                    inp, f"preflight not done within {p.preflight_timeout_s:g} s (waiting for {what})"
-                )
-            return self._out(None, self._stow, None, self._waiting(t, what))
-
-        if ph == Phase.ARM:
-            ready = inp.armed and inp.attitude_mode and inp.pos_m is not None
-            if p.takeoff and inp.armed and not self._action_sent:
-                # armed before this companion asked for it (restarted in the air?): take nothing over
-                self.abort_cause = "the vehicle was already armed when the companion started"
-                return self._hand_over(inp, "found armed at start")
-            if not p.takeoff and ready and inp.airborne and not self._outside_seen:
-                if self._passive_noted:
-                    return self._out(None, self._stow, None, None)
-                self._passive_noted = True
-                return self._out(
-                    None,
-                    self._stow,
-                    None,
-                    "the vehicle is already armed in the attitude mode: staying passive until a fresh hand-over "
-                    "(the attitude mode left and entered again) or the landing",
-                )
-            if p.takeoff and ready:
-                self._enter(Phase.TAKEOFF, t)
-                assert inp.pos_m is not None
-                self._home_m = inp.pos_m
-                so = self._standoff()
-                self._top_m = (inp.pos_m[0], inp.pos_m[1], so[2] + p.takeoff_height_m)
-                self._lifted, self._segment = False, None
-                return self._out(None, self._stow, None, "armed in attitude mode: taking off")
-            if not p.takeoff and ready and inp.airborne:
-                self._enter(Phase.CALIBRATE, t)
-                assert inp.pos_m is not None
-                self._hold_m = self._home_m = inp.pos_m
-                self._segment = Segment(t, inp.pos_m, inp.pos_m, 0.2)
-                return self._out(self._follow(t), self._stow, None, "engaged by the operator: calibrating")
-            action = None
-            if p.takeoff and not self._action_sent:
-                action, self._action_sent = Action.ARM, True
-            if p.takeoff:
-                if self._waited(t, p.arm_timeout_s):
-                    return self._start_abort(inp, f"not armed in the attitude mode within {p.arm_timeout_s:g} s")
-                return self._out(None, self._stow, action, self._waiting(t, "arming and the attitude mode"))
-            what = "the pilot's hand-over (armed, airborne, in the attitude mode)"
-            return self._out(None, self._stow, None, self._waiting(t, what, HANDOVER_NOTICE_PERIOD_S))
-
-        if ph == Phase.LAND:
-            if not inp.armed:
-                self._enter(Phase.DONE, t)
-                return self._out(None, self._stow, None, "landed and disarmed")
-            if self._waited(t, p.land_timeout_s):
-                self.failure = f"not landed and disarmed within {p.land_timeout_s:g} s"
-                self._enter(Phase.FAILED, t)
-                return self._out(None, self._stow, None, self.failure)
-            return self._out(None, self._stow, None, None)
-
+        if ph in BLIND_PHASES:
+            return BLIND_PHASES[ph](self, inp)
         if inp.pos_m is None:
             if self.abort_cause is not None:  # already aborted, now blind on the way home: the autopilot lands it
                 return self._handover_land(inp, f"no valid position in {ph.value} after the abort")
             return self._start_abort(inp, f"no valid position ({ph.value})")
+        return POSITION_PHASES[ph](self, inp)
 
-        if ph == Phase.TAKEOFF:
-            assert self._home_m is not None and self._top_m is not None
-            if not self._lifted:
-                # the autopilot holds the motors at their minimum for its spool-up (ArduPilot ~2 s after arming):
-                # the climb's reference starts only once the vehicle has left the ground
-                if inp.pos_m[2] - self._home_m[2] >= LIFTOFF_HEIGHT_M:
-                    self._lifted = True
-                    since = self._elapsed(t)
-                    self._move(inp, self._top_m, p.transit_speed_m_s)
-                    return self._out(
-                        self._follow(t), self._stow, None, f"lift-off {since:.1f} s after arming: climbing"
-                    )
-                if self._waited(t, p.liftoff_timeout_s):
-                    self.abort_cause = f"no lift-off within {p.liftoff_timeout_s:g} s"
-                    return self._handover_land(inp, self.abort_cause)
+    # ---- one handler a phase (the tables below the class: BLIND_PHASES, POSITION_PHASES) ----
+
+    def _on_wait_link(self, inp: MissionInputs) -> MissionOutput:
+        p, t = self.params, inp.t_s
+        if inp.link_up:
+            self._enter(Phase.PREFLIGHT, t)
+            return self._out(None, self._stow, None, "autopilot heartbeat received")
+        if self._waited(t, p.link_timeout_s):
+            return self._start_abort(inp, f"no autopilot heartbeat within {p.link_timeout_s:g} s")
+        return self._out(None, self._stow, None, self._waiting(t, "the autopilot's HEARTBEAT"))
+
+    def _on_preflight(self, inp: MissionInputs) -> MissionOutput:
+        p, t = self.params, inp.t_s
+        if inp.preflight_ok and inp.pos_m is not None:
+            self._enter(Phase.ARM, t)
+            return self._out(None, self._stow, None, "preflight checks passed")
+        what = "the preflight checks" if not inp.preflight_ok else "a position (LOCAL_POSITION_NED)"
+        if self._waited(t, p.preflight_timeout_s):
+            return self._start_abort(inp, f"preflight not done within {p.preflight_timeout_s:g} s (waiting for {what})")
+        return self._out(None, self._stow, None, self._waiting(t, what))
+
+    def _on_arm(self, inp: MissionInputs) -> MissionOutput:
+        p, t = self.params, inp.t_s
+        ready = inp.armed and inp.attitude_mode and inp.pos_m is not None
+        if p.takeoff and inp.armed and not self._action_sent:
+            # armed before this companion asked for it (restarted in the air?): take nothing over
+            self.abort_cause = "the vehicle was already armed when the companion started"
+            return self._hand_over(inp, "found armed at start")
+        if not p.takeoff and ready and inp.airborne and not self._outside_seen:
+            if self._passive_noted:
                 return self._out(None, self._stow, None, None)
-            assert self._segment is not None
-            if self._arrived(inp, self._segment.end_m):
-                self._enter(Phase.CALIBRATE, t)
-                return self._out(self._follow(t), self._stow, None, "at take-off height: calibrating hover")
-            if self._overdue(t):
-                return self._start_abort(inp, "take-off height not reached")
-            return self._out(self._follow(t), self._stow, None, None)
+            self._passive_noted = True
+            return self._out(
+                None,
+                self._stow,
+                None,
+                "the vehicle is already armed in the attitude mode: staying passive until a fresh hand-over "
+                "(the attitude mode left and entered again) or the landing",
+            )
+        if p.takeoff and ready:
+            self._enter(Phase.TAKEOFF, t)
+            assert inp.pos_m is not None
+            self._home_m = inp.pos_m
+            so = self._standoff()
+            self._top_m = (inp.pos_m[0], inp.pos_m[1], so[2] + p.takeoff_height_m)
+            self._lifted, self._segment = False, None
+            return self._out(None, self._stow, None, "armed in attitude mode: taking off")
+        if not p.takeoff and ready and inp.airborne:
+            self._enter(Phase.CALIBRATE, t)
+            assert inp.pos_m is not None
+            self._hold_m = self._home_m = inp.pos_m
+            self._segment = Segment(t, inp.pos_m, inp.pos_m, 0.2)
+            return self._out(self._follow(t), self._stow, None, "engaged by the operator: calibrating")
+        action = None
+        if p.takeoff and not self._action_sent:
+            action, self._action_sent = Action.ARM, True
+        if p.takeoff:
+            if self._waited(t, p.arm_timeout_s):
+                return self._start_abort(inp, f"not armed in the attitude mode within {p.arm_timeout_s:g} s")
+            return self._out(None, self._stow, action, self._waiting(t, "arming and the attitude mode"))
+        what = "the pilot's hand-over (armed, airborne, in the attitude mode)"
+        return self._out(None, self._stow, None, self._waiting(t, what, HANDOVER_NOTICE_PERIOD_S))
 
-        if ph == Phase.CALIBRATE:
-            if inp.hover_calibrated:
-                self._enter(Phase.GOTO_STANDOFF, t)
-                self._move(inp, self._standoff(), p.transit_speed_m_s)
-                return self._out(self._follow(t), self._pose, None, "hover calibrated: to the standoff point")
-            if self._waited(t, p.calibrate_timeout_s):
-                return self._start_abort(inp, f"hover calibration not done within {p.calibrate_timeout_s:g} s")
-            return self._out(self._follow(t), self._stow, None, None)
+    def _on_land(self, inp: MissionInputs) -> MissionOutput:
+        p, t = self.params, inp.t_s
+        if not inp.armed:
+            self._enter(Phase.DONE, t)
+            return self._out(None, self._stow, None, "landed and disarmed")
+        if self._waited(t, p.land_timeout_s):
+            self.failure = f"not landed and disarmed within {p.land_timeout_s:g} s"
+            self._enter(Phase.FAILED, t)
+            return self._out(None, self._stow, None, self.failure)
+        return self._out(None, self._stow, None, None)
 
-        if ph == Phase.GOTO_STANDOFF:
-            if self._arrived(inp, self._standoff()):
-                self._enter(Phase.APPROACH, t)
-                n, o = self.geometry.normal, p.standoff_m + p.approach_overshoot_m
-                so = self._standoff()
-                self._move(inp, (so[0] - o * n[0], so[1] - o * n[1], so[2] - o * n[2]), p.approach_speed_m_s)
-                return self._out(self._follow(t), self._pose, None, "at standoff: approaching along -n")
-            if self._overdue(t):
-                return self._start_abort(inp, "standoff point not reached")
-            return self._out(self._follow(t), self._pose, None, None)
+    def _on_takeoff(self, inp: MissionInputs) -> MissionOutput:
+        p, t = self.params, inp.t_s
+        assert self._home_m is not None and self._top_m is not None
+        if not self._lifted:
+            # the autopilot holds the motors at their minimum for its spool-up (ArduPilot ~2 s after arming):
+            # the climb's reference starts only once the vehicle has left the ground
+            if inp.pos_m[2] - self._home_m[2] >= LIFTOFF_HEIGHT_M:
+                self._lifted = True
+                since = self._elapsed(t)
+                self._move(inp, self._top_m, p.transit_speed_m_s)
+                return self._out(self._follow(t), self._stow, None, f"lift-off {since:.1f} s after arming: climbing")
+            if self._waited(t, p.liftoff_timeout_s):
+                self.abort_cause = f"no lift-off within {p.liftoff_timeout_s:g} s"
+                return self._handover_land(inp, self.abort_cause)
+            return self._out(None, self._stow, None, None)
+        assert self._segment is not None
+        if self._arrived(inp, self._segment.end_m):
+            self._enter(Phase.CALIBRATE, t)
+            return self._out(self._follow(t), self._stow, None, "at take-off height: calibrating hover")
+        if self._overdue(t):
+            return self._start_abort(inp, "take-off height not reached")
+        return self._out(self._follow(t), self._stow, None, None)
 
-        if ph == Phase.APPROACH:
-            f = inp.force_n
-            # contact needs the force and the geometry to agree: a force reading with the tip still far from the
-            # configured surface is a bias (a sagging battery the autopilot compensates, a gust), not the target
-            gap = None if f is None else self.tip_gap_m(inp.pos_m, f)
-            notice = None
-            if f is not None and f >= p.contact_force_n and gap is not None and gap > p.contact_window_m:
-                self._contact_since_s = None
-                if not self._far_force_noted:
-                    self._far_force_noted = True
-                    notice = (
-                        f"force {f:.2f} N read with the tip {gap:.3f} m from the configured surface (window "
-                        f"{p.contact_window_m:g} m): not taken as contact"
-                    )
-            elif f is not None and f >= p.contact_force_n:
-                if self._contact_since_s is None:
-                    self._contact_since_s = t
-                if t - self._contact_since_s >= p.contact_confirm_s:
-                    self._enter(Phase.CONTACT, t)
-                    self._tip_m = self.geometry.tip_for_centre(inp.pos_m, self._pose, f)
-                    self._force_ref_n = p.preload_n
-                    return self._out(self._contact(p.preload_n), self._pose, None, f"contact detected at {f:.2f} N")
-            else:
-                self._contact_since_s = None
-            assert self._segment is not None
-            if t > self._segment.end_s + 1.0:
-                return self._start_abort(inp, "no contact by the end of the approach: is the target where configured?")
-            return self._out(self._follow(t), self._pose, None, notice)
+    def _on_calibrate(self, inp: MissionInputs) -> MissionOutput:
+        p, t = self.params, inp.t_s
+        if inp.hover_calibrated:
+            self._enter(Phase.GOTO_STANDOFF, t)
+            self._move(inp, self._standoff(), p.transit_speed_m_s)
+            return self._out(self._follow(t), self._pose, None, "hover calibrated: to the standoff point")
+        if self._waited(t, p.calibrate_timeout_s):
+            return self._start_abort(inp, f"hover calibration not done within {p.calibrate_timeout_s:g} s")
+        return self._out(self._follow(t), self._stow, None, None)
 
-        if ph == Phase.CONTACT:
-            self._force_ref_n = p.preload_n
-            if self._elapsed(t) >= p.contact_settle_s:
-                self._enter(Phase.RAMP, t)
-                return self._out(self._contact(p.preload_n), self._pose, None, "preload settled: ramping")
-            return self._out(self._contact(p.preload_n), self._pose, None, None)
+    def _on_goto_standoff(self, inp: MissionInputs) -> MissionOutput:
+        p, t = self.params, inp.t_s
+        if self._arrived(inp, self._standoff()):
+            self._enter(Phase.APPROACH, t)
+            n, o = self.geometry.normal, p.standoff_m + p.approach_overshoot_m
+            so = self._standoff()
+            self._move(inp, (so[0] - o * n[0], so[1] - o * n[1], so[2] - o * n[2]), p.approach_speed_m_s)
+            return self._out(self._follow(t), self._pose, None, "at standoff: approaching along -n")
+        if self._overdue(t):
+            return self._start_abort(inp, "standoff point not reached")
+        return self._out(self._follow(t), self._pose, None, None)
 
-        if ph == Phase.RAMP:
-            s, ds, _ = smoothstep5(self._elapsed(t) / p.ramp_s)
-            self._force_ref_n = p.preload_n + (p.force_n - p.preload_n) * s
-            rate = (p.force_n - p.preload_n) * ds / p.ramp_s
-            if self._elapsed(t) >= p.ramp_s:
-                self._enter(Phase.HOLD, t)
-                self._force_ref_n = p.force_n
-                return self._out(self._contact(p.force_n), self._pose, None, f"holding {p.force_n:g} N")
-            return self._out(self._contact(self._force_ref_n, rate), self._pose, None, None)
+    def _on_approach(self, inp: MissionInputs) -> MissionOutput:
+        p, t = self.params, inp.t_s
+        f = inp.force_n
+        # contact needs the force and the geometry to agree: a force reading with the tip still far from the
+        # configured surface is a bias (a sagging battery the autopilot compensates, a gust), not the target
+        gap = None if f is None else self.tip_gap_m(inp.pos_m, f)
+        notice = None
+        if f is not None and f >= p.contact_force_n and gap is not None and gap > p.contact_window_m:
+            self._contact_since_s = None
+            if not self._far_force_noted:
+                self._far_force_noted = True
+                notice = (
+                    f"force {f:.2f} N read with the tip {gap:.3f} m from the configured surface (window "
+                    f"{p.contact_window_m:g} m): not taken as contact"
+                )
+        elif f is not None and f >= p.contact_force_n:
+            if self._contact_since_s is None:
+                self._contact_since_s = t
+            if t - self._contact_since_s >= p.contact_confirm_s:
+                self._enter(Phase.CONTACT, t)
+                self._tip_m = self.geometry.tip_for_centre(inp.pos_m, self._pose, f)
+                self._force_ref_n = p.preload_n
+                return self._out(self._contact(p.preload_n), self._pose, None, f"contact detected at {f:.2f} N")
+        else:
+            self._contact_since_s = None
+        assert self._segment is not None
+        if t > self._segment.end_s + 1.0:
+            return self._start_abort(inp, "no contact by the end of the approach: is the target where configured?")
+        return self._out(self._follow(t), self._pose, None, notice)
 
-        if ph == Phase.HOLD:
+    def _steady(self, inp: MissionInputs, force_n: float, duration_s: float, then: Phase, why: str) -> MissionOutput:
+        """Press a steady `force_n` for `duration_s` of the phase, then enter `then` saying `why`."""
+        self._force_ref_n = force_n
+        if self._elapsed(inp.t_s) >= duration_s:
+            self._enter(then, inp.t_s)
+            return self._out(self._contact(force_n), self._pose, None, why)
+        return self._out(self._contact(force_n), self._pose, None, None)
+
+    def _on_contact(self, inp: MissionInputs) -> MissionOutput:
+        p = self.params
+        return self._steady(inp, p.preload_n, p.contact_settle_s, Phase.RAMP, "preload settled: ramping")
+
+    def _on_ramp(self, inp: MissionInputs) -> MissionOutput:
+        p, t = self.params, inp.t_s
+        s, ds, _ = smoothstep5(self._elapsed(t) / p.ramp_s)
+        self._force_ref_n = p.preload_n + (p.force_n - p.preload_n) * s
+        rate = (p.force_n - p.preload_n) * ds / p.ramp_s
+        if self._elapsed(t) >= p.ramp_s:
+            self._enter(Phase.HOLD, t)
             self._force_ref_n = p.force_n
-            if self._elapsed(t) >= p.hold_s:
-                self._enter(Phase.RELEASE, t)
-                return self._out(self._contact(p.force_n), self._pose, None, "hold done: releasing")
-            return self._out(self._contact(p.force_n), self._pose, None, None)
+            return self._out(self._contact(p.force_n), self._pose, None, f"holding {p.force_n:g} N")
+        return self._out(self._contact(self._force_ref_n, rate), self._pose, None, None)
 
-        if ph == Phase.RELEASE:
-            s, ds, _ = smoothstep5(self._elapsed(t) / p.release_s)
-            self._force_ref_n = p.force_n - (p.force_n - p.preload_n) * s
-            rate = -(p.force_n - p.preload_n) * ds / p.release_s
-            if self._elapsed(t) >= p.release_s:
-                self._enter(Phase.RETRACT, t)
-                self._force_ref_n = 0.0
-                self._move(inp, self._standoff(), p.approach_speed_m_s * 2.0)
-                return self._out(self._follow(t), self._pose, None, "released: retracting to standoff")
-            return self._out(self._contact(self._force_ref_n, rate), self._pose, None, None)
+    def _on_hold(self, inp: MissionInputs) -> MissionOutput:
+        p = self.params
+        return self._steady(inp, p.force_n, p.hold_s, Phase.RELEASE, "hold done: releasing")
 
-        if ph == Phase.RETRACT:
-            if self._arrived(inp, self._standoff()):
-                self._enter(Phase.HOVER, t)
-                return self._out(self._follow(t), self._stow, None, "at standoff")
-            if self._overdue(t):
-                return self._start_abort(inp, "standoff point not reached after release")
-            return self._out(self._follow(t), self._pose, None, None)
+    def _on_release(self, inp: MissionInputs) -> MissionOutput:
+        p, t = self.params, inp.t_s
+        s, ds, _ = smoothstep5(self._elapsed(t) / p.release_s)
+        self._force_ref_n = p.force_n - (p.force_n - p.preload_n) * s
+        rate = -(p.force_n - p.preload_n) * ds / p.release_s
+        if self._elapsed(t) >= p.release_s:
+            self._enter(Phase.RETRACT, t)
+            self._force_ref_n = 0.0
+            self._move(inp, self._standoff(), p.approach_speed_m_s * 2.0)
+            return self._out(self._follow(t), self._pose, None, "released: retracting to standoff")
+        return self._out(self._contact(self._force_ref_n, rate), self._pose, None, None)
 
-        if ph == Phase.HOVER:
-            self.completed = True
-            if p.land_after and self._elapsed(t) >= p.hover_after_s:
-                return self._start_return(inp, "returning to land")
-            return self._out(self._follow(t), self._stow, None, None)
+    def _on_retract(self, inp: MissionInputs) -> MissionOutput:
+        t = inp.t_s
+        if self._arrived(inp, self._standoff()):
+            self._enter(Phase.HOVER, t)
+            return self._out(self._follow(t), self._stow, None, "at standoff")
+        if self._overdue(t):
+            return self._start_abort(inp, "standoff point not reached after release")
+        return self._out(self._follow(t), self._pose, None, None)
 
-        if ph == Phase.RETURN:
-            assert self._segment is not None
-            if self._arrived(inp, self._segment.end_m) or self._overdue(t):
-                self._enter(Phase.LAND, t)
-                return self._out(None, self._stow, Action.LAND, "above the take-off point: landing")
-            return self._out(self._follow(t), self._stow, None, None)
+    def _on_hover(self, inp: MissionInputs) -> MissionOutput:
+        p, t = self.params, inp.t_s
+        self.completed = True
+        if p.land_after and self._elapsed(t) >= p.hover_after_s:
+            return self._start_return(inp, "returning to land")
+        return self._out(self._follow(t), self._stow, None, None)
 
-        raise AssertionError(f"unhandled phase {ph}")  # every Phase is handled above
+    def _on_return(self, inp: MissionInputs) -> MissionOutput:
+        t = inp.t_s
+        assert self._segment is not None
+        if self._arrived(inp, self._segment.end_m) or self._overdue(t):
+            self._enter(Phase.LAND, t)
+            return self._out(None, self._stow, Action.LAND, "above the take-off point: landing")
+        return self._out(self._follow(t), self._stow, None, None)
+
+
+# Phase -> its handler. A blind phase runs without a position; the others only once one is valid (Mission.step).
+BLIND_PHASES: dict[Phase, Callable[[Mission, MissionInputs], MissionOutput]] = {
+    Phase.WAIT_LINK: Mission._on_wait_link,
+    Phase.PREFLIGHT: Mission._on_preflight,
+    Phase.ARM: Mission._on_arm,
+    Phase.LAND: Mission._on_land,
+}
+POSITION_PHASES: dict[Phase, Callable[[Mission, MissionInputs], MissionOutput]] = {
+    Phase.TAKEOFF: Mission._on_takeoff,
+    Phase.CALIBRATE: Mission._on_calibrate,
+    Phase.GOTO_STANDOFF: Mission._on_goto_standoff,
+    Phase.APPROACH: Mission._on_approach,
+    Phase.CONTACT: Mission._on_contact,
+    Phase.RAMP: Mission._on_ramp,
+    Phase.HOLD: Mission._on_hold,
+    Phase.RELEASE: Mission._on_release,
+    Phase.RETRACT: Mission._on_retract,
+    Phase.HOVER: Mission._on_hover,
+    Phase.RETURN: Mission._on_return,
+}

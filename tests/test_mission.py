@@ -7,7 +7,10 @@ import math
 import pytest
 
 from companion.mission import (
+    BLIND_PHASES,
     CONTACT_PHASES,
+    END_PHASES,
+    POSITION_PHASES,
     Action,
     Geometry,
     Mission,
@@ -860,3 +863,11 @@ def test_no_lift_off_hands_over_to_the_autopilots_land():
             break
     assert out.phase == Phase.LAND and out.action == Action.LAND
     assert v.mission.abort_cause == "no lift-off within 3 s"
+
+
+def test_every_phase_has_exactly_one_handler():
+    """Mission.step's table: each phase is an end, handled by step itself (pilot, abort), or has one handler."""
+    by_step = {Phase.PILOT, Phase.ABORT}
+    for phase in Phase:
+        homes = [phase in END_PHASES, phase in by_step, phase in BLIND_PHASES, phase in POSITION_PHASES]
+        assert sum(homes) == 1, (phase, homes)
