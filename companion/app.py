@@ -54,7 +54,7 @@ from companion.config import CompanionConfig
 from companion.control import frames
 from companion.control.flight import FlightController, FlightOutput, FlightReference
 from companion.control.force_estimate import contact_force_from_thrust, thrust_vector
-from companion.control.loops import VehicleState
+from companion.control.state import VehicleState
 from companion.control.thrust_model import HoverCalibration, HoverCalibrationRefused, HoverCalibrator, ThrustModel
 from companion.log import retention
 from companion.log.topics import (

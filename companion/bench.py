@@ -97,10 +97,10 @@ def _reference_us() -> float:
 
 
 def bench_control(steps: int, method: str = "rbfnn", warmup: int = 2000, bar: Progress | None = None) -> dict[str, Any]:
-    from companion.control.controller import ContactForceController, ControllerConfig
-    from companion.control.loops import VehicleState
     from companion.control.model import VehicleParams
     from companion.control.planner import ContactSurface, ForcePlanner, ForceProfile
+    from companion.control.state import VehicleState
+    from companion.paper.controller import ContactForceController, ControllerConfig
 
     vehicle = VehicleParams()
     planner = ForcePlanner(vehicle, ContactSurface(), ForceProfile())

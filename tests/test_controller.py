@@ -6,15 +6,15 @@ import sys
 
 import pytest
 
-from companion.control.controller import (
+from companion.control.model import RbfParams, VehicleParams
+from companion.control.planner import ContactSurface, ForcePlanner, ForceProfile
+from companion.control.state import VehicleState
+from companion.paper.controller import (
     ContactForceController,
     ControllerConfig,
     InvalidStateError,
     contact_torque_body,
 )
-from companion.control.loops import VehicleState
-from companion.control.model import RbfParams, VehicleParams
-from companion.control.planner import ContactSurface, ForcePlanner, ForceProfile
 from companion.paper.plant import PaperPlant, PlaneContact, PlantInputs
 
 DEG = math.pi / 180.0
@@ -138,7 +138,8 @@ def test_closed_loop_altitude_converges(method):
 
 def test_control_core_imports_no_io():
     code = (
-        "import sys, companion.control.controller, companion.control.force_estimate, companion.control.frames;"
+        "import sys, companion.control.flight, companion.control.force_estimate, companion.control.frames,"
+        " companion.control.equilibrium, companion.control.planner, companion.paper.controller;"
         "bad = [m for m in ('asyncio', 'pymavlink', 'mcap', 'socket', 'yaml', 'numpy') if m in sys.modules];"
         "print(','.join(bad))"
     )

@@ -11,7 +11,7 @@ from companion.control.flight import (
     FlightControlParams,
     FlightReference,
 )
-from companion.control.loops import VehicleState
+from companion.control.state import VehicleState
 from companion.mission import Geometry
 
 P = FlightControlParams()

@@ -4,10 +4,10 @@ import math
 
 import pytest
 
-from companion.control.controller import ControllerConfig
 from companion.control.model import RbfParams, SlidingModeGains, VehicleParams
 from companion.control.params import from_mapping
 from companion.control.planner import ContactSurface, ForceProfile
+from companion.paper.controller import ControllerConfig
 
 
 @pytest.mark.parametrize("name", ["alpha1", "beta1", "alpha2", "beta2", "singular_band"])

@@ -31,10 +31,10 @@ from typing import Literal
 
 from companion.control.equilibrium import equilibrium, pitch_rate_per_force_rad_n
 from companion.control.frames import Vec3
-from companion.control.loops import VehicleState
 from companion.control.model import RbfParams, SlidingModeGains
 from companion.control.params import param, validate
 from companion.control.sliding_mode import ChannelOutput, SlidingModeChannel
+from companion.control.state import VehicleState
 
 FlightMethod = Literal["rbfnn", "ngftsmc"]
 FLIGHT_METHODS: tuple[FlightMethod, ...] = ("rbfnn", "ngftsmc")

@@ -10,8 +10,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from companion.control.controller import CONTROLLER_METHODS, LATERAL_MODES
 from companion.extras import missing
+from companion.paper.controller import CONTROLLER_METHODS, LATERAL_MODES
 from companion.paper.metrics import claims, torque_ratios
 from companion.paper.scenario import BOUND_LIMITS, MAX_PLANT_STEP_S, Scenario
 from companion.paper.study import SWEEP_PERIODS_S, Task, comparison_tasks, default_jobs, run_tasks

@@ -16,16 +16,16 @@ from typing import Literal
 
 import numpy as np
 
-from companion.control.controller import (
+from companion.control.force_estimate import contact_force_from_pitch
+from companion.control.model import RbfParams, VehicleParams
+from companion.control.planner import ContactSurface, ForcePlanner, ForceProfile, PlannerFormula
+from companion.control.state import VehicleState
+from companion.paper.controller import (
     ContactForceController,
     ControllerConfig,
     ControllerMethod,
     LateralMode,
 )
-from companion.control.force_estimate import contact_force_from_pitch
-from companion.control.loops import VehicleState
-from companion.control.model import RbfParams, VehicleParams
-from companion.control.planner import ContactSurface, ForcePlanner, ForceProfile, PlannerFormula
 from companion.paper.plant import PaperPlant, PlaneContact, PlantInputs
 
 ScenarioName = Literal["paper", "physical"]

@@ -10,7 +10,7 @@ from collections.abc import Sequence
 from concurrent.futures import ProcessPoolExecutor
 from typing import Any
 
-from companion.control.controller import CONTROLLER_METHODS, ControllerMethod
+from companion.paper.controller import CONTROLLER_METHODS, ControllerMethod
 from companion.paper.metrics import run_metrics
 from companion.paper.scenario import RunResult, Scenario, run
 from companion.progress import Progress

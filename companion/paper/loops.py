@@ -24,23 +24,9 @@ import math
 from companion.control.frames import Vec3, wrap_pi
 from companion.control.model import RbfParams, SlidingModeGains, VehicleParams
 from companion.control.sliding_mode import ChannelOutput, SlidingModeChannel
+from companion.control.state import VehicleState
 
 _ZERO3: Vec3 = (0.0, 0.0, 0.0)
-
-
-@dataclasses.dataclass(frozen=True, slots=True)
-class VehicleState:
-    """Vehicle state in the mission frame (SPEC section 1)."""
-
-    pos_m: Vec3
-    vel_m_s: Vec3
-    euler_rad: Vec3  # (phi, theta, psi), ZYX; positive theta tilts thrust towards +x
-    euler_rate_rad_s: Vec3
-
-    def is_finite(self) -> bool:
-        return all(
-            math.isfinite(v) for vec in (self.pos_m, self.vel_m_s, self.euler_rad, self.euler_rate_rad_s) for v in vec
-        )
 
 
 @dataclasses.dataclass(frozen=True, slots=True)

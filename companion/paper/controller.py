@@ -12,15 +12,6 @@ import math
 from typing import Literal
 
 from companion.control.frames import Vec3, rotation_from_euler
-from companion.control.loops import (
-    AttitudeLoop,
-    AttitudeOutput,
-    AttitudeReference,
-    PositionLoop,
-    PositionOutput,
-    PositionReference,
-    VehicleState,
-)
 from companion.control.model import (
     PAPER_ATTITUDE_GAINS,
     PAPER_POSITION_GAINS,
@@ -29,6 +20,15 @@ from companion.control.model import (
     VehicleParams,
 )
 from companion.control.planner import ForcePlanner, PlannerSetpoint
+from companion.control.state import VehicleState
+from companion.paper.loops import (
+    AttitudeLoop,
+    AttitudeOutput,
+    AttitudeReference,
+    PositionLoop,
+    PositionOutput,
+    PositionReference,
+)
 
 ControllerMethod = Literal["rbfnn", "ngftsmc"]
 CONTROLLER_METHODS: tuple[ControllerMethod, ...] = ("rbfnn", "ngftsmc")
