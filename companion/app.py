@@ -70,6 +70,7 @@ from companion.log.topics import (
     LogLevel,
 )
 from companion.log.writer import FlightLog, config_metadata
+from companion.mavlink import messages as msgs
 from companion.mavlink import telemetry as tm
 from companion.mavlink.autopilot import (
     AutopilotError,
@@ -80,6 +81,15 @@ from companion.mavlink.autopilot import (
     wait_for_autopilot,
 )
 from companion.mavlink.link import Frame, MavlinkLink, open_link
+from companion.mavlink.messages import (
+    MAV_CMD_DO_PAUSE_CONTINUE,
+    MAV_CMD_USER_1,
+    MAV_SEVERITY_CRITICAL,
+    MAV_SEVERITY_ERROR,
+    MAV_SEVERITY_INFO,
+    MAV_SEVERITY_NOTICE,
+    MAV_SEVERITY_WARNING,
+)
 from companion.mavlink.transport import Transport
 from companion.mission import (
     CONTACT_PHASES,
@@ -97,14 +107,10 @@ from companion.servo import ArmServo, ServoBackend, make_backend
 
 log = logging.getLogger(__name__)
 
-MAV_CMD_DO_SET_SERVO = 183
-MAV_CMD_DO_PAUSE_CONTINUE = 193
-MAV_CMD_USER_1 = 31010
 MSG_ATTITUDE, MSG_LOCAL_POSITION_NED, MSG_SYS_STATUS, MSG_SERVO_OUTPUT_RAW = 30, 32, 1, 36
 MSG_EXTENDED_SYS_STATE = 245
 MSG_SYSTEM_TIME = 2
 MAV_LANDED_STATE_IN_AIR = 2
-MAV_RESULT_ACCEPTED = 0
 TRACKED_PHASES = frozenset(
     {Phase.TAKEOFF, Phase.APPROACH, Phase.CONTACT, Phase.RAMP, Phase.HOLD, Phase.RELEASE, Phase.RETRACT, Phase.HOVER}
 )
@@ -122,10 +128,7 @@ SCENE_EVERY_CYCLES = 5  # the Foxglove scene (/scene) at a fifth of the loop rat
 SIGNAL_EXIT_S = 4.0  # wall time from the first SIGINT / SIGTERM in flight to the exit (the issue's bound: 5 s)
 WAIT_LINK_NOTICE_S = 60.0  # waiting for the flight controller's first HEARTBEAT: one log line a minute
 FEEDBACK_PERIOD_S = 0.5  # NAMED_VALUE_FLOAT FCMD / FEST to the ground station: 2 Hz of vehicle time
-STATUSTEXT_CHARS = 50  # MAVLink's STATUSTEXT.text
-STATUSTEXT_MAX_CHUNKS = 4  # a longer text is cut (with "...") rather than flood a telemetry radio
 # MAV_SEVERITY by the phase entered: an abort is critical, a refusal or a lost link an error, a hand-over a warning
-MAV_SEVERITY_CRITICAL, MAV_SEVERITY_ERROR, MAV_SEVERITY_WARNING, MAV_SEVERITY_NOTICE, MAV_SEVERITY_INFO = 2, 3, 4, 5, 6
 PHASE_SEVERITY = {
     Phase.ABORT: MAV_SEVERITY_CRITICAL,
     Phase.FAILED: MAV_SEVERITY_ERROR,
@@ -133,25 +136,6 @@ PHASE_SEVERITY = {
     Phase.PILOT: MAV_SEVERITY_WARNING,
     Phase.DONE: MAV_SEVERITY_NOTICE,
 }
-
-
-def statustext_chunks(text: str) -> list[bytes]:
-    """`text` as STATUSTEXT texts: ASCII, at most STATUSTEXT_CHARS each, split between words where one is near the
-    end, at most STATUSTEXT_MAX_CHUNKS (the last then ends in "...")."""
-    data = " ".join(text.split()).encode("ascii", "replace")
-    n, chunks = STATUSTEXT_CHARS, []
-    while data and len(chunks) < STATUSTEXT_MAX_CHUNKS:
-        if len(data) <= n:
-            chunks.append(data)
-            break
-        if len(chunks) == STATUSTEXT_MAX_CHUNKS - 1:
-            chunks.append(data[: n - 3] + b"...")
-            break
-        cut = data.rfind(b" ", n // 2, n + 1)
-        cut = n if cut < 0 else cut
-        chunks.append(data[:cut])
-        data = data[cut:].lstrip()
-    return chunks
 
 
 @dataclasses.dataclass
@@ -200,9 +184,7 @@ class CompanionApp:
         self.supervisor = SafetySupervisor(c.safety)
         self.servo = ArmServo(c.servo)
         # vehicle telemetry from the configured flight controller only (the link drops unsigned frames with a key)
-        self.telemetry = tm.Telemetry(
-            tm.TelemetrySources.for_link(c.link, load_cell_component=c.load_cell.component, ground_truth_component=25)
-        )
+        self.telemetry = tm.Telemetry(tm.TelemetrySources.for_link(c.link, load_cell_component=c.load_cell.component))
         self._fc = (c.link.autopilot_system, c.link.autopilot_component)
         self.stats = CycleStats()
         self.flavour: str | None = None
@@ -362,12 +344,8 @@ class CompanionApp:
                 f"operator: MAVLink command {msg.command} from {msg.get_srcSystem()}/{msg.get_srcComponent()}"
             )
         if self._link is not None:
-            result = MAV_RESULT_ACCEPTED if abort else 3  # 3 = UNSUPPORTED
-            self._link.send(
-                self._link.mav.command_ack_encode(
-                    msg.command, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent()
-                )
-            )
+            mav = self._link.mav
+            self._link.send(msgs.command_ack(mav, msg.command, abort, msg.get_srcSystem(), msg.get_srcComponent()))
 
     # ---- autopilot procedures ------------------------------------------------------------------------------
 
@@ -1050,11 +1028,7 @@ class CompanionApp:
             link = self._link
             if link is None:
                 return
-            link.send(
-                link.mav.command_long_encode(
-                    *self._fc, MAV_CMD_DO_SET_SERVO, 0, float(servo), float(pwm), 0, 0, 0, 0, 0
-                )
-            )
+            link.send(msgs.do_set_servo(link.mav, self._fc, servo, pwm))
 
         return make_backend(self.config.servo, send_command)
 
@@ -1100,13 +1074,12 @@ class CompanionApp:
         link = self._link
         if link is None:
             return
-        chunks = statustext_chunks(text)
         msg_id = 0
-        if len(chunks) > 1:
+        if len(msgs.statustext_chunks(text)) > 1:
             self._statustext_id = self._statustext_id % 65535 + 1
             msg_id = self._statustext_id
-        for seq, chunk in enumerate(chunks):
-            link.send(link.mav.statustext_encode(severity, chunk, msg_id, seq))
+        for m in msgs.statustexts(link.mav, severity, text, msg_id):
+            link.send(m)
 
     def _force_feedback(self, t_s: float, force_cmd_n: float, force_n: float | None) -> None:
         """NAMED_VALUE_FLOAT FCMD (commanded) and FEST (estimated, when there is one), N, every FEEDBACK_PERIOD_S of
@@ -1116,9 +1089,8 @@ class CompanionApp:
             return
         self._next_feedback_t = t_s + FEEDBACK_PERIOD_S  # also after vehicle time jumped back (a reboot)
         boot_ms = int(t_s * 1000.0) & 0xFFFFFFFF
-        link.send(link.mav.named_value_float_encode(boot_ms, b"FCMD", float(force_cmd_n)))
-        if force_n is not None and math.isfinite(force_n):
-            link.send(link.mav.named_value_float_encode(boot_ms, b"FEST", float(force_n)))
+        for m in msgs.force_feedback(link.mav, boot_ms, force_cmd_n, force_n):
+            link.send(m)
 
     def _event(self, level: LogLevel, message: str) -> None:
         log.log(

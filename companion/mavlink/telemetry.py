@@ -40,6 +40,7 @@ KINDS = (ATTITUDE, ATTITUDE_QUATERNION, LOCAL_POSITION, SERVO_OUTPUT, VEHICLE_ST
 MAV_MODE_FLAG_SAFETY_ARMED = 128
 _SERVO_TIME_WRAP_S = 2.0**32 * 1e-6  # SERVO_OUTPUT_RAW.time_usec is uint32: wraps every 71.6 min
 STATUSTEXT_HISTORY = 200
+GROUND_TRUTH_COMPONENT = 25  # MAV_COMP_ID_USER1: the SITL's truth rig (sitl/autopilot/truth.py)
 
 
 @dataclasses.dataclass(frozen=True, slots=True)
@@ -147,7 +148,7 @@ class TelemetrySources:
     vehicle_system: int = 1
     autopilot_component: int = 1
     load_cell_component: int = 158
-    ground_truth_component: int = 25
+    ground_truth_component: int = GROUND_TRUTH_COMPONENT
 
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
@@ -157,7 +158,7 @@ class TelemetrySources:
 
     @classmethod
     def for_link(
-        cls, link: LinkConfig, load_cell_component: int = 158, ground_truth_component: int = 25
+        cls, link: LinkConfig, load_cell_component: int = 158, ground_truth_component: int = GROUND_TRUTH_COMPONENT
     ) -> TelemetrySources:
         """The sources of the vehicle whose flight controller the link is configured for
         (`autopilot_system`/`autopilot_component`); the load cell and the truth rig are components of that
