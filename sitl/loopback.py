@@ -13,7 +13,7 @@ import sys
 import tempfile
 import time
 from collections.abc import AsyncIterator, Iterator, Sequence
-from typing import Any
+from typing import IO, Any
 
 from sitl.endpoints import mavlink2
 
@@ -43,11 +43,29 @@ def sitl_process(args: Sequence[str], startup_s: float = 0.0) -> Iterator[subpro
     try:
         if startup_s > 0.0:
             time.sleep(startup_s)
+            _wait_until_serving(proc, log)
         if proc.poll() is not None:
             raise RuntimeError(f"uam sitl exited at start ({proc.returncode}): {read_log(proc)[-2000:]}")
         yield proc
     finally:
         stop_process(proc)
+
+
+SERVING_TIMEOUT_S = 60.0  # a host loaded far beyond its cores has been seen to need over 8 s to start the simulator
+SERVING_LINE = b"uam sitl: "  # its first log line, written once every endpoint is open (sitl/app.py)
+
+
+def _wait_until_serving(proc: subprocess.Popen[str], log: IO[str]) -> None:
+    """Until the simulator's first log line (its endpoints are open), it exits, or SERVING_TIMEOUT_S passes. The log
+    is read with pread: the child shares the file's offset, which a seek here would move under its writes."""
+    deadline = time.monotonic() + SERVING_TIMEOUT_S
+    fd = log.fileno()
+    while proc.poll() is None and time.monotonic() < deadline:
+        if SERVING_LINE in os.pread(fd, 1 << 16, 0):
+            return
+        time.sleep(0.05)
+    if proc.poll() is None:
+        raise RuntimeError(f"uam sitl did not open its endpoints within {SERVING_TIMEOUT_S:g} s")
 
 
 def stop_process(proc: subprocess.Popen[Any], timeout_s: float = 10.0) -> None:

@@ -337,9 +337,11 @@ def test_bad_frames_are_counted_by_kind():
         with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
             for i in range(n):
                 s.sendto(_wrong_crc(rng, heartbeat), ("127.0.0.1", port))
-                if i % 50 == 49:
-                    time.sleep(0.01)  # stay far below the socket buffer: every frame must arrive
-        time.sleep(0.5)
+                if i % 10 == 9:
+                    # 1000 frames a second: the socket's buffer (about 270 datagrams) holds a 0.25 s stall of a
+                    # simulator on a loaded host, so every frame arrives
+                    time.sleep(0.01)
+        time.sleep(2.0)  # the simulator reads what is left in its socket before the SIGTERM
         proc.send_signal(signal.SIGTERM)
         assert proc.wait(timeout=10) == 0
         log = read_log(proc)
