@@ -771,6 +771,9 @@ class Mission:
     def _on_retract(self, inp: MissionInputs) -> MissionOutput:
         t = inp.t_s
         if self._arrived(inp, self._standoff()):
+            # the task is flown to its end here, not on the first cycle in HOVER: a take-back on the very next cycle
+            # is the operator flow's normal end (exit 0), not a hand-over mid-task
+            self.completed = True
             self._enter(Phase.HOVER, t)
             return self._out(self._follow(t), self._stow, None, "at standoff")
         if self._overdue(t):
@@ -779,7 +782,6 @@ class Mission:
 
     def _on_hover(self, inp: MissionInputs) -> MissionOutput:
         p, t = self.params, inp.t_s
-        self.completed = True
         if p.land_after and self._elapsed(t) >= p.hover_after_s:
             return self._start_return(inp, "returning to land")
         return self._out(self._follow(t), self._stow, None, None)

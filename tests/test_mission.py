@@ -685,6 +685,25 @@ def test_the_operator_flow_after_a_completed_task_ends_cleanly_when_the_pilot_ta
     assert v.mission.completed and v.mission.abort_cause is None
 
 
+def test_a_take_back_on_the_first_cycle_at_standoff_is_still_the_clean_end():
+    """The task is complete once the retract reaches the standoff: a pilot who takes back control on the very next
+    cycle (seen end to end: the companion descheduled while the pilot's LOITER arrived) ends it cleanly, exit 0,
+    not as a hand-over mid-task (exit 3)."""
+    p = fast_params(takeoff=False, land_after=False)
+    v = FakeVehicle(p, geometry(30.0), home=(-1.0, 0.0, 0.8), takeoff=False)
+    v.armed = v.attitude_mode = v.airborne = False
+    v.run_to(Phase.ARM)
+    v.step()
+    v.armed = v.attitude_mode = v.airborne = True
+    v.run_to(Phase.HOVER)
+    assert v.mission.completed
+    v.attitude_mode = False  # LOITER, seen on the first cycle in hover
+    assert v.step().phase == Phase.PILOT
+    v.armed = v.airborne = False
+    assert v.step().phase == Phase.DONE
+    assert v.mission.completed and v.mission.abort_cause is None
+
+
 def test_waits_are_bounded_on_wall_time_when_vehicle_time_stops():
     p = fast_params(land_timeout_s=5.0)
     v = FakeVehicle(p, geometry(30.0))
