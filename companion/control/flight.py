@@ -250,13 +250,14 @@ class FlightController:
             self._u_filt = u
         else:
             self._u_filt = None
+        plan = equilibrium(ref.force_n, n, p.weight_n)  # the planned equilibrium: one evaluation a cycle
         if contact:
             if measured_force_n is not None and math.isfinite(measured_force_n):
                 # The trim acts through the whole thrust vector; how fast the realized force follows depends on the
                 # collective the equilibrium needs: little thrust (a slope pushed from above carries part of the
                 # weight) leaves the motors near their low end, where the autopilot's attitude authority is least,
                 # so the gain is raised by W / |T_plan| (capped at 2).
-                t_plan = equilibrium(max(ref.force_n, 0.0), n, p.weight_n).thrust_n
+                t_plan = plan.thrust_n if ref.force_n > 0.0 else p.weight_n  # |T| at f = 0 is the weight
                 # The loop's gain from commanded to measured force is force_scale: divided out, it stays the one
                 # the trim was tuned for.
                 gain = p.force_trim_gain_1_s * min(2.0, p.weight_n / max(t_plan, 1e-6)) / force_scale
@@ -292,7 +293,7 @@ class FlightController:
         # The arm follows the pitch of the PLANNED equilibrium (m g e3 - f n), not the commanded pitch: with the
         # tip pinned on the target, every twitch of the joint drags the tip through the stick spring (1 us of
         # servo PWM is ~1.6 mm at the tip), and the commanded pitch carries the loop's sensor noise.
-        arm = equilibrium(ref.force_n, n, w).arm_joint_rad
+        arm = plan.arm_joint_rad
         # d theta_plan / dt = (d theta_plan / d f) f': lets the autopilot's attitude loop move with the force ramp
         # instead of lagging it (ArduPilot's input shaping takes SET_ATTITUDE_TARGET's body rates as feed-forward).
         # Body y (FLU) is the pitch axis at yaw 0, roll 0.
