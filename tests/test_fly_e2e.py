@@ -625,7 +625,9 @@ def test_excess_force_on_the_load_cell_aborts(tmp_path: Path) -> None:
 def test_sigkill_mid_hold_leaves_a_readable_log(tmp_path: Path) -> None:
     with _flight(tmp_path) as (comp, log_path):
         wait_for_line(tmp_path / "companion.log", "phase hold", comp, FLIGHT_TIMEOUT_S)
-        time.sleep(1.0)
+        # two flush intervals into the hold: at least one flush has ended a chunk with hold cycles in it (1.0 s,
+        # the interval itself, left none on disk in a CI run: the flush that would have was due just after the kill)
+        time.sleep(2.0)
         os.kill(comp.pid, signal.SIGKILL)
         killed_ns = time.time_ns()
         assert comp.wait(timeout=10.0) == -signal.SIGKILL

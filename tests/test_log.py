@@ -749,7 +749,7 @@ def test_write_never_blocks_on_a_slow_disk(tmp_path):
     # disk would take >= 50 ms)
     assert worst_s < 0.04, f"a write() took {worst_s * 1e3:.1f} ms while the disk takes 50 ms per write"
     assert behind.max_queue_depth > 10  # the writer thread was behind, the caller was not
-    # The flush period runs from the end of the previous flush: a slow disk must not end a chunk per message.
+    # A flush slower than the interval is followed by a whole interval: a slow disk must not end a chunk per message.
     assert log.stats.flushes <= 10 and log.stats.messages_written == n
     assert [r.payload["t_vehicle_s"] for r in read_log(path)] == pytest.approx([i * 0.01 for i in range(n)])
 

@@ -700,10 +700,16 @@ class FlightLog:
             if item is not None:
                 self._write_item(item)  # type: ignore[arg-type]
             if time.monotonic() >= next_flush_s:
+                started_s = time.monotonic()
                 self._flush()
-                # Counted from the end of the flush: on a disk slower than the interval, flushing again at once
-                # would end a chunk per message and collapse the throughput (seen with a 50 ms-per-write file).
-                next_flush_s = time.monotonic() + interval_s
+                # Counted from the start of the flush, so a killed process loses at most the interval (counted from
+                # its end, the period was the interval plus the flush: a SIGKILL 1.0 s into the hold on a loaded
+                # host found no hold record on disk). But a flush that outlasts the interval (a disk slower than
+                # it) waits a whole interval more: flushing again at once would end a chunk per message and
+                # collapse the throughput (seen with a 50 ms-per-write file).
+                next_flush_s = started_s + interval_s
+                if next_flush_s <= time.monotonic():
+                    next_flush_s = time.monotonic() + interval_s
         self._finish()
 
     def _start_file(self) -> None:
