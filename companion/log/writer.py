@@ -389,6 +389,11 @@ class VehicleClock:
 
 
 _STOP = object()
+# The writer thread drains the queue, then sleeps this long before it waits on the queue again, so a producer
+# queues a batch rather than waking the thread (and taking the GIL back from it) once per message: at ~1000
+# messages a second that ping-pong cost the control loop about a sixth of its process's time (`uam rehearse
+# --in-process` under py-spy). It delays a write to disk by at most this; the flush interval bounds the loss.
+_DRAIN_PERIOD_S = 0.02
 _QueueItem = tuple[str, int, int, Any]  # topic, log time, publish time (wall clock), payload
 
 
@@ -690,17 +695,28 @@ class FlightLog:
         interval_s = self._params.flush_interval_s
         self._start_file()
         next_flush_s = time.monotonic() + interval_s
+        get, get_nowait, now = self._queue.get, self._queue.get_nowait, time.monotonic
         while True:
             try:
-                item = self._queue.get(timeout=max(0.0, next_flush_s - time.monotonic()))
+                item = get(timeout=max(0.0, next_flush_s - now()))
             except queue.Empty:
                 item = None
+            # everything queued by now, in order, until the stop mark or the flush is due (a backlog must not
+            # hold the flush off)
+            while item is not None and item is not _STOP:
+                self._write_item(item)  # type: ignore[arg-type]
+                if now() >= next_flush_s:
+                    item = None
+                    break
+                try:
+                    item = get_nowait()
+                except queue.Empty:
+                    item = None
+                    break
             if item is _STOP:
                 break
-            if item is not None:
-                self._write_item(item)  # type: ignore[arg-type]
-            if time.monotonic() >= next_flush_s:
-                started_s = time.monotonic()
+            if now() >= next_flush_s:
+                started_s = now()
                 self._flush()
                 # Counted from the start of the flush, so a killed process loses at most the interval (counted from
                 # its end, the period was the interval plus the flush: a SIGKILL 1.0 s into the hold on a loaded
@@ -708,8 +724,10 @@ class FlightLog:
                 # it) waits a whole interval more: flushing again at once would end a chunk per message and
                 # collapse the throughput (seen with a 50 ms-per-write file).
                 next_flush_s = started_s + interval_s
-                if next_flush_s <= time.monotonic():
-                    next_flush_s = time.monotonic() + interval_s
+                if next_flush_s <= now():
+                    next_flush_s = now() + interval_s
+            elif self._queue.empty():
+                time.sleep(min(_DRAIN_PERIOD_S, max(0.0, next_flush_s - now())))
         self._finish()
 
     def _start_file(self) -> None:
