@@ -1,8 +1,8 @@
 """`uam fly`: the onboard companion, wired together (CONVENTIONS.md: a thin shell around a pure core).
 
-    link (asyncio transport + pymavlink codec) -> Telemetry (typed, stamped) -> control cycle:
-        mission (pure state machine) -> flight controller (pure) -> thrust model -> SET_ATTITUDE_TARGET
-        safety supervisor (pure) on every cycle; arm servo through its backend
+    link (asyncio transport + pymavlink codec) -> Telemetry (typed, stamped) -> Snapshot -> ControlCycle.step
+    (pure, companion/control/cycle.py: force fusion, safety supervisor, mission state machine, flight controller,
+    thrust model) -> SET_ATTITUDE_TARGET; arm servo through its backend
     FlightLog (MCAP, its own thread) listens at both edges of the link and takes every cycle's record.
 
 The loop runs on each ATTITUDE sample (or on a timer with `control.trigger: fixed`); when no sample arrives
@@ -42,7 +42,6 @@ import contextlib
 import dataclasses
 import gc
 import logging
-import math
 import signal
 import sys
 import time
@@ -51,22 +50,12 @@ from typing import Any
 
 from companion import __version__
 from companion.config import CompanionConfig
-from companion.control import frames
-from companion.control.flight import FlightController, FlightOutput, FlightReference
-from companion.control.force_estimate import contact_force_from_thrust, thrust_vector
-from companion.control.state import VehicleState
-from companion.control.thrust_model import HoverCalibration, HoverCalibrationRefused, HoverCalibrator, ThrustModel
+from companion.control.cycle import ControlCycle, PhaseChange, Snapshot
 from companion.log import retention
 from companion.log.topics import (
-    CONTROL_CYCLE,
-    ESTIMATOR_CONTACT_FORCE,
     MISSION_PHASE,
-    PLANNER_SETPOINT,
     SAFETY_EVENT,
-    SERVO_COMMAND,
-    TELEMETRY_STATE,
     TIMING_CYCLE,
-    TRUTH_CONTACT,
     LogLevel,
 )
 from companion.log.writer import FlightLog, config_metadata
@@ -92,39 +81,25 @@ from companion.mavlink.messages import (
 )
 from companion.mavlink.transport import Transport
 from companion.mission import (
-    CONTACT_PHASES,
-    END_PHASES,
     FLYING_PHASES,
     Action,
-    Geometry,
     Mission,
-    MissionInputs,
     Phase,
 )
-from companion.safety import SafetyInputs, SafetySupervisor
 from companion.sdnotify import Notifier
-from companion.servo import ArmServo, ServoBackend, make_backend
+from companion.servo import ServoBackend, make_backend
 
 log = logging.getLogger(__name__)
 
 MSG_ATTITUDE, MSG_LOCAL_POSITION_NED, MSG_SYS_STATUS, MSG_SERVO_OUTPUT_RAW = 30, 32, 1, 36
 MSG_EXTENDED_SYS_STATE = 245
 MSG_SYSTEM_TIME = 2
-MAV_LANDED_STATE_IN_AIR = 2
-TRACKED_PHASES = frozenset(
-    {Phase.TAKEOFF, Phase.APPROACH, Phase.CONTACT, Phase.RAMP, Phase.HOLD, Phase.RELEASE, Phase.RETRACT, Phase.HOVER}
-)
 
 EXIT_DONE = 0  # mission flown to the end (operator flow: the pilot took the vehicle back after the task)
 EXIT_ABORTED = 3  # aborted (safety, operator, signal) or handed over to the autopilot / pilot: ended safely
 EXIT_FAILED = 4  # refused before flying (preflight, arming) or ended without a safe state
 EXIT_LINK_LOST = 5  # the autopilot fell silent: the companion gave up; the autopilot's failsafe has the vehicle
 ARM_RETRY_FIRST_S, ARM_RETRY_MAX_S = 1.0, 8.0  # back-off between refused arming attempts (doubling)
-# take-off on the ground: thrust / weight from 0.4 rising 0.25 a second (lift-off ~2.4 s in, just after ArduPilot's
-# ~2 s spool-up; a vehicle off its thrust model lifts a little earlier or later) up to 1.25 (0.25 g to climb on)
-LIFTOFF_THRUST_START, LIFTOFF_THRUST_RATE_1_S, LIFTOFF_THRUST_MAX = 0.4, 0.25, 1.25
-FREE_BIAS_TIME_CONSTANT_S = 1.0  # the force estimate's free-flight bias, tracked until contact (app._unbias)
-SCENE_EVERY_CYCLES = 5  # the Foxglove scene (/scene) at a fifth of the loop rate: 20 Hz keeps the log small
 SIGNAL_EXIT_S = 4.0  # wall time from the first SIGINT / SIGTERM in flight to the exit (the issue's bound: 5 s)
 WAIT_LINK_NOTICE_S = 60.0  # waiting for the flight controller's first HEARTBEAT: one log line a minute
 FEEDBACK_PERIOD_S = 0.5  # NAMED_VALUE_FLOAT FCMD / FEST to the ground station: 2 Hz of vehicle time
@@ -172,17 +147,8 @@ class CompanionApp:
         self.config_text, self.config_name = config_text, config_name
         self.log_path = log_path
         c = config
-        self.normal = c.target.normal_m
-        self.azimuth = c.target.azimuth_rad
-        self.origin_ned = c.target.point_ned_m
-        self.geometry = Geometry(self.normal, c.vehicle.arm_length_m, c.vehicle.arm_base_offset_m, c.vehicle.weight_n)
-        self.mission = Mission(c.mission, self.geometry)
-        self.controller = FlightController(c.flight_params(), c.control.method, c.control.position_gains, c.control.rbf)  # type: ignore[arg-type]
-        self.thrust_model = ThrustModel.for_mass(c.thrust_model, c.vehicle.mass_kg)
-        self.calibrator = HoverCalibrator(self.thrust_model, c.hover_calibration)
-        self.calibration: HoverCalibration | None = None
-        self.supervisor = SafetySupervisor(c.safety)
-        self.servo = ArmServo(c.servo)
+        # the law that flies, its state (mission, controller, supervisor, fusion): pure, stepped once a cycle
+        self.control = ControlCycle(c)
         # vehicle telemetry from the configured flight controller only (the link drops unsigned frames with a key)
         self.telemetry = tm.Telemetry(tm.TelemetrySources.for_link(c.link, load_cell_component=c.load_cell.component))
         self._fc = (c.link.autopilot_system, c.link.autopilot_component)
@@ -198,29 +164,21 @@ class CompanionApp:
         self._actions: asyncio.Queue[Action] = asyncio.Queue()
         self._stop = asyncio.Event()
         self._signals = 0
-        self._last_cycle_t: float | None = None
-        self._thrust_applied_n: float | None = None
-        self._last_output: FlightOutput | None = None
         self._setpoints_since: float | None = None  # monotonic time the setpoint stream started
         self._last_setpoint_s: float | None = None  # monotonic time of the last setpoint sent
         self._last_fc_rx_s: float | None = None  # monotonic time of the last frame from the autopilot
         self._signal_deadline_s: float | None = None  # first signal in flight: stop by then
-        self._rejected_seen = 0
-        self._last_phase: Phase | None = None
         self._link: MavlinkLink | None = None
         self._flog: FlightLog | None = None
-        self._free_bias_n = 0.0  # the force estimate's reading in free flight (see _unbias)
-        self._contact_seen = False
-        self._tare_samples: list[float] = []
-        self._tare_n: float | None = None
-        self._cell_ratio = 1.0
         self._landed_state: int | None = None  # EXTENDED_SYS_STATE.landed_state
-        self._last_reference: FlightReference | None = None
-        self.servo_angle_rad: float | None = None  # last joint angle commanded
         self._next_feedback_t: float | None = None  # vehicle time of the next FCMD / FEST
         self._started_mono_s = time.monotonic()
         self._clock_fixed = False  # the start time was taken from SYSTEM_TIME (the Pi's clock is unset)
         self._statustext_id = 0  # MAVLink 2 STATUSTEXT.id of the last multi-chunk text
+
+    @property
+    def mission(self) -> Mission:
+        return self.control.mission
 
     # ---- entry -------------------------------------------------------------------------------------------
 
@@ -570,455 +528,126 @@ class CompanionApp:
         if cycle_s > period_s:
             st.overruns += 1
 
-    def _vehicle_state(self) -> tuple[VehicleState | None, float | None, Any, Any]:
-        """Mission-frame state from the latest attitude and position, or None when either is missing."""
-        att = self.telemetry.latest(tm.ATTITUDE)
-        pos = self.telemetry.latest(tm.LOCAL_POSITION)
-        if att is None or pos is None:
-            return None, None if att is None else att.t_vehicle_s, att, pos
-        a, p = att.value, pos.value
-        euler = frames.frd_euler_to_mission((a.roll_rad, a.pitch_rad, a.yaw_rad), self.azimuth)
-        rates = frames.euler_rates_from_body_rates(
-            euler, frames.frd_rates_to_mission((a.rollspeed_rad_s, a.pitchspeed_rad_s, a.yawspeed_rad_s))
-        )
-        o = self.origin_ned
-        rel = (p.pos_ned_m[0] - o[0], p.pos_ned_m[1] - o[1], p.pos_ned_m[2] - o[2])
-        state = VehicleState(
-            frames.ned_to_mission(rel, self.azimuth), frames.ned_to_mission(p.vel_ned_m_s, self.azimuth), euler, rates
-        )
-        return state, att.t_vehicle_s, att, pos
-
-    def _cycle(self, fresh: bool) -> bool:
-        """One control cycle; True when the flight is over."""
-        t_compute0 = time.perf_counter()
-        link, flog, c = self._link, self._flog, self.config
-        assert link is not None and flog is not None
-        now = asyncio.get_running_loop().time()
-        state, t_vehicle, att, pos = self._vehicle_state()
-        tel = self.telemetry
-        t_s = t_vehicle if t_vehicle is not None else (tel.vehicle_time_s or 0.0)
-        dt = c.control.period_s if self._last_cycle_t is None else t_s - self._last_cycle_t
-        if not dt > 0.0:
-            dt = c.control.period_s  # the same sample again (deadline cycle): hold the nominal period
-        self._last_cycle_t = t_s
+    def _snapshot(self, now: float, fresh: bool) -> Snapshot:
+        """What this cycle sees: the telemetry's latest samples and ages, the autopilot's and the operator's state."""
+        tel, c = self.telemetry, self.config
         status_s = tel.latest(tm.VEHICLE_STATUS)
         status = status_s.value if status_s is not None else None
-        armed = bool(status is not None and status.armed)
-        attitude_mode = bool(
-            status is not None and self.autopilot is not None and self.autopilot.is_attitude_mode(status)
-        )
-        if state is not None and not state.is_finite():
-            state = None
-
-        # force estimate: quasi-static balance from the measured attitude and the thrust actually produced
-        # (the command through the motors' first-order lag)
-        est = None
-        if state is not None and self._thrust_applied_n is not None:
-            tv = thrust_vector(state.euler_rad, self._thrust_applied_n)
-            est = contact_force_from_thrust(tv, self.normal, c.vehicle.mass_kg, c.vehicle.gravity_m_s2).normal_force_n
-            est = self._unbias(est, dt, state)
-        load_cell = None
+        axial = None
         if c.load_cell.enabled:
             lc = tel.latest(tm.LOAD_CELL)
             age = tel.age_s(tm.LOAD_CELL, now)
             # wall age only: a load-cell board stamps its samples with its own clock, not the autopilot's
             if lc is not None and age is not None and age.wall_s <= c.load_cell.max_age_s:
-                load_cell = float(lc.value.force_n)
-        if load_cell is not None and state is not None:
-            # the cell measures along the arm; the joint is held at the hold pose, so until the pitch reaches
-            # the hold pitch the arm is off -n by alpha: normal force ~ axial / cos(alpha) (friction neglected)
-            theta = state.euler_rad[1]
-            delta = self.servo_angle_rad if self.servo_angle_rad is not None else 0.0
-            arm = (math.cos(theta + delta), 0.0, -math.sin(theta + delta))
-            cos_alpha = -(arm[0] * self.normal[0] + arm[1] * self.normal[1] + arm[2] * self.normal[2])
-            load_cell = load_cell / cos_alpha if cos_alpha > 0.5 else None
-        fused = self._fuse(t_s, dt, est, load_cell)
-
-        # safety, on what the previous cycle commanded and what this one sees
-        att_age = tel.age_s(tm.ATTITUDE, now)
-        pos_age = tel.age_s(tm.LOCAL_POSITION, now)
-        rejected = sum(tel.rejected_non_finite.values())
-        non_finite = rejected > self._rejected_seen or (state is None and att is not None and pos is not None)
-        self._rejected_seen = rejected
-        phase = self.mission.phase
-        tilt = (
-            0.0
-            if state is None
-            else math.acos(max(-1.0, min(1.0, math.cos(state.euler_rad[0]) * math.cos(state.euler_rad[1]))))
-        )
-        pos_err = None
-        lim = c.safety
-        # older than the supervisor's limits: not a state to fly on (the mission sees no position; an abort without
-        # one hands over to the autopilot's land after blind_handover_s)
-        stale = any(
-            _age(a, "vehicle") >= lim.telemetry_stale_s or _age(a, "wall") >= lim.telemetry_stale_wall_s
-            for a in (att_age, pos_age)
-        )
-        streaming = self._last_setpoint_s is not None
-        gap_s = now - self._last_setpoint_s if self._last_setpoint_s is not None else 0.0
-        out_prev = self._last_output
-        # tracking is judged where it matters: the take-off (from lift-off) and near the target (transits and the return
-        # may lag)
-        if out_prev is not None and phase in TRACKED_PHASES:
-            pos_err = math.sqrt(sum(e * e for e in out_prev.position_error_m))
-        verdict = self.supervisor.step(
-            SafetyInputs(
-                t_s=t_s,
-                in_contact_phase=phase in (Phase.RAMP, Phase.HOLD, Phase.RELEASE),
-                in_hold=phase == Phase.HOLD,
-                airborne=phase in FLYING_PHASES,
-                force_estimate_n=est,
-                load_cell_force_n=load_cell,
-                tilt_rad=tilt,
-                position_error_m=pos_err,
-                attitude_age_vehicle_s=_age(att_age, "vehicle"),
-                attitude_age_wall_s=_age(att_age, "wall"),
-                position_age_vehicle_s=_age(pos_age, "vehicle"),
-                position_age_wall_s=_age(pos_age, "wall"),
-                non_finite=non_finite,
-                operator_abort=self.operator_abort,
-                setpoint_gap_s=gap_s if streaming else 0.0,
-                normal_travel_m=self._normal_travel(state, phase),
-            )
-        )
-        if verdict is not None and self.supervisor.tripped_now:
-            flog.write(
-                SAFETY_EVENT,
-                {"t_vehicle_s": t_s, "cause": verdict.cause.value, "message": verdict.message, "phase": phase.value},
-            )
-            self._event(LogLevel.ERROR, f"safety: {verdict.cause.value}: {verdict.message}")
-
-        # mission
-        calibrated = self.calibration is not None
-        inp = MissionInputs(
-            t_s=t_s,
-            link_up=status is not None,
+                axial = float(lc.value.force_n)
+        truth = tel.latest(tm.GROUND_TRUTH)
+        ap = self.autopilot
+        return Snapshot(
+            now_s=now,
+            fresh=fresh,
+            attitude=tel.latest(tm.ATTITUDE),
+            position=tel.latest(tm.LOCAL_POSITION),
+            status=status,
+            attitude_age=tel.age_s(tm.ATTITUDE, now),
+            position_age=tel.age_s(tm.LOCAL_POSITION, now),
+            vehicle_time_s=tel.vehicle_time_s,
+            load_cell_axial_n=axial,
+            truth=None if truth is None else truth.value,
+            rejected_non_finite=sum(tel.rejected_non_finite.values()),
+            attitude_mode=bool(status is not None and ap is not None and ap.is_attitude_mode(status)),
+            angle_boost=bool(ap and ap.angle_boost),
+            autopilot_known=ap is not None,
+            px4=self.flavour == "px4",
             preflight_ok=self.preflight_ok,
-            armed=armed,
-            attitude_mode=attitude_mode,
-            pos_m=None if state is None or stale else state.pos_m,
-            vel_m_s=None if state is None or stale else state.vel_m_s,
-            force_n=fused,
-            hover_calibrated=calibrated,
-            abort=None if verdict is None else f"{verdict.cause.value}: {verdict.message}",
             failure=self.failure,
-            force_scale=self._cell_ratio,
-            # the operator flow engages only in the air: the autopilot's landed state says so (unknown = no)
-            airborne=self._landed_state == MAV_LANDED_STATE_IN_AIR,
-            wall_s=now,
+            operator_abort=self.operator_abort,
+            landed_state=self._landed_state,
             link_silent_s=0.0 if self._last_fc_rx_s is None else max(0.0, now - self._last_fc_rx_s),
+            setpoint_gap_s=0.0 if self._last_setpoint_s is None else now - self._last_setpoint_s,
+            cycle_index=self.stats.cycles,
         )
-        if status is None and self._last_phase in (None, Phase.WAIT_LINK):
-            # before the first HEARTBEAT: no wall clock, so the mission's wait does not time out; waiting for the
-            # flight controller is no failure (the procedures log it once a minute, autopilot.link_timeout_s
-            # bounds it when set)
-            inp = dataclasses.replace(inp, wall_s=None)
-        mo = self.mission.step(inp)
-        if mo.message is not None and mo.phase == self._last_phase:  # a notice, no phase change
-            level = LogLevel.INFO if mo.message.startswith("lift-off") else LogLevel.WARNING
-            self._event(level, f"{mo.phase.value}: {mo.message}")
-        if mo.phase != self._last_phase:
-            why = mo.message or (
-                f"waiting for the flight controller's HEARTBEAT on {link.endpoint}"
-                if self._last_phase is None
-                else f"after {self._last_phase.value}"
-            )
-            self.notifier.status(f"{mo.phase.value}: {why}")
-            flog.write(
-                MISSION_PHASE,
-                {
-                    "t_vehicle_s": t_s,
-                    "phase": mo.phase.value,
-                    "from": None if self._last_phase is None else self._last_phase.value,
-                    "why": why,
-                },
-            )
-            self._event(
-                LogLevel.WARNING
-                if mo.phase in (Phase.ABORT, Phase.FAILED, Phase.PILOT, Phase.LINK_LOST)
-                else LogLevel.INFO,
-                f"phase {mo.phase.value}: {why}",
-            )
-            self._statustext(PHASE_SEVERITY.get(mo.phase, MAV_SEVERITY_INFO), f"uam {mo.phase.value}: {why}")
-            self._last_phase = mo.phase
-        if mo.action is not None:
-            self._actions.put_nowait(mo.action)
 
-        # control
-        out = None
-        if mo.reference is not None and state is not None:
-            out = self.controller.step(
-                state,
-                mo.reference,
-                dt,
-                fused if mo.reference.in_contact else None,
-                self._cell_ratio,
-            )
-            self._last_output = out
-            thrust_n = out.thrust_n
-            q = frames.mission_attitude_to_frd_quat(out.euler_rad, self.azimuth)
-            rates = frames.mission_rates_to_frd(out.body_rates_ff_rad_s) if c.control.attitude_feedforward else None
-        elif mo.liftoff_s is not None:
-            # take-off, still on the ground: an open-loop thrust ramp, level at the current yaw, until the vehicle
-            # leaves the ground (the mission then starts the climb's reference); the autopilot holds the motors
-            # at their minimum through its spool-up meanwhile, and no integrator runs
-            thrust_n = c.vehicle.weight_n * min(
-                LIFTOFF_THRUST_MAX, LIFTOFF_THRUST_START + LIFTOFF_THRUST_RATE_1_S * mo.liftoff_s
-            )
-            yaw = 0.0 if att is None or not math.isfinite(att.value.yaw_rad) else att.value.yaw_rad
-            q = frames.quat_from_euler((0.0, 0.0, yaw))
-            rates = None
-        elif mo.phase in FLYING_PHASES and mo.phase != Phase.LAND:
-            # no valid state in flight: level at the current yaw with the thrust that holds the weight; the
-            # supervisor has (or is about to have) called the abort; the autopilot's own timeout is the last line
-            thrust_n = c.vehicle.weight_n
-            yaw = 0.0 if att is None or not math.isfinite(att.value.yaw_rad) else att.value.yaw_rad
-            q = frames.quat_from_euler((0.0, 0.0, yaw))
-            rates = None
-        else:
-            # Not flying it: level at the current yaw; zero thrust when this companion takes off itself, the
-            # weight when an operator flies and may switch to the attitude mode at any moment.
-            thrust_n = 0.0 if c.mission.takeoff else c.vehicle.weight_n
-            yaw = 0.0 if att is None or not math.isfinite(att.value.yaw_rad) else att.value.yaw_rad
-            q = frames.quat_from_euler((0.0, 0.0, yaw))
-            rates = None
-        tau = c.vehicle.motor_time_constant_s
-        if self._thrust_applied_n is None or tau <= 0.0:
-            self._thrust_applied_n = thrust_n if armed else 0.0
-        else:
-            target = thrust_n if armed else 0.0
-            self._thrust_applied_n += (target - self._thrust_applied_n) * min(1.0, dt / tau)
-        cos_tilt = math.cos(tilt)
-        model = self.calibration.model if self.calibration is not None else self.thrust_model
-        throttle_raw = model.throttle(thrust_n) if thrust_n > 0.0 else 0.0
-        throttle = (
-            model.throttle_for_autopilot(
-                thrust_n, cos_tilt, angle_boost=bool(self.autopilot and self.autopilot.angle_boost)
-            )
-            if thrust_n > 0.0
-            else 0.0
-        )
-        if mo.phase == Phase.CALIBRATE and out is not None and state is not None and self.calibration is None:
-            res = self.calibrator.update(t_s, throttle_raw, thrust_n, state.vel_m_s[2], tilt)
-            if isinstance(res, HoverCalibration):
-                self.calibration = res
-                self._event(
-                    LogLevel.INFO,
-                    f"hover calibration: hover throttle {res.hover_throttle:.4f}, "
-                    f"thrust scale {res.scale:.4f} ({res.samples} samples)",
+    def _cycle(self, fresh: bool) -> bool:
+        """One control cycle (`ControlCycle.step`, companion/control/cycle.py), wired: snapshot in; events, the
+        phase change and the mission's action out; the setpoint sent; the servo written; the records logged. True
+        when the flight is over."""
+        t_compute0 = time.perf_counter()
+        link, flog = self._link, self._flog
+        assert link is not None and flog is not None
+        loop = asyncio.get_running_loop()
+        now = loop.time()
+        snap = self._snapshot(now, fresh)
+        r = self.control.step(snap)
+        if r.safety_event is not None:
+            flog.write(SAFETY_EVENT, r.safety_event)
+        for level, message in r.events:
+            self._event(level, message)
+        if r.phase_change is not None:
+            self._announce_phase(r.phase_change, r.t_s, link)
+        if r.action is not None:
+            self._actions.put_nowait(r.action)
+        if r.failure is not None:
+            self.failure = r.failure
+        sp = r.setpoint
+        if sp is not None:
+            link.send(
+                self.autopilot.attitude_target(
+                    link, sp.time_boot_ms, sp.q_wxyz_frd, sp.throttle, sp.body_rates_frd_rad_s
                 )
-            elif isinstance(res, HoverCalibrationRefused):
-                self.failure = f"hover calibration refused: {res.reason}"
-
-        # send: one setpoint per cycle while the companion owns the vehicle (the lockstep SITL advances one period
-        # per setpoint); never otherwise: someone else flies it, or nobody has handed it over
-        boot_ms = int(t_s * 1000.0)
-        throttle = min(1.0, max(0.0, throttle))
-        # PX4 enters OFFBOARD only with a setpoint stream already flowing, and applies it only in OFFBOARD: in the
-        # operator flow the companion streams (level at the current yaw, the weight's thrust) while the pilot flies
-        # the armed vehicle in another mode, so that the pilot can hand over; never once it is in OFFBOARD unseen
-        px4_prestream = (
-            self.flavour == "px4"
-            and not c.mission.takeoff
-            and mo.phase == Phase.ARM
-            and armed
-            and not attitude_mode
-            and self._landed_state == MAV_LANDED_STATE_IN_AIR
-        )
-        if (mo.stream or px4_prestream) and self.autopilot is not None:
-            link.send(self.autopilot.attitude_target(link, boot_ms, q, throttle, rates))
+            )
             if self._setpoints_since is None:
                 self._setpoints_since = now
             self._last_setpoint_s = now
         else:
             self._setpoints_since = self._last_setpoint_s = None
-        t_sent = asyncio.get_running_loop().time()
+        t_sent = loop.time()
         compute_s = time.perf_counter() - t_compute0
+        att = snap.attitude
         latency = (t_sent - att.t_mono_s) if (att is not None and fresh) else None
         self.stats.compute_s.append(compute_s)
         if latency is not None:
             self.stats.latency_s.append(latency)
-
-        # servo: moved while the companion flies, or stowed on the ground; held where it is otherwise (handed over,
-        # or found armed at start: the arm is not ours to move)
-        sc = None
-        on_ground = status is not None and not armed  # known to be disarmed (no status yet: unknown)
-        if mo.stream or (on_ground and mo.phase != Phase.PILOT and mo.phase not in END_PHASES):
-            sc = self.servo.command(t_s, mo.arm_joint_rad)  # vehicle time: rate limits repeat run after run
-            self.servo_angle_rad = sc.angle_rad
-        if sc is not None and sc.send:
-            self._servo_backend.write(sc.pwm_us)
-            flog.write(
-                SERVO_COMMAND,
-                {
-                    "t_vehicle_s": t_s,
-                    "angle_rad": sc.angle_rad,
-                    "pwm_us": sc.pwm_us,
-                    "clamped": sc.clamped,
-                    "target_rad": mo.arm_joint_rad,
-                },
-            )
-
-        # log the cycle
-        truth = tel.latest(tm.GROUND_TRUTH)
-        tv_truth = truth.value if truth is not None else None
-        rec: dict[str, Any] = {
-            "t_vehicle_s": t_s,
-            "phase": mo.phase.value,
-            "fresh_sample": fresh,
-            "dt_s": dt,
-            "force_ref_n": mo.force_ref_n,
-            "force_estimate_n": est,
-            "load_cell_n": load_cell,
-            "force_used_n": fused,
-            "truth_normal_force_n": None if tv_truth is None else tv_truth.normal_force_n,
-            "truth_penetration_m": None if tv_truth is None else tv_truth.penetration_m,
-            "truth_slipping": None if tv_truth is None else tv_truth.slipping,
-            "tilt_rad": tilt,
-            "thrust_n": thrust_n,
-            "throttle": throttle,
-            "armed": armed,
-            "attitude_mode": attitude_mode,
-            "arm_target_rad": mo.arm_joint_rad,
-            "setpoint_sent": bool(mo.stream and self.autopilot is not None),
-            "load_cell_tare_n": self._tare_n,
-        }
-        if state is not None:
-            rec.update(pos_m=state.pos_m, vel_m_s=state.vel_m_s, euler_rad=state.euler_rad)
-        if out is not None:
-            rec.update(_output_record(out))
-        flog.write(CONTROL_CYCLE, rec)
-        self._force_feedback(t_s, mo.force_ref_n, fused)
-        self._last_reference = mo.reference
-        if mo.reference is not None:
-            flog.write(PLANNER_SETPOINT, _reference_record(t_s, mo.reference))
-        flog.write(
-            ESTIMATOR_CONTACT_FORCE,
-            {
-                "t_vehicle_s": t_s,
-                "estimate_n": est,
-                "load_cell_n": load_cell,
-                "used_n": fused,
-                "thrust_applied_n": self._thrust_applied_n,
-                "free_flight_bias_n": self._free_bias_n,
-            },
-        )
-        if tv_truth is not None:
-            flog.write(
-                TRUTH_CONTACT,
-                {
-                    "t_vehicle_s": t_s,
-                    "normal_force_n": tv_truth.normal_force_n,
-                    "penetration_m": tv_truth.penetration_m,
-                    "slipping": tv_truth.slipping,
-                    "force_ned_n": tv_truth.force_ned_n,
-                },
-            )
-        if pos is not None:
-            flog.write(
-                TELEMETRY_STATE,
-                {
-                    "t_vehicle_s": t_s,
-                    "pos_ned_m": pos.value.pos_ned_m,
-                    "vel_ned_m_s": pos.value.vel_ned_m_s,
-                    "attitude_frd_rad": None
-                    if att is None
-                    else (att.value.roll_rad, att.value.pitch_rad, att.value.yaw_rad),
-                    "armed": armed,
-                    "attitude_mode": attitude_mode,
-                },
-            )
-            if att is not None:
-                flog.frame_transform(
-                    pos.value.pos_ned_m,
-                    frames.quat_from_euler((att.value.roll_rad, att.value.pitch_rad, att.value.yaw_rad)),
-                    t_vehicle_s=t_s,
-                )
-            if state is not None and self.stats.cycles % SCENE_EVERY_CYCLES == 0:
-                self._log_scene(t_s, state, pos.value.pos_ned_m, mo.force_ref_n, fused)
+        if r.servo is not None and r.servo.send:
+            self._servo_backend.write(r.servo.pwm_us)
+        for topic, payload in r.records:
+            flog.write(topic, payload)
+        if r.transform is not None:
+            flog.frame_transform(r.transform[0], r.transform[1], t_vehicle_s=r.t_s)
+        if r.scene is not None:
+            flog.scene(r.t_s, **r.scene)
+        self._force_feedback(r.t_s, r.force_ref_n, r.force_used_n)
         flog.write(
             TIMING_CYCLE,
             {
-                "t_vehicle_s": t_s,
-                "period_s": dt,
+                "t_vehicle_s": r.t_s,
+                "period_s": r.dt_s,
                 "compute_s": compute_s,
                 "latency_s": latency,
                 "overruns": self.stats.overruns,
             },
         )
-        return mo.phase in END_PHASES
+        return r.done
 
-    def _unbias(self, est_n: float, dt_s: float, state: VehicleState) -> float:
-        """The estimate less its free-flight bias. Off the target the estimate should read 0; what it reads there is
-        a thrust error that drifts (ArduPilot scales the throttle for the battery's sag: the throttle that hovers
-        fell ~3 % within 10 s of the hover calibration in the real flight, read as +0.7 N). So the bias is tracked
-        (low-pass, FREE_BIAS_TIME_CONSTANT_S) on the way to the standoff and along the approach while the tip is
-        farther from the configured surface than the contact window (surely free), and held from there on."""
-        ph = self.mission.phase
-        free = ph == Phase.GOTO_STANDOFF or (
-            ph == Phase.APPROACH and self.mission.tip_gap_m(state.pos_m) > self.config.mission.contact_window_m
+    def _announce_phase(self, change: PhaseChange, t_s: float, link: MavlinkLink) -> None:
+        """A phase change to systemd's status, the log, the console and (STATUSTEXT) the ground station."""
+        prev = change.previous
+        why = change.message or (
+            f"waiting for the flight controller's HEARTBEAT on {link.endpoint}"
+            if prev is None
+            else f"after {prev.value}"
         )
-        if free and not self._contact_seen:
-            self._free_bias_n += (est_n - self._free_bias_n) * min(1.0, dt_s / FREE_BIAS_TIME_CONSTANT_S)
-        elif self.mission.phase in CONTACT_PHASES:
-            self._contact_seen = True
-        return est_n - self._free_bias_n
-
-    def _log_scene(
-        self, t_s: float, state: VehicleState, pos_ned_m: Any, force_ref_n: float, force_n: float | None
-    ) -> None:
-        """The 3D view's scene (target plane, arm, commanded and measured force): the tip where the measured pitch
-        and the joint put it (Geometry.tip_offset), in NED."""
+        phase = change.phase
+        self.notifier.status(f"{phase.value}: {why}")
         assert self._flog is not None
-        c = self.config
-        joint = self.servo_angle_rad if self.servo_angle_rad is not None else 0.0
-        off = frames.mission_to_ned(self.geometry.tip_offset(joint, state.euler_rad[1]), self.azimuth)
-        tip = (pos_ned_m[0] + off[0], pos_ned_m[1] + off[1], pos_ned_m[2] + off[2])
-        self._flog.scene(
-            t_s,
-            target_point_ned_m=c.target.point_ned_m,
-            normal_ned=c.target.normal_ned,
-            tip_ned_m=tip,
-            arm_root_ned_m=pos_ned_m,
-            force_cmd_n=force_ref_n,
-            force_measured_n=force_n,
+        self._flog.write(
+            MISSION_PHASE,
+            {"t_vehicle_s": t_s, "phase": phase.value, "from": None if prev is None else prev.value, "why": why},
         )
-
-    def _normal_travel(self, state: VehicleState | None, phase: Phase) -> float | None:
-        """In contact: how far the centre is past its contact reference along -n (m; > 0 = into the surface)."""
-        ref = self._last_reference
-        if state is None or ref is None or not ref.in_contact or phase not in CONTACT_PHASES:
-            return None
-        n = self.normal
-        return -sum((state.pos_m[i] - ref.pos_m[i]) * n[i] for i in range(3))
-
-    def _fuse(self, t_s: float, dt: float, est: float | None, load_cell: float | None) -> float | None:
-        """Contact force to fly on. Without a load cell: the thrust-and-attitude estimate. With one: tared off
-        contact (mean reading at standoff), then a complementary filter: the estimate for what is fast (it sees
-        the thrust as it is commanded, without the attitude loop's lag a direct load-cell loop would carry),
-        the cell for what is slow (the estimate's scale error from a mass error, SPEC section 5)."""
-        if load_cell is None:
-            return est
-        lcc = self.config.load_cell
-        phase = self.mission.phase
-        if phase in (Phase.GOTO_STANDOFF, Phase.APPROACH) and self._tare_n is None:
-            # off contact at standoff: the cell should read 0 (the arm's own weight is part of the tare)
-            if self.mission.phase_since_s is not None and t_s - self.mission.phase_since_s >= 1.0:
-                self._tare_samples.append(load_cell)
-                if len(self._tare_samples) * dt >= lcc.tare_s > 0.0:
-                    self._tare_n = sum(self._tare_samples) / len(self._tare_samples)
-                    self._event(LogLevel.INFO, f"load cell tared: {self._tare_n:+.3f} N at standoff")
-        cell = load_cell - (self._tare_n or 0.0)
-        if est is None:
-            return cell
-        # A mass error (after the hover calibration has put it into the thrust scale) makes the estimate off by
-        # a factor, real = est * m_true / m_configured (SPEC section 5): so the correction is a ratio, learned
-        # while pushing hard enough for the ratio to mean something, and constant through the ramp.
-        if phase in CONTACT_PHASES and est >= max(2.0, 0.2 * self.config.mission.force_n) and cell > 0.0:
-            k = min(1.0, dt / lcc.fusion_time_constant_s)
-            ratio = min(2.0, max(0.5, cell / est))
-            self._cell_ratio += (ratio - self._cell_ratio) * k
-        return est * self._cell_ratio
+        self._event(
+            LogLevel.WARNING if phase in (Phase.ABORT, Phase.FAILED, Phase.PILOT, Phase.LINK_LOST) else LogLevel.INFO,
+            f"phase {phase.value}: {why}",
+        )
+        self._statustext(PHASE_SEVERITY.get(phase, MAV_SEVERITY_INFO), f"uam {phase.value}: {why}")
 
     def _make_servo_backend(self) -> ServoBackend:
         """At start, before the link opens: a missing hardware library (smbus2) or PWM device is an error before
@@ -1098,49 +727,3 @@ class CompanionApp:
         )
         if self._flog is not None:
             self._flog.event(level, "companion", message)
-
-
-def _age(age: Any, which: str) -> float:
-    if age is None:
-        return math.inf
-    v = age.wall_s if which == "wall" else age.vehicle_s
-    return math.inf if v is None else float(v)
-
-
-def _output_record(o: FlightOutput) -> dict[str, Any]:
-    ch = {}
-    for axis, c in zip("xyz", o.channels, strict=True):
-        ch[axis] = {
-            "s": c.s,
-            "e": c.e,
-            "e_dot": c.e_dot,
-            "u": c.u,
-            "u_eq": c.u_eq,
-            "u_sw": c.u_sw,
-            "saturated": c.saturated,
-            "adapted": c.adapted,
-            "weight_norm": c.weight_norm,
-        }
-    return {
-        "thrust_vec_n": o.thrust_vec_n,
-        "attitude_target_rad": o.euler_rad,
-        "force_cmd_n": o.force_cmd_n,
-        "force_trim_n": o.force_trim_n,
-        "position_error_m": o.position_error_m,
-        "virtual_force_n": o.virtual_force_n,
-        "tilt_limited": o.tilt_limited,
-        "thrust_limited": o.thrust_limited,
-        "channels": ch,
-    }
-
-
-def _reference_record(t_s: float, r: FlightReference) -> dict[str, Any]:
-    return {
-        "t_vehicle_s": t_s,
-        "pos_m": r.pos_m,
-        "vel_m_s": r.vel_m_s,
-        "acc_m_s2": r.acc_m_s2,
-        "in_contact": r.in_contact,
-        "force_n": r.force_n,
-        "force_rate_n_s": r.force_rate_n_s,
-    }

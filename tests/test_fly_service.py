@@ -363,7 +363,9 @@ def test_a_late_flight_controller_is_waited_for_with_the_watchdog_pinged(flight:
     assert flight.log.count("waiting 1 min for the flight controller's HEARTBEAT") == 1, flight.log[:2000]
     assert any(m.startswith("STATUS=waiting 1 min") for _, m in flight.sd.messages)
     heard = re.search(r"flight controller heard after (\d+) s", flight.log)
-    assert heard is not None and SITL_DELAY_S <= int(heard.group(1)) <= SITL_DELAY_S + 10.0, flight.log[:2000]
+    # the upper bound is the simulator's own start after its delay: ~2 s here, over 10 s once under a suite beside
+    # two busy loops (the run in which +10 s failed); the claim is "heard once it speaks", not a start-up time
+    assert heard is not None and SITL_DELAY_S <= int(heard.group(1)) <= SITL_DELAY_S + 30.0, flight.log[:2000]
 
 
 def test_a_stalled_loop_stops_the_watchdog_pings(flight: ServiceFlight) -> None:
