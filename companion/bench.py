@@ -24,12 +24,20 @@ def add_arguments(p: argparse.ArgumentParser, parents: Sequence[argparse.Argumen
         "control",
         parents=list(parents),
         help="time per full control step (planner + 3 position + 3 attitude channels with RBF estimates)",
-        description="Time one full control step of the contact-force controller on Python floats: planner, "
-        "three position channels and three attitude channels, each with its RBF estimate and weight update. "
-        "Goal: median at or under 50 us.",
+        description="Time the control cycle as flown (companion/control/cycle.py: ControlCycle.step with the "
+        "force fusion, safety supervisor, mission, flight controller and thrust model), on the snapshots of a "
+        "rehearsal flown in this process and replayed through a fresh ControlCycle; and, separately, one step of "
+        "the paper study's controller on Python floats: planner, three position channels and three attitude "
+        "channels, each with its RBF estimate and weight update. Goal: median at or under 50 us.",
     )
     c.add_argument("--steps", type=int, default=20000, help="timed steps (at least 10000; default 20000)")
     c.add_argument("--method", choices=("rbfnn", "ngftsmc"), default="rbfnn", help="controller (default rbfnn)")
+    c.add_argument(
+        "--no-flight",
+        action="store_true",
+        help="skip the flown cycle (by default a rehearsal is flown in this process, and each control cycle's "
+        "snapshot replayed through a fresh ControlCycle and timed)",
+    )
     c.add_argument("--json", action="store_true", help="print the figures as JSON")
     c.set_defaults(func=bench_control_main)
     s = sub.add_parser(
@@ -155,15 +163,88 @@ def bench_control(steps: int, method: str = "rbfnn", warmup: int = 2000, bar: Pr
     }
 
 
+def bench_cycle(bar: Progress | None = None) -> dict[str, Any]:
+    """`ControlCycle.step` as flown: the default rehearsal flown in this process (lockstep, in-memory MAVLink), each
+    cycle's `Snapshot` kept; then the snapshots replayed through a fresh `ControlCycle` of the same config and each
+    step timed (the reference interleaved). The replay must give back the flown setpoints: the cycle is pure."""
+    import tempfile
+
+    from companion import rehearse
+    from companion.config import load_config
+    from companion.control import cycle as cycle_mod
+
+    bar = bar if bar is not None else Progress("", False)
+    flown: list[tuple[Any, Any]] = []
+    step = cycle_mod.ControlCycle.step
+
+    def recording(self: Any, snap: Any) -> Any:
+        res = step(self, snap)
+        flown.append((snap, res.setpoint))
+        return res
+
+    parser = argparse.ArgumentParser()
+    rehearse.add_arguments(parser)
+    with tempfile.TemporaryDirectory() as tmp:
+        args = parser.parse_args(["--in-process", "--out", str(Path(tmp) / "run")])
+        cycle_mod.ControlCycle.step = recording  # type: ignore[method-assign]
+        try:
+            summary = rehearse.run(args, rehearse.FlightWatch(bar, "flying the rehearsal, "))
+        finally:
+            cycle_mod.ControlCycle.step = step  # type: ignore[method-assign]
+        config, _ = load_config(Path(tmp) / "run" / "companion.yaml")
+    replay = cycle_mod.ControlCycle(config)
+    timings, reference = [], []
+    identical = True
+    clock = time.perf_counter_ns
+    for k, (snap, setpoint) in enumerate(flown):
+        if k % 500 == 0:
+            bar.update(k / len(flown), f"replaying {len(flown)} cycles, {k} done")
+        t0 = clock()
+        res = replay.step(snap)
+        t1 = clock()
+        timings.append((t1 - t0) / 1000.0)
+        identical = identical and res.setpoint == setpoint
+        if k % 4 == 0:
+            reference.append(_reference_us())
+    timings.sort()
+    median = statistics.median(timings)
+    return {
+        "cycle_steps": len(timings),
+        "cycle_flight_passed": summary["passed"],
+        "cycle_replay_identical": identical,
+        "cycle_median_us": median,
+        "cycle_p99_us": timings[min(len(timings) - 1, math.ceil(0.99 * len(timings)) - 1)],
+        "cycle_max_us": timings[-1],
+        "cycle_reference_median_us": statistics.median(reference),
+        "cycle_goal_median_us": 50.0,
+        "cycle_goal_met": median <= 50.0,
+    }
+
+
 def bench_control_main(args: argparse.Namespace) -> int:
     if args.steps < 10000:
         print(f"uam bench control: --steps = {args.steps}; allowed: 10000 or more", file=sys.stderr)
         return 2
     with Progress("uam bench control", on_terminal(args.json)) as bar:
         res = bench_control(args.steps, args.method, bar=bar)
+        if not args.no_flight:
+            res.update(bench_cycle(bar))
     if args.json:
         print(json.dumps(res, indent=2))
     else:
+        if not args.no_flight:
+            print(
+                f"control cycle as flown (ControlCycle.step), {res['cycle_steps']} cycles of a rehearsal replayed"
+                f"{'' if res['cycle_replay_identical'] else ' (NOT identical to the flown setpoints)'}"
+            )
+            print(
+                f"  median {res['cycle_median_us']:.1f} us   p99 {res['cycle_p99_us']:.1f} us   "
+                f"max {res['cycle_max_us']:.1f} us; {res['reference_multiply_adds']} multiply-adds "
+                f"{res['cycle_reference_median_us']:.1f} us in the same run"
+            )
+            met = "met" if res["cycle_goal_met"] else "MISSED"
+            print(f"  goal: median <= {res['cycle_goal_median_us']:.0f} us: {met}")
+            print("paper study's controller step, separately:")
         print(f"control step ({res['method']}: planner + 3 position + 3 attitude channels), {res['steps']} steps")
         print(
             f"  median {res['step_median_us']:.1f} us   p99 {res['step_p99_us']:.1f} us   "

@@ -22,7 +22,7 @@ UAM_AT_ONCE = (
     "import sys; import companion.progress as p; p.SHOW_AFTER_S = 0.0; "
     "from companion.cli import main; sys.exit(main(sys.argv[1:]))"
 )
-FAST = ["bench", "control", "--steps", "10000"]
+FAST = ["bench", "control", "--steps", "10000", "--no-flight"]
 
 
 class Tty(io.StringIO):
