@@ -260,12 +260,25 @@ def bench_control_main(args: argparse.Namespace) -> int:
 
 
 def bench_sitl(sim_seconds: float, bar: Progress | None = None) -> dict[str, Any]:
+    """The flight through the kernel (what `uam sitl` runs), then the same flight through the readable physics
+    model (`--readable-physics`), in the same run: the kernel's figures, with the readable model's beside them."""
+    res = _bench_sitl_flight(sim_seconds, False, bar, "kernel")
+    readable = _bench_sitl_flight(sim_seconds, True, bar, "readable model")
+    res["readable_real_time_factor"] = readable["real_time_factor"]
+    res["readable_sitl_step_us"] = readable.get("sitl_step_us")
+    res["kernel_speedup"] = res["real_time_factor"] / readable["real_time_factor"]
+    return res
+
+
+def _bench_sitl_flight(sim_seconds: float, readable: bool, bar: Progress | None, what: str) -> dict[str, Any]:
     from sitl.loopback import Client, Flight, LockstepPilot, free_udp_port, read_log, sitl_process
 
     bar = bar if bar is not None else Progress("", False)
-    bar.update(0.0, "starting uam sitl --lockstep")
+    bar.update(0.0, f"starting uam sitl --lockstep ({what})")
     port = free_udp_port()
     args = ["--mavlink", f"udpin:127.0.0.1:{port}", "--lockstep", "--arming-settle-s", "0", "--json"]
+    if readable:
+        args.append("--readable-physics")
     with sitl_process(args, 1.0) as proc:
         client = Client(port)
         try:
@@ -278,7 +291,7 @@ def bench_sitl(sim_seconds: float, bar: Progress | None = None) -> dict[str, Any
             client.command(176, 1, 20)  # GUIDED_NOGPS
             client.mav.param_set_send(1, 1, b"GUID_OPTIONS", 8.0, 6)
             client.command(400, 1)  # arm
-            bar.update(0.0, f"flying {sim_seconds:g} s of simulation")
+            bar.update(0.0, f"flying {sim_seconds:g} s of simulation ({what})")
             # the timed loop: a lean client (every frame decoded by pymavlink, one setpoint per ATTITUDE)
             pilot = LockstepPilot(client)
             pilot.thrust = 0.5
@@ -305,8 +318,8 @@ def bench_sitl(sim_seconds: float, bar: Progress | None = None) -> dict[str, Any
         "physics_rate_hz": 1000.0,
         "setpoint_rate_hz": 100.0,
         "airborne": airborne,
-        "goal_real_time_factor": 20.0,
-        "goal_met": sim / wall >= 20.0,
+        "goal_real_time_factor": 50.0,
+        "goal_met": sim / wall >= 50.0,
     }
     if summary is not None and summary["physics_steps"] > 0:
         # the in-process cost per physics step (flight controller, physics, encoding, sending), averaged over
@@ -342,6 +355,10 @@ def bench_sitl_main(args: argparse.Namespace) -> int:
                 f"physics, encoding, sending): {100.0 * res['sitl_step_share']:.0f} % of the wall time, the rest "
                 "is messaging"
             )
+        print(
+            f"  the same flight through the readable physics model, same run: real-time factor "
+            f"{res['readable_real_time_factor']:.1f}x; the kernel is {res['kernel_speedup']:.2f}x as fast"
+        )
     return 0
 
 

@@ -70,6 +70,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         metavar="S",
         help="refuse arming before this simulation time after boot (ArduPilot default 15)",
     )
+    p.add_argument(
+        "--readable-physics",
+        action="store_true",
+        help="step the readable physics model (one function per law) instead of the kernel: the same results "
+        "within float rounding, slower (physics_model: readable)",
+    )
     p.add_argument("--json", action="store_true", help="print the run summary as JSON when stopped")
 
 
@@ -102,6 +108,8 @@ def config_from_args(args: argparse.Namespace) -> SitlConfig:
         changes["autopilot"] = dataclasses.replace(cfg.autopilot, **ap_changes)
     if args.load_cell:
         changes["scenario"] = dataclasses.replace(cfg.scenario, load_cell_fitted=True)
+    if args.readable_physics:
+        changes["physics_model"] = "readable"
     return dataclasses.replace(cfg, **changes) if changes else cfg
 
 
@@ -122,7 +130,7 @@ def build_world_and_flavour(cfg: SitlConfig) -> tuple[Any, Any]:
     from sitl.physics.world import World
 
     preset = load_preset(cfg.vehicle)
-    world = World(preset, cfg.scenario, cfg.seed)
+    world = World(preset, cfg.scenario, cfg.seed, readable=cfg.physics_model == "readable")
     rot = preset.rotors
     # the autopilot is configured for the vehicle's nominal motors (a thrust-model error lives in the world)
     mixer_params = MixerParams(

@@ -29,7 +29,10 @@ from sitl.server import ClockConfig
 
 FLAVORS = ("ardupilot", "px4")
 DEFAULT_ENDPOINT = "udpout:127.0.0.1:14550"
-_TOP_KEYS = ("vehicle", "flavor", "seed", "mavlink", "clock", "signing", "scenario", "autopilot")
+_TOP_KEYS = ("vehicle", "flavor", "seed", "physics_model", "mavlink", "clock", "signing", "scenario", "autopilot")
+# kernel: `World._rk4`, the laws written out (the default); readable: sitl/physics/readable.py, one function per
+# law (the same results within float rounding, slower: for checking the kernel)
+PHYSICS_MODELS = ("kernel", "readable")
 
 
 @dataclasses.dataclass(frozen=True, slots=True)
@@ -56,6 +59,7 @@ class SitlConfig:
     vehicle: str = "x680"
     flavor: str = "ardupilot"
     seed: int = 1
+    physics_model: str = "kernel"
     mavlink: tuple[EndpointSpec, ...] = (parse_endpoint(DEFAULT_ENDPOINT),)
     clock: ClockConfig = dataclasses.field(default_factory=ClockConfig)
     signing: SigningConfig = dataclasses.field(default_factory=SigningConfig)
@@ -65,6 +69,8 @@ class SitlConfig:
     def __post_init__(self) -> None:
         if self.flavor not in FLAVORS:
             raise ValueError(f"flavor = {self.flavor!r}; allowed: {', '.join(FLAVORS)}")
+        if self.physics_model not in PHYSICS_MODELS:
+            raise ValueError(f"physics_model = {self.physics_model!r}; allowed: {', '.join(PHYSICS_MODELS)}")
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
             raise ValueError(f"seed = {self.seed!r}; allowed: an integer >= 0")
         if not isinstance(self.vehicle, str) or not self.vehicle:
@@ -86,7 +92,7 @@ def config_from_mapping(raw: Mapping[str, Any]) -> SitlConfig:
     if unknown:
         raise ValueError(f"unknown key(s) {', '.join(map(str, unknown))}; known keys: {', '.join(_TOP_KEYS)}")
     kwargs: dict[str, Any] = {}
-    for key in ("vehicle", "flavor", "seed"):
+    for key in ("vehicle", "flavor", "seed", "physics_model"):
         if key in raw:
             kwargs[key] = raw[key]
     if "mavlink" in raw:

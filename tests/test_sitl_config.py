@@ -76,3 +76,16 @@ def test_bench_sitl_prints_real_time_factor():
     assert out.returncode == 0, out.stderr
     res = json.loads(out.stdout)
     assert res["sim_time_s"] >= 5.5 and res["real_time_factor"] > 0 and res["airborne"]
+    # the same flight through the readable model, beside it (no speed asserted: the machines are shared)
+    assert res["readable_real_time_factor"] > 0 and res["readable_sitl_step_us"] > 0
+    assert res["kernel_speedup"] == res["real_time_factor"] / res["readable_real_time_factor"]
+    assert res["goal_real_time_factor"] == 50.0
+
+
+def test_sitl_config_physics_model(tmp_path):
+    from sitl.config import config_from_mapping
+
+    assert config_from_mapping({}).physics_model == "kernel"
+    assert config_from_mapping({"physics_model": "readable"}).physics_model == "readable"
+    with pytest.raises(ValueError, match="physics_model = 'fast'; allowed: kernel, readable"):
+        config_from_mapping({"physics_model": "fast"})

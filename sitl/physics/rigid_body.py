@@ -1,5 +1,7 @@
-"""6-DOF rigid body with a quaternion attitude, integrated by fixed-step RK4 (`World._rk4`, which writes out
-`rigid_body_derivative` in its stage loop and renormalises the quaternion as `normalise_quaternion`).
+"""6-DOF rigid body with a quaternion attitude, integrated by fixed-step RK4 (`rk4_step`). The readable model
+(sitl/physics/readable.py) steps the world with these functions; the kernel that runs (`World._rk4`) writes
+`rigid_body_derivative`, the contact laws and `rk4_step` out in one stage loop, tested equal to it
+(tests/sitl/test_kernel.py).
 
 State (13 floats, a plain list so the 1 kHz step stays in Python floats):
     [n, e, d,  vn, ve, vd,  qw, qx, qy, qz,  p, q, r]
@@ -11,6 +13,7 @@ I omega' = tau - omega x I omega (diagonal inertia about the centre of mass).
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 STATE_SIZE = 13
 POS, VEL, QUAT, OMEGA = slice(0, 3), slice(3, 6), slice(6, 10), slice(10, 13)
@@ -67,3 +70,17 @@ def normalise_quaternion(s: list[float]) -> None:
     if n > 0.0:
         inv = 1.0 / n
         s[6], s[7], s[8], s[9] = qw * inv, qx * inv, qy * inv, qz * inv
+
+
+def rk4_step(s: list[float], dt_s: float, derivative: Callable[[list[float]], list[float]]) -> list[float]:
+    """One classical RK4 step of `s' = derivative(s)`, the quaternion renormalised afterwards:
+    k1 = f(s), k2 = f(s + dt/2 k1), k3 = f(s + dt/2 k2), k4 = f(s + dt k3), s + dt/6 (k1 + 2 k2 + 2 k3 + k4)."""
+    h2 = 0.5 * dt_s
+    k1 = derivative(s)
+    k2 = derivative([x + h2 * k for x, k in zip(s, k1, strict=True)])
+    k3 = derivative([x + h2 * k for x, k in zip(s, k2, strict=True)])
+    k4 = derivative([x + dt_s * k for x, k in zip(s, k3, strict=True)])
+    h6 = dt_s / 6.0
+    out = [x + h6 * (a + 2.0 * (b + c) + d) for x, a, b, c, d in zip(s, k1, k2, k3, k4, strict=True)]
+    normalise_quaternion(out)
+    return out

@@ -27,6 +27,7 @@ import numpy as np
 
 from companion.control.frames import quat_from_euler
 from companion.control.params import param, validate
+from sitl.physics import readable
 from sitl.physics.arm import ArmServo, tip_position_frd, tip_velocity_frd
 from sitl.physics.contact import NO_CONTACT, FrictionPoint, PointContact, TargetParams
 from sitl.physics.environment import Environment, FanParams, PaperDisturbanceParams, WindParams
@@ -103,8 +104,11 @@ class WorldScenario:
 class World:
     """One simulated UAM in its world. Deterministic for a given preset, scenario, seed and input sequence."""
 
-    def __init__(self, preset: Preset, scenario: WorldScenario, seed: int) -> None:
+    def __init__(self, preset: Preset, scenario: WorldScenario, seed: int, readable: bool = False) -> None:
+        """`readable`: step the readable model (sitl/physics/readable.py: one function per law) instead of the
+        kernel `_rk4` that writes them out; the same results within float rounding, several times slower."""
         self.preset = preset
+        self.readable = readable
         self.scenario = scenario
         self.physics_step_s: float = preset.physics_step_s
         dt = self.physics_step_s
@@ -337,7 +341,9 @@ class World:
 
     # ------------------------------------------------------------------ dynamics
     def _rk4(self, s: list[float], dt_s: float, first_only: bool = False) -> list[float]:
-        """One classical RK4 step of the rigid body under the held inputs, the quaternion renormalised afterwards
+        """THE KERNEL: the readable model's `step_state` (sitl/physics/readable.py) written out, tested equal to it
+        step by step (tests/sitl/test_kernel.py). One classical RK4 step of the rigid body under the held inputs,
+        the quaternion renormalised afterwards
         (`rk4_step(s, dt_s, deriv)` with the derivative written into its stage loop, the same arithmetic stage by
         stage: at 1 kHz the four derivative calls, their state lists and the unpacking of the held inputs in each
         were a large share of the step). `first_only`: the derivative at `s` instead (RK4's k1)."""
@@ -669,7 +675,7 @@ class World:
                 self._advance_time()
                 return
             self._rest_held = None  # an input changed: integrate again
-        new = self._rk4(s, dt)
+        new = readable.step_state(self, s, dt) if self.readable else self._rk4(s, dt)
         self._s = new
         # the mean acceleration over the step (what an accelerometer integrates) is taken from the two states
         # when state() is built, so it needs no extra derivative evaluation
@@ -772,7 +778,7 @@ class World:
         else:
             p = self._step_from
             if p is None:  # before the first step
-                d = self._rk4(s, self.physics_step_s, first_only=True)
+                d = readable.derivative(self, s) if self.readable else self._rk4(s, self.physics_step_s, True)
                 an, ae, ad = d[3], d[4], d[5]
             else:  # the mean acceleration over the last step
                 dt = self.physics_step_s

@@ -1,0 +1,162 @@
+"""The physics kernel (`World._rk4`, the laws written out in one stage loop) against the readable model
+(sitl/physics/readable.py, one function per law): two worlds of one scenario and seed, one stepping each, fed the
+same inputs, stay equal step by step within float rounding over free flight, wind with turbulence and gusts, the
+ground (resting, lift-off) and the target (pressing, stick, slip). Equal to the rounding of a different order of
+the same sums: the kernel sums each RK4 stage as a (b + c) + d, the readable model term by term."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+
+import pytest
+
+from companion.control.frames import euler_from_quat, mission_attitude_to_frd_quat, mission_to_ned
+from sitl.physics.arm import tip_position_frd
+from sitl.physics.contact import TargetParams
+from sitl.physics.environment import WindParams
+from sitl.physics.presets import Preset, load_preset
+from sitl.physics.rotors import pwm_for_thrust
+from sitl.physics.world import World, WorldScenario
+
+X680 = load_preset("x680")
+# a state differs by at most this, relative to its magnitude (or absolute below 1): the two sum the same terms in
+# another order, and an RK4 step of a stiff contact (5000 N/m) amplifies a rounding difference a little
+TOLERANCE = 1e-9
+
+Inputs = Callable[[int], tuple[tuple[float, float, float, float], float]]
+
+
+def _pwm(thrust_n: float, preset: Preset = X680) -> float:
+    r = preset.rotors
+    return pwm_for_thrust(thrust_n, r.motor_thrust_max_n, r.motor_spin_min, r.motor_spin_max, r.motor_thrust_expo)
+
+
+def _hover_quarter_n() -> float:
+    return X680.body.mass_kg * X680.body.gravity_m_s2 / 4.0
+
+
+def _free_flight() -> tuple[WorldScenario, Inputs]:
+    scn = WorldScenario(
+        initial_on_ground=False,
+        initial_pos_ned_m=(0.0, 0.0, -5.0),
+        initial_euler_frd_rad=(0.05, -0.1, 0.3),
+        initial_motor_pwm_us=_pwm(_hover_quarter_n()),
+    )
+    h = _hover_quarter_n()
+
+    def inputs(k: int) -> tuple[tuple[float, float, float, float], float]:
+        # a little more on the front motors (1 and 3), then on the back ones, every 0.2 s (a pitch torque that
+        # rocks the body), motors 1 and 2 (counter-clockwise) a little faster (a yaw torque), the arm swinging down
+        d = 0.004 * h if (k // 200) % 2 == 0 else -0.004 * h
+        return (_pwm(h + d + 0.002 * h), _pwm(h - d + 0.002 * h), _pwm(h + d), _pwm(h - d)), min(0.8, k * 1e-3)
+
+    return scn, inputs
+
+
+def _wind() -> tuple[WorldScenario, Inputs]:
+    scn, inputs = _free_flight()
+    wind = WindParams(mean_ned_m_s=(3.0, -2.0, 0.0), turbulence_std_m_s=0.8, gust_max_m_s=2.0, gust_interval_mean_s=0.5)
+    return WorldScenario(**{**_fields(scn), "wind": wind}), inputs
+
+
+def _ground() -> tuple[WorldScenario, Inputs]:
+    scn = WorldScenario(initial_on_ground=True, initial_euler_frd_rad=(0.0, 0.0, 0.4))
+    h = _hover_quarter_n()
+
+    def inputs(k: int) -> tuple[tuple[float, float, float, float], float]:
+        # stopped, then spinning up to 1.2 x hover over 2 s (resting on the feet, sliding a little, lifting off)
+        t = max(0.0, min(1.0, (k - 300) / 2000.0))
+        thrust = 1.2 * h * t
+        return (_pwm(thrust * 1.01), _pwm(thrust), _pwm(thrust * 0.99), _pwm(thrust)), 0.0
+
+    return scn, inputs
+
+
+def _slope(lock: bool, mu: float, thrust_from_n: float, thrust_to_n: float) -> tuple[WorldScenario, Inputs]:
+    """Pressed against a 30 deg slope at 20 deg pitch (the arm along -n, the tip 1 mm in), the thrust ramped."""
+    th, ph, az = math.radians(20.0), math.radians(30.0), math.radians(30.0)
+    q = mission_attitude_to_frd_quat((0.0, th, 0.0), az)
+    delta = math.pi / 2.0 - ph - th
+    point = (1.0, 2.0, -3.0)
+    tip_b = tip_position_frd(delta, X680.arm.arm_length_m, X680.arm.arm_base_offset_m)
+    w, x, y, z = q
+    rot = (
+        (1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)),
+        (2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)),
+        (2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)),
+    )
+    n_ned = mission_to_ned((-math.sin(ph), 0.0, math.cos(ph)), az)
+    pos = tuple(point[i] - sum(rot[i][j] * tip_b[j] for j in range(3)) - 1e-3 * n_ned[i] for i in range(3))
+    scn = WorldScenario(
+        target=TargetParams(point_ned_m=point, inclination_deg=30.0, azimuth_deg=30.0, mu=mu),
+        initial_on_ground=False,
+        initial_pos_ned_m=pos,  # type: ignore[arg-type]
+        initial_euler_frd_rad=euler_from_quat(q),
+        initial_arm_rad=delta,
+        initial_motor_pwm_us=_pwm(thrust_from_n / 4.0),
+        lock_attitude=lock,
+    )
+
+    def inputs(k: int) -> tuple[tuple[float, float, float, float], float]:
+        u1 = thrust_from_n + (thrust_to_n - thrust_from_n) * min(1.0, k / 2000.0)
+        return (_pwm(u1 / 4.0),) * 4, delta
+
+    return scn, inputs
+
+
+def _fields(scn: WorldScenario) -> dict[str, object]:
+    return {f: getattr(scn, f) for f in WorldScenario.__dataclass_fields__}
+
+
+# steps compared: 3 s each, but 0.7 s for the free attitude against the slope (the contact moment pitches the body
+# onto the target, a crash, by 0.8 s)
+STEPS = {"slope-pressing-free-attitude": 700}
+SCENARIOS: dict[str, Callable[[], tuple[WorldScenario, Inputs]]] = {
+    "free-flight": _free_flight,
+    "wind-turbulence-gusts": _wind,
+    "ground-rest-and-lift-off": _ground,
+    # the thrust lowered slowly: the friction that holds the vehicle up the slope reaches mu f and it slips
+    "slope-stick-then-slip": lambda: _slope(True, 0.5, 4.0, 2.0),
+    # free attitude: pressing, the body pitching and rolling under the contact moment
+    "slope-pressing-free-attitude": lambda: _slope(False, 0.5, 6.0, 8.0),
+}
+
+
+def _close(a: list[float], b: list[float]) -> float:
+    """The largest difference, relative above 1."""
+    return max(abs(x - y) / max(1.0, abs(x)) for x, y in zip(a, b, strict=True))
+
+
+@pytest.mark.parametrize("name", list(SCENARIOS))
+def test_the_kernel_steps_as_the_readable_model(name: str) -> None:
+    scn, inputs = SCENARIOS[name]()
+    kernel, model = World(X680, scn, seed=3), World(X680, scn, seed=3, readable=True)
+    assert not kernel.readable and model.readable
+    worst = 0.0
+    seen = {"contact": False, "slip": False, "ground": False}
+    for k in range(STEPS.get(name, 3000)):
+        pwm, servo = inputs(k)
+        kernel.step(pwm, servo)
+        model.step(pwm, servo)
+        diff = _close(kernel._s, model._s)
+        worst = max(worst, diff)
+        assert diff <= TOLERANCE, f"{name}: step {k}: states differ by {diff:.3g}"
+        a, b = kernel.state(), model.state()
+        assert (a.contact.in_contact, a.contact.slipping, a.on_ground, a.crashed) == (
+            b.contact.in_contact,
+            b.contact.slipping,
+            b.on_ground,
+            b.crashed,
+        ), f"{name}: step {k}"
+        seen["contact"] |= a.contact.in_contact
+        seen["slip"] |= a.contact.slipping
+        seen["ground"] |= a.on_ground
+    # each scenario exercised what it is named for
+    if name.startswith("slope"):
+        assert seen["contact"]
+    if name == "slope-stick-then-slip":
+        assert seen["slip"]
+    if name == "ground-rest-and-lift-off":
+        assert seen["ground"] and not kernel.state().on_ground  # rested, then lifted off
+    assert not kernel.crashed
