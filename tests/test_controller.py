@@ -139,7 +139,8 @@ def test_closed_loop_altitude_converges(method):
 def test_control_core_imports_no_io():
     code = (
         "import sys, companion.control.flight, companion.control.force_estimate, companion.control.frames,"
-        " companion.control.equilibrium, companion.control.planner, companion.paper.controller;"
+        " companion.control.equilibrium, companion.control.planner, companion.control.cycle,"
+        " companion.paper.controller;"
         "bad = [m for m in ('asyncio', 'pymavlink', 'mcap', 'socket', 'yaml', 'numpy') if m in sys.modules];"
         "print(','.join(bad))"
     )

@@ -26,9 +26,8 @@ from __future__ import annotations
 import dataclasses
 import math
 from collections.abc import Sequence
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from companion.config import CompanionConfig
 from companion.control import frames
 from companion.control.flight import FlightController, FlightOutput, FlightReference
 from companion.control.force_estimate import contact_force_from_thrust, thrust_vector
@@ -46,6 +45,9 @@ from companion.log.topics import (
 from companion.mission import CONTACT_PHASES, END_PHASES, FLYING_PHASES, Geometry, Mission, MissionInputs, Phase
 from companion.safety import SafetyInputs, SafetySupervisor, SafetyVerdict
 from companion.servo import ArmServo, ServoCommand
+
+if TYPE_CHECKING:
+    from companion.config import CompanionConfig
 
 MAV_LANDED_STATE_IN_AIR = 2
 TRACKED_PHASES = frozenset(

@@ -1,31 +1,36 @@
-"""The companion's MCAP flight log: topics and schemas, a writer off the control path, a reader for killed logs."""
+"""The companion's MCAP flight log: topics and schemas, a writer off the control path, a reader for killed logs.
 
-from companion.log.reader import LogReadReport, LogRecord, read_log, read_log_report, read_metadata
-from companion.log.topics import TOPICS, LogLevel, Topic
-from companion.log.writer import (
-    FlightLog,
-    FlightLogError,
-    FlightLogHandler,
-    LogParams,
-    LogStats,
-    config_metadata,
-    version_metadata,
-)
+The names below are loaded on first use (PEP 562), so that importing `companion.log.topics` (topic names, levels,
+schemas: what the pure control cycle needs) does not import the writer, the reader and mcap with it."""
 
-__all__ = [
-    "TOPICS",
-    "FlightLog",
-    "FlightLogError",
-    "FlightLogHandler",
-    "LogLevel",
-    "LogParams",
-    "LogReadReport",
-    "LogRecord",
-    "LogStats",
-    "Topic",
-    "config_metadata",
-    "read_log",
-    "read_log_report",
-    "read_metadata",
-    "version_metadata",
-]
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+_WHERE = {
+    "LogReadReport": "reader",
+    "LogRecord": "reader",
+    "read_log": "reader",
+    "read_log_report": "reader",
+    "read_metadata": "reader",
+    "TOPICS": "topics",
+    "LogLevel": "topics",
+    "Topic": "topics",
+    "FlightLog": "writer",
+    "FlightLogError": "writer",
+    "FlightLogHandler": "writer",
+    "LogParams": "writer",
+    "LogStats": "writer",
+    "config_metadata": "writer",
+    "version_metadata": "writer",
+}
+
+__all__ = sorted(_WHERE)
+
+
+def __getattr__(name: str) -> Any:
+    module = _WHERE.get(name)
+    if module is None:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    return getattr(importlib.import_module(f"{__name__}.{module}"), name)
