@@ -5,7 +5,7 @@ over free flight, wind, ground contact and target contact with stick and slip, a
 same flight through both. `World(..., readable=True)` runs this model instead of the kernel (slower).
 
 The laws, over one step with the inputs held (`World._hold_inputs`):
-- rotation R(q): FRD body -> NED (`rotation`);
+- rotation R(q): FRD body -> NED (`companion.control.frames.rotation_from_quat`);
 - drag: quadratic per body axis on the air-relative velocity, f_b = -k_d |u_b| u_b (`drag_body`);
 - thrust: -T along z_B (FRD z is down);
 - contact: the target at the arm tip and the ground at the four feet, each a `FrictionPoint.force` (spring-damper
@@ -19,6 +19,7 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING
 
+from companion.control.frames import rotation_from_quat as rotation
 from sitl.physics.rigid_body import rigid_body_derivative, rk4_step
 from sitl.physics.types import Vec3
 
@@ -27,16 +28,6 @@ if TYPE_CHECKING:
     from sitl.physics.world import World
 
 Rotation = tuple[Vec3, Vec3, Vec3]
-
-
-def rotation(q_wxyz: tuple[float, float, float, float]) -> Rotation:
-    """The rotation matrix (rows) of a unit quaternion body FRD -> NED."""
-    w, x, y, z = q_wxyz
-    return (
-        (1.0 - 2.0 * (y * y + z * z), 2.0 * (x * y - w * z), 2.0 * (x * z + w * y)),
-        (2.0 * (x * y + w * z), 1.0 - 2.0 * (x * x + z * z), 2.0 * (y * z - w * x)),
-        (2.0 * (x * z - w * y), 2.0 * (y * z + w * x), 1.0 - 2.0 * (x * x + y * y)),
-    )
 
 
 def body_to_ned(r: Rotation, v: Vec3) -> Vec3:

@@ -11,7 +11,7 @@ from collections.abc import Callable
 
 import pytest
 
-from companion.control.frames import euler_from_quat, mission_attitude_to_frd_quat, mission_to_ned
+from companion.control.frames import euler_from_quat, mission_attitude_to_frd_quat, mission_to_ned, rotation_from_quat
 from sitl.physics.arm import tip_position_frd
 from sitl.physics.contact import TargetParams
 from sitl.physics.environment import WindParams
@@ -80,12 +80,7 @@ def _slope(lock: bool, mu: float, thrust_from_n: float, thrust_to_n: float) -> t
     delta = math.pi / 2.0 - ph - th
     point = (1.0, 2.0, -3.0)
     tip_b = tip_position_frd(delta, X680.arm.arm_length_m, X680.arm.arm_base_offset_m)
-    w, x, y, z = q
-    rot = (
-        (1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)),
-        (2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)),
-        (2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)),
-    )
+    rot = rotation_from_quat(q)
     n_ned = mission_to_ned((-math.sin(ph), 0.0, math.cos(ph)), az)
     pos = tuple(point[i] - sum(rot[i][j] * tip_b[j] for j in range(3)) - 1e-3 * n_ned[i] for i in range(3))
     scn = WorldScenario(
