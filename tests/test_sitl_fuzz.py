@@ -286,14 +286,17 @@ def test_fuzzed_link_does_not_disturb_the_stream_the_clock_or_the_commands():
             probe = Frames()
             probe.mav.srcSystem = PROBE_SYSID
             probe_cmd = probe.encode(probe.mavlink.MAVLink_command_long_message(1, 1, 31999, 0, 0, 0, 0, 0, 0, 0, 0))
+            # up to 10 rounds of 2 s: the simulator first drains what the flood left in its socket buffer (5
+            # rounds of 1 s went unanswered once, with the suite beside two busy loops on 2 cores); the claim is
+            # that a clean command is parsed after the garbage, not how fast
             ack = None
-            for _ in range(5):
+            for _ in range(10):
                 for _ in range(PROBES_PER_ROUND):
                     fuzz.sendto(probe_cmd, ("127.0.0.1", fuzz_port))
                 ack = _wait_frame(
                     fuzz,
                     parser,
-                    1.0,
+                    2.0,
                     lambda m: m.get_type() == "COMMAND_ACK" and m.command == 31999 and m.target_system == PROBE_SYSID,
                 )
                 if ack is not None:
