@@ -203,20 +203,22 @@ class CompanionApp:
             raise
         async with flight_log as flog:
             self._flog = flog
-            flog.event(LogLevel.INFO, "uam fly", f"uam {__version__} starting; log {self.log_path}")
-            self._log_housekeeping()
-            self._servo_backend = self._make_servo_backend()
-            async with open_link(self.config.link, self._transport) as link:
-                self._link = link
-                link.add_listener(self._on_frame)
-                link.add_restored_listener(self._on_link_restored)
-                self._install_signals()
-                try:
+            # From here on a signal is ours: before the link opens too (a serial device still missing is waited
+            # for, and a SIGTERM seen with the default action there killed the process with its log unfinished)
+            self._install_signals()
+            try:
+                flog.event(LogLevel.INFO, "uam fly", f"uam {__version__} starting; log {self.log_path}")
+                self._log_housekeeping()
+                self._servo_backend = self._make_servo_backend()
+                async with open_link(self.config.link, self._transport) as link:
+                    self._link = link
+                    link.add_listener(self._on_frame)
+                    link.add_restored_listener(self._on_link_restored)
                     async with asyncio.TaskGroup() as tg:
                         tg.create_task(self._control_loop())
                         tg.create_task(self._procedures())
-                finally:
-                    self._remove_signals()
+            finally:
+                self._remove_signals()
             code = self._exit_code()
             flog.event(LogLevel.INFO, "uam fly", f"finished: phase {self.mission.phase.value}, exit {code}")
         self.notifier.stopping(f"finished: phase {self.mission.phase.value}, exit {code}")
