@@ -55,6 +55,20 @@ def test_the_ground_station_receives_the_companions_messages_over_the_wire() -> 
     with sitl_process(args, startup_s=1.0):
         companion, gcs = Client(port_c, *COMPANION), Client(port_g, *GCS)
         try:
+            # the companion is heard first: until the simulator has learned its route, a command addressed to it is
+            # the flight controller's to handle (ArduPilot's routing, `route` in sitl/server.py), and a first command
+            # sent before its first HEARTBEAT was answered once (a fresh-clone run on 2 workers). Its HEARTBEAT
+            # forwarded to the ground station shows the route is known.
+            learned = time.monotonic() + 10.0
+            heard = False
+            while not heard and time.monotonic() < learned:
+                gcs.heartbeat()
+                companion.heartbeat()
+                while (m := gcs.recv(0.05)) is not None:
+                    heard = heard or (
+                        m.get_type() == "HEARTBEAT" and (m.get_srcSystem(), m.get_srcComponent()) == COMPANION
+                    )
+            assert heard, "the companion's HEARTBEAT never reached the ground station"
             got: dict[str, list] = {}
             end = time.monotonic() + 15.0
             while time.monotonic() < end and not {"STATUSTEXT", "NAMED_VALUE_FLOAT", "COMMAND_LONG"} <= set(got):
