@@ -220,7 +220,7 @@ def test_to_jsonable_converts_what_the_app_logs():
         "np_int": 7,
         "np_bool": True,
         "bytes": [0, 255],
-        "phase": "HOLD",
+        "phase": 7,
         "level": 4,
         "sample": {"force_n": None, "q_wxyz": [1.0, 0.0, 0.0, 0.0]},
         "3": "int key",
@@ -234,6 +234,27 @@ def test_encode_payload_writes_null_for_non_finite_and_never_nan():
     assert b"NaN" not in data and b"Infinity" not in data
     assert json.loads(data) == {"a": [1.0, None], "b": {"c": None}, "d": None}
     assert json.loads(encode_payload({"x": 1.5, "y": "s"})) == {"x": 1.5, "y": "s"}
+
+
+def test_encode_payload_gives_what_to_jsonable_gives_for_anything_the_app_logs():
+    """orjson's fast path and the `to_jsonable` path write the same data: numpy values, bytes, enums (their value),
+    dataclasses, non-string keys, integers beyond 64 bits (which orjson refuses: `json` writes them)."""
+    value = {
+        "np_vec": np.array([1.0, np.nan, 3.0]),
+        "np_f64": np.float64(0.25),
+        "bytes": b"\x00\xff",
+        "phase": _Phase.HOLD,
+        "level": LogLevel.ERROR,
+        "sample": _Sample(force_n=math.inf, q_wxyz=(1.0, 0.0, 0.0, 0.0)),
+        3: "int key",
+        "big": 2**70,
+        "floats": [0.1, 1e-7, 1e22, -0.0, 5e-324, 1.7976931348623157e308],
+    }
+    data = encode_payload(value)
+    assert b"NaN" not in data and b"Infinity" not in data and b", " not in data and b": " not in data
+    assert json.loads(data) == to_jsonable(value)
+    plain = {"t": 12.5, "q": [1.0, 0.0, -0.5, 0.123456789012345], "n": 3, "s": "hold", "ok": True, "none": None}
+    assert encode_payload(plain) == json.dumps(plain, separators=(",", ":")).encode()
 
 
 def test_mavlink_payload_fields_raw_bytes_and_non_finite():

@@ -35,6 +35,7 @@ from types import TracebackType
 from typing import IO, Any, Literal
 
 import numpy as np
+import orjson
 from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, Writer
 
 import companion
@@ -169,7 +170,8 @@ def _check_metadata(metadata: Mapping[str, Mapping[str, str]]) -> dict[str, dict
 
 def to_jsonable(value: Any) -> Any:
     """`value` as plain JSON data: non-finite floats become None, bytes lists of ints, numpy values Python ones,
-    enums their name (IntEnum and StrEnum their value, as `json` does), dataclasses dicts of their fields.
+    enums their value (as orjson, and `json` for IntEnum and StrEnum, write them), dataclasses dicts of their
+    fields.
 
     Raises TypeError for anything else.
     """
@@ -186,19 +188,34 @@ def to_jsonable(value: Any) -> Any:
     if isinstance(value, (np.ndarray, np.generic)):
         return to_jsonable(value.tolist())
     if isinstance(value, enum.Enum):
-        return value.name
+        return to_jsonable(value.value)
     if dataclasses.is_dataclass(value) and not isinstance(value, type):
         return {f.name: to_jsonable(getattr(value, f.name)) for f in dataclasses.fields(value)}
     raise TypeError(f"a {type(value).__name__} cannot be written to the flight log")
 
 
+# orjson's fast path takes plain data only: dataclasses and subclasses of str, int, dict and list (IntEnum, StrEnum,
+# numpy's float64) go to `_not_plain`, which sends the payload to `to_jsonable`'s path (orjson writes non-finite
+# floats as null there too, and plain enums by their value, as `to_jsonable` does)
+_ORJSON_PLAIN = orjson.OPT_PASSTHROUGH_DATACLASS | orjson.OPT_PASSTHROUGH_SUBCLASS | orjson.OPT_PASSTHROUGH_DATETIME
+
+
+def _not_plain(value: Any) -> Any:
+    raise TypeError(type(value).__name__)
+
+
 def encode_payload(payload: Mapping[str, Any]) -> bytes:
-    """The JSON bytes of `payload` (compact, `allow_nan=False`, non-finite floats as null)."""
+    """The JSON bytes of `payload` (compact, non-finite floats as null, no NaN or Infinity token): orjson, in C (about
+    15x as fast as `json` on the log's records, most of the writer thread's time); a payload that is not plain data
+    goes through `to_jsonable` first; integers beyond 64 bits, which orjson refuses, through `json`."""
     try:
-        # Fast path, all in C: plain dicts of finite floats, ints, strings and lists.
-        return json.dumps(payload, allow_nan=False, separators=(",", ":")).encode()
-    except (ValueError, TypeError):
-        return json.dumps(to_jsonable(payload), allow_nan=False, separators=(",", ":")).encode()
+        return orjson.dumps(payload, default=_not_plain, option=_ORJSON_PLAIN)
+    except TypeError:  # (orjson.JSONEncodeError is a TypeError)
+        plain = to_jsonable(payload)
+    try:
+        return orjson.dumps(plain)
+    except TypeError:
+        return json.dumps(plain, allow_nan=False, separators=(",", ":")).encode()
 
 
 def _has_non_finite(value: Any) -> bool:
