@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import re
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -18,25 +19,45 @@ import pytest
 HOLD_LIMIT_N = 0.5
 
 
-def rehearse(tmp_path: Path, *args: str, gcs: bool = False, flown: bool = True) -> tuple[int, dict[str, Any]]:
-    out = tmp_path / "run"
+def start_rehearsal(tmp_path: Path, *args: str, gcs: bool = False) -> subprocess.Popen[str]:
+    """`uam rehearse --json --out <tmp_path>/run ARGS` started as a process (`finish_rehearsal` waits for it)."""
     gcs_args = [] if gcs else ["--no-gcs"]
-    proc = subprocess.run(
-        [sys.executable, "-m", "companion.cli", "rehearse", *gcs_args, "--json", "--out", str(out), *args],
-        capture_output=True,
-        text=True,
-        timeout=400,
-    )
+    cmd = [sys.executable, "-m", "companion.cli", "rehearse", *gcs_args, "--json", "--out", str(tmp_path / "run")]
+    return subprocess.Popen([*cmd, *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def stop_rehearsal(proc: subprocess.Popen[str]) -> None:
+    """End a rehearsal still running: SIGINT (its KeyboardInterrupt stops the SITL and companion it started),
+    SIGKILL after 20 s."""
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.communicate(timeout=20)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.communicate()
+
+
+def finish_rehearsal(tmp_path: Path, proc: subprocess.Popen[str], flown: bool = True) -> tuple[int, dict[str, Any]]:
+    """(exit status, JSON summary) of a rehearsal `start_rehearsal` started, once it has ended (400 s at most)."""
+    out = tmp_path / "run"
     try:
-        summary = json.loads(proc.stdout)
+        stdout, stderr = proc.communicate(timeout=400)
+    except subprocess.TimeoutExpired:
+        stop_rehearsal(proc)
+        raise AssertionError("the rehearsal did not end within 400 s") from None
+    try:
+        summary = json.loads(stdout)
     except json.JSONDecodeError:
-        raise AssertionError(
-            f"no JSON summary (exit {proc.returncode}): {proc.stdout[-2000:]} {proc.stderr[-2000:]}"
-        ) from None
+        raise AssertionError(f"no JSON summary (exit {proc.returncode}): {stdout[-2000:]} {stderr[-2000:]}") from None
     assert (out / "sitl.yaml").is_file() and (out / "companion.yaml").is_file()
     assert (out / "flight.mcap").is_file() or not flown
     assert json.loads((out / "summary.json").read_text())["passed"] == summary["passed"]
     return proc.returncode, summary
+
+
+def rehearse(tmp_path: Path, *args: str, gcs: bool = False, flown: bool = True) -> tuple[int, dict[str, Any]]:
+    return finish_rehearsal(tmp_path, start_rehearsal(tmp_path, *args, gcs=gcs), flown)
 
 
 def assert_flight_met_limits(code: int, s: dict[str, Any], min_hold_samples: float = 400) -> None:
@@ -101,34 +122,43 @@ def test_rehearsal_variants_hold_within_half_a_newton(tmp_path: Path, args: tupl
 
 
 @pytest.mark.parametrize(
-    ("rate", "flavor", "clock"),
-    [
-        # issue 10 B: both ends of the supported 50-250 Hz on both autopilots, each end in lockstep and paced at
-        # real time (the vehicle's own pace: wall-time staleness limits as on the vehicle)
-        ("50", "ardupilot", "--lockstep"),
-        ("250", "px4", "--lockstep"),
-        ("50", "px4", "--realtime"),
-        ("250", "ardupilot", "--realtime"),
-    ],
-    ids=["50Hz-ardupilot-lockstep", "250Hz-px4-lockstep", "50Hz-px4-paced", "250Hz-ardupilot-paced"],
+    ("rate", "flavor"),
+    # issue 10 B: both ends of the supported 50-250 Hz on both autopilots, each end in lockstep (here) and paced at
+    # real time (next test)
+    [("50", "ardupilot"), ("250", "px4")],
+    ids=["50Hz-ardupilot-lockstep", "250Hz-px4-lockstep"],
 )
-def test_every_supported_control_rate_flies_the_default_mission(
-    tmp_path: Path, rate: str, flavor: str, clock: str
-) -> None:
-    code, s = rehearse(tmp_path, "--rate-hz", rate, "--flavor", flavor, clock)
+def test_every_supported_control_rate_flies_the_default_mission(tmp_path: Path, rate: str, flavor: str) -> None:
+    code, s = rehearse(tmp_path, "--rate-hz", rate, "--flavor", flavor, "--lockstep")
     hz = float(rate)
-    if clock == "--lockstep":
-        # lockstep: the SITL waits for each setpoint, so the loop runs on each ATTITUDE sample whatever the host's
-        # speed (223-239 Hz measured at 250 Hz): the 5 s hold holds at least 70 % of rate * 5 s samples
-        assert_flight_met_limits(code, s, 0.7 * 5.0 * hz)
-        assert 0.8 * hz < s["loop_rate_hz"] < 1.05 * hz, s["loop_rate_hz"]
-    else:
+    # lockstep: the SITL waits for each setpoint, so the loop runs on each ATTITUDE sample whatever the host's
+    # speed (223-239 Hz measured at 250 Hz): the 5 s hold holds at least 70 % of rate * 5 s samples
+    assert_flight_met_limits(code, s, 0.7 * 5.0 * hz)
+    assert 0.8 * hz < s["loop_rate_hz"] < 1.05 * hz, s["loop_rate_hz"]
+
+
+def test_every_supported_control_rate_flies_the_default_mission_paced(tmp_path: Path) -> None:
+    """The other ends, paced at real time (the vehicle's own pace: wall-time staleness limits as on the vehicle):
+    50 Hz on PX4 and 250 Hz on ArduPilot. A paced flight lasts its 56 s of flight whatever the host, on about a
+    third of a core, so the two fly at once (each its own SITL and companion, its own ports and folder)."""
+    cases = {"50Hz-px4": ("50", "px4"), "250Hz-ardupilot": ("250", "ardupilot")}
+    procs = {
+        name: start_rehearsal(tmp_path / name, "--rate-hz", rate, "--flavor", flavor, "--realtime")
+        for name, (rate, flavor) in cases.items()
+    }
+    try:
+        results = {name: finish_rehearsal(tmp_path / name, proc) for name, proc in procs.items()}
+    finally:
+        for proc in procs.values():  # the other flight, when one failed
+            stop_rehearsal(proc)
+    for name, (rate, _) in cases.items():
+        code, s = results[name]
         # paced at real time the rate the loop reaches is the host's speed, not a property of the code: CI's host
         # ran this 250 Hz loop at 123 Hz (616 hold samples) and still held the force. That figure is a benchmark's
         # (`uam bench companion --realtime`); the test asks the flight to hold, at no less than the 50 Hz floor of
         # the supported range's samples
         assert_flight_met_limits(code, s, 0.7 * 5.0 * 50.0)
-        assert s["loop_rate_hz"] <= 1.05 * hz, s["loop_rate_hz"]
+        assert s["loop_rate_hz"] <= 1.05 * float(rate), (name, s["loop_rate_hz"])
 
 
 @pytest.mark.parametrize(
