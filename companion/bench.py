@@ -260,25 +260,32 @@ def bench_control_main(args: argparse.Namespace) -> int:
 
 
 def bench_sitl(sim_seconds: float, bar: Progress | None = None) -> dict[str, Any]:
-    """The flight through the kernel (what `uam sitl` runs), then the same flight through the readable physics
-    model (`--readable-physics`), in the same run: the kernel's figures, with the readable model's beside them."""
-    res = _bench_sitl_flight(sim_seconds, False, bar, "kernel")
-    readable = _bench_sitl_flight(sim_seconds, True, bar, "readable model")
+    """The flight through the kernel `uam sitl` runs (the compiled one where built), then the same flight through
+    the Python kernel and through the readable physics model, in the same run: the kernel's figures, with the
+    others' beside them."""
+    from sitl.physics.world import World
+
+    res = _bench_sitl_flight(sim_seconds, "kernel", bar, "kernel")
+    res["kernel"] = "c" if World.compiled_kernel_built() else "python"
+    python = _bench_sitl_flight(sim_seconds, "python-kernel", bar, "Python kernel")
+    readable = _bench_sitl_flight(sim_seconds, "readable", bar, "readable model")
+    res["python_kernel_real_time_factor"] = python["real_time_factor"]
+    res["python_kernel_sitl_step_us"] = python.get("sitl_step_us")
+    res["compiled_speedup"] = res["real_time_factor"] / python["real_time_factor"]
     res["readable_real_time_factor"] = readable["real_time_factor"]
     res["readable_sitl_step_us"] = readable.get("sitl_step_us")
     res["kernel_speedup"] = res["real_time_factor"] / readable["real_time_factor"]
     return res
 
 
-def _bench_sitl_flight(sim_seconds: float, readable: bool, bar: Progress | None, what: str) -> dict[str, Any]:
+def _bench_sitl_flight(sim_seconds: float, model: str, bar: Progress | None, what: str) -> dict[str, Any]:
     from sitl.loopback import Client, Flight, LockstepPilot, free_udp_port, read_log, sitl_process
 
     bar = bar if bar is not None else Progress("", False)
     bar.update(0.0, f"starting uam sitl --lockstep ({what})")
     port = free_udp_port()
     args = ["--mavlink", f"udpin:127.0.0.1:{port}", "--lockstep", "--arming-settle-s", "0", "--json"]
-    if readable:
-        args.append("--readable-physics")
+    args += ["--physics-model", model]
     with sitl_process(args, 1.0) as proc:
         client = Client(port)
         try:
@@ -355,6 +362,11 @@ def bench_sitl_main(args: argparse.Namespace) -> int:
                 f"physics, encoding, sending): {100.0 * res['sitl_step_share']:.0f} % of the wall time, the rest "
                 "is messaging"
             )
+        print(
+            f"  the kernel run: {'compiled (C)' if res['kernel'] == 'c' else 'Python (the C kernel was not built)'}; "
+            f"the same flight through the Python kernel, same run: {res['python_kernel_real_time_factor']:.1f}x "
+            f"(the kernel run is {res['compiled_speedup']:.2f}x as fast)"
+        )
         print(
             f"  the same flight through the readable physics model, same run: real-time factor "
             f"{res['readable_real_time_factor']:.1f}x; the kernel is {res['kernel_speedup']:.2f}x as fast"

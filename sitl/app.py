@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from companion.mavlink.signing import SigningKey, load_signing_key
-from sitl.config import DEFAULT_ENDPOINT, FLAVORS, SigningConfig, SitlConfig, load_config
+from sitl.config import DEFAULT_ENDPOINT, FLAVORS, PHYSICS_MODELS, SigningConfig, SitlConfig, load_config
 from sitl.endpoints import parse_endpoint
 from sitl.server import RunSummary, SitlServer
 
@@ -71,11 +71,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="refuse arming before this simulation time after boot (ArduPilot default 15)",
     )
     p.add_argument(
-        "--readable-physics",
-        action="store_true",
-        help="step the readable physics model (one function per law) instead of the kernel: the same results "
-        "within float rounding, slower (physics_model: readable)",
+        "--physics-model",
+        choices=PHYSICS_MODELS,
+        help="kernel (default): the compiled kernel where the package built it (a C compiler at install), else the "
+        "Python kernel; python-kernel: the Python kernel, bit for bit the same results, slower; readable: the "
+        "readable model (one function per law), the same results within float rounding, slower still",
     )
+    p.add_argument("--readable-physics", action="store_true", help="the same as --physics-model readable")
     p.add_argument("--json", action="store_true", help="print the run summary as JSON when stopped")
 
 
@@ -110,6 +112,8 @@ def config_from_args(args: argparse.Namespace) -> SitlConfig:
         changes["scenario"] = dataclasses.replace(cfg.scenario, load_cell_fitted=True)
     if args.readable_physics:
         changes["physics_model"] = "readable"
+    elif args.physics_model is not None:
+        changes["physics_model"] = args.physics_model
     return dataclasses.replace(cfg, **changes) if changes else cfg
 
 
@@ -130,7 +134,8 @@ def build_world_and_flavour(cfg: SitlConfig) -> tuple[Any, Any]:
     from sitl.physics.world import World
 
     preset = load_preset(cfg.vehicle)
-    world = World(preset, cfg.scenario, cfg.seed, readable=cfg.physics_model == "readable")
+    model = cfg.physics_model
+    world = World(preset, cfg.scenario, cfg.seed, readable=model == "readable", compiled=model == "kernel")
     rot = preset.rotors
     # the autopilot is configured for the vehicle's nominal motors (a thrust-model error lives in the world)
     mixer_params = MixerParams(
@@ -197,11 +202,12 @@ def main(args: argparse.Namespace) -> int:
     clock = cfg.clock
     pace = "lockstep" if clock.lockstep else f"speedup {clock.speedup:g}"
     log.info(
-        "uam sitl: %s flavour, vehicle %s, %s, seed %d, endpoints %s",
+        "uam sitl: %s flavour, vehicle %s, %s, seed %d, physics kernel %s, endpoints %s",
         cfg.flavor,
         cfg.vehicle,
         pace,
         cfg.seed,
+        server.world.kernel,
         ", ".join(str(e) for e in cfg.mavlink),
     )
     # `kill -USR1 <pid>` prints every thread's stack: how to see where a stuck simulation is

@@ -32,7 +32,10 @@ DEFAULT_ENDPOINT = "udpout:127.0.0.1:14550"
 _TOP_KEYS = ("vehicle", "flavor", "seed", "physics_model", "mavlink", "clock", "signing", "scenario", "autopilot")
 # kernel: `World._rk4`, the laws written out (the default); readable: sitl/physics/readable.py, one function per
 # law (the same results within float rounding, slower: for checking the kernel)
-PHYSICS_MODELS = ("kernel", "readable")
+# kernel: the compiled kernel where the package built it, else the Python kernel; python-kernel: the Python kernel
+# (`World._rk4`); readable: the readable model (sitl/physics/readable.py). All three give the same flight (the two
+# kernels bit for bit, the readable model within float rounding)
+PHYSICS_MODELS = ("kernel", "python-kernel", "readable")
 
 
 @dataclasses.dataclass(frozen=True, slots=True)

@@ -7,6 +7,7 @@ import sys
 import pytest
 
 from sitl.config import SitlConfig, config_from_mapping, load_config
+from sitl.physics.world import World
 
 
 def test_defaults_and_yaml(tmp_path):
@@ -79,6 +80,10 @@ def test_bench_sitl_prints_real_time_factor():
     # the same flight through the readable model, beside it (no speed asserted: the machines are shared)
     assert res["readable_real_time_factor"] > 0 and res["readable_sitl_step_us"] > 0
     assert res["kernel_speedup"] == res["real_time_factor"] / res["readable_real_time_factor"]
+    # and through the Python kernel: the compiled one is what ran first, where the package built it
+    assert res["kernel"] == ("c" if World.compiled_kernel_built() else "python")
+    assert res["python_kernel_real_time_factor"] > 0 and res["python_kernel_sitl_step_us"] > 0
+    assert res["compiled_speedup"] == res["real_time_factor"] / res["python_kernel_real_time_factor"]
     assert res["goal_real_time_factor"] == 50.0
 
 
@@ -87,5 +92,21 @@ def test_sitl_config_physics_model(tmp_path):
 
     assert config_from_mapping({}).physics_model == "kernel"
     assert config_from_mapping({"physics_model": "readable"}).physics_model == "readable"
-    with pytest.raises(ValueError, match="physics_model = 'fast'; allowed: kernel, readable"):
+    assert config_from_mapping({"physics_model": "python-kernel"}).physics_model == "python-kernel"
+    with pytest.raises(ValueError, match="physics_model = 'fast'; allowed: kernel, python-kernel, readable"):
         config_from_mapping({"physics_model": "fast"})
+
+
+@pytest.mark.parametrize(
+    ("model", "kernel"),
+    [
+        ("kernel", "c" if World.compiled_kernel_built() else "python"),
+        ("python-kernel", "python"),
+        ("readable", "readable"),
+    ],
+)
+def test_the_physics_model_chooses_what_steps_the_world(model: str, kernel: str) -> None:
+    from sitl.app import build_world_and_flavour
+
+    world, _ = build_world_and_flavour(config_from_mapping({"physics_model": model}))
+    assert world.kernel == kernel

@@ -45,6 +45,13 @@ from sitl.physics.types import (
     new_world_state,
 )
 
+try:  # the compiled kernel: `_rk4` in C (sitl/physics/_kernel.c), built by the package where a C compiler is there
+    from sitl.physics import _kernel as _compiled
+except ImportError:  # not built (no compiler at install): the Python kernel `_rk4`, same results, slower
+    _compiled = None
+
+KERNELS = ("c", "python", "readable")  # what `World.kernel` may be
+
 _NO_CONTACT_STATE = ContactState(False, 0.0, 0.0, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), False)
 _GROUND_NORMAL_NED = (0.0, 0.0, -1.0)  # out of the ground = up
 _CONTACT_MARGIN_M = 0.1  # contacts are evaluated only when their point could be this close to the plane
@@ -104,11 +111,16 @@ class WorldScenario:
 class World:
     """One simulated UAM in its world. Deterministic for a given preset, scenario, seed and input sequence."""
 
-    def __init__(self, preset: Preset, scenario: WorldScenario, seed: int, readable: bool = False) -> None:
+    def __init__(
+        self, preset: Preset, scenario: WorldScenario, seed: int, readable: bool = False, compiled: bool = True
+    ) -> None:
         """`readable`: step the readable model (sitl/physics/readable.py: one function per law) instead of the
-        kernel `_rk4` that writes them out; the same results within float rounding, several times slower."""
+        kernel `_rk4` that writes them out; the same results within float rounding, several times slower.
+        `compiled`: the kernel in C (`_kernel.c`, bit for bit the Python `_rk4`) where it was built; False, or not
+        built: the Python `_rk4`. `kernel` says which steps: "c", "python" or "readable"."""
         self.preset = preset
         self.readable = readable
+        self.kernel = "readable" if readable else "c" if compiled and _compiled is not None else "python"
         self.scenario = scenario
         self.physics_step_s: float = preset.physics_step_s
         dt = self.physics_step_s
@@ -182,6 +194,7 @@ class World:
         ]
         # (foot, x, y, z FRD) per foot, so the 1 kHz derivative loops over one tuple
         self._feet_geom = tuple((foot, *rb) for foot, rb in zip(self._feet, self._feet_frd, strict=True))
+        self._feet_xyz = tuple(c for rb in self._feet_frd for c in rb)  # the compiled kernel's copy: 12 floats
         self._ground_law = (
             gear.ground_stiffness_n_m,
             gear.ground_damping_n_s_m,
@@ -263,6 +276,11 @@ class World:
             (s[3], s[4], s[5]),
             self._axial_force(),
         )
+
+    @staticmethod
+    def compiled_kernel_built() -> bool:
+        """Whether the package built the compiled kernel (`_kernel.c`) here."""
+        return _compiled is not None
 
     # ------------------------------------------------------------------ per-step inputs
     def _hold_inputs(self) -> None:
@@ -545,6 +563,32 @@ class World:
             out[6], out[7], out[8], out[9] = qw * inv, qx * inv, qy * inv, qz * inv
         return out
 
+    def _c_rk4(self, s: list[float], dt_s: float, first_only: bool = False) -> list[float]:
+        """`_rk4` in C (`_kernel.rk4`): the held inputs and the stick anchors as they are now."""
+        held = self._held
+        tip, ground = held[16], held[17]
+        feet = self._feet
+        return _compiled.rk4(  # type: ignore[union-attr]
+            s,
+            dt_s,
+            first_only,
+            held,
+            self._body_consts,
+            self._tip_held if tip else None,
+            self._target.anchor if tip else None,  # type: ignore[union-attr]
+            self._ground_law if ground else None,
+            self._feet_xyz,
+            (feet[0].anchor, feet[1].anchor, feet[2].anchor, feet[3].anchor) if ground else None,
+        )
+
+    def _derivative_or_step(self, s: list[float], dt_s: float, first_only: bool = False) -> list[float]:
+        """One step of the kernel this world runs (`kernel`), or the derivative at `s` (`first_only`)."""
+        if self.readable:
+            return readable.derivative(self, s) if first_only else readable.step_state(self, s, dt_s)
+        if self.kernel == "c":
+            return self._c_rk4(s, dt_s, first_only)
+        return self._rk4(s, dt_s, first_only)
+
     def _commit_contacts(self) -> None:
         """Evaluate the contacts at the current state, update the stick anchors and record the contact state."""
         tgt = self._target
@@ -675,7 +719,13 @@ class World:
                 self._advance_time()
                 return
             self._rest_held = None  # an input changed: integrate again
-        new = readable.step_state(self, s, dt) if self.readable else self._rk4(s, dt)
+        kernel = self.kernel
+        if kernel == "c":
+            new = self._c_rk4(s, dt)
+        elif kernel == "python":
+            new = self._rk4(s, dt)
+        else:
+            new = readable.step_state(self, s, dt)
         self._s = new
         # the mean acceleration over the step (what an accelerometer integrates) is taken from the two states
         # when state() is built, so it needs no extra derivative evaluation
@@ -778,7 +828,7 @@ class World:
         else:
             p = self._step_from
             if p is None:  # before the first step
-                d = readable.derivative(self, s) if self.readable else self._rk4(s, self.physics_step_s, True)
+                d = self._derivative_or_step(s, self.physics_step_s, first_only=True)
                 an, ae, ad = d[3], d[4], d[5]
             else:  # the mean acceleration over the last step
                 dt = self.physics_step_s

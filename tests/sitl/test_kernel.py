@@ -12,6 +12,7 @@ from collections.abc import Callable
 import pytest
 
 from companion.control.frames import euler_from_quat, mission_attitude_to_frd_quat, mission_to_ned, rotation_from_quat
+from sitl.physics import world as world_module
 from sitl.physics.arm import tip_position_frd
 from sitl.physics.contact import TargetParams
 from sitl.physics.environment import WindParams
@@ -155,3 +156,29 @@ def test_the_kernel_steps_as_the_readable_model(name: str) -> None:
     if name == "ground-rest-and-lift-off":
         assert seen["ground"] and not kernel.state().on_ground  # rested, then lifted off
     assert not kernel.crashed
+
+
+@pytest.mark.skipif(world_module._compiled is None, reason="the C kernel was not built (no C compiler at install)")
+@pytest.mark.parametrize("name", list(SCENARIOS))
+def test_the_compiled_kernel_steps_as_the_python_kernel_bit_for_bit(name: str) -> None:
+    """The C kernel (sitl/physics/_kernel.c) does the Python kernel's arithmetic in its order, without fused
+    multiply-adds: every state, the first step's derivative (the accelerometer's sample before a step) and every
+    sensor sample equal, not merely close."""
+    scn, inputs = SCENARIOS[name]()
+    c, py = World(X680, scn, seed=3), World(X680, scn, seed=3, compiled=False)
+    assert (c.kernel, py.kernel) == ("c", "python")
+    assert c.attitude_sample() == py.attitude_sample()  # before any step: the derivative at the initial state
+    for k in range(STEPS.get(name, 3000)):
+        pwm, servo = inputs(k)
+        c.step(pwm, servo)
+        py.step(pwm, servo)
+        assert c._s == py._s, f"{name}: step {k}"
+        assert c.sensor_samples() == py.sensor_samples(), f"{name}: step {k}"
+    assert c.state() == py.state()
+
+
+def test_the_world_says_which_kernel_it_runs() -> None:
+    scn, _ = _free_flight()
+    assert World(X680, scn, seed=1, readable=True).kernel == "readable"
+    assert World(X680, scn, seed=1, compiled=False).kernel == "python"
+    assert World(X680, scn, seed=1).kernel == ("python" if world_module._compiled is None else "c")
