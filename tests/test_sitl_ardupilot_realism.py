@@ -207,7 +207,9 @@ def test_arming_refused_for_15_s_after_boot(sitl):
 
 def test_no_position_source_local_position_accepted_never_sent(sitl):
     c, f = sitl("{position_source: false}")
-    _start(c, ((32, 20000), (30, 20000)))  # LOCAL_POSITION_NED interval: ACCEPTED
+    # LOCAL_POSITION_NED interval: ACCEPTED. ATTITUDE at the 100 Hz lockstep period: the pilot sends a setpoint per
+    # sample, so a slower stream would leave the SITL waiting for it each other period (8 s took 21 s of wall time)
+    _start(c, ((32, 20000), (30, 10000)))
     f.run(8.0)  # well past the default position-source delay
     assert not f.messages("LOCAL_POSITION_NED") and f.messages("ATTITUDE")
     _mode(c, f, GUIDED)  # disarmed: a position mode may be entered, not armed in
