@@ -42,7 +42,16 @@ from companion.log.topics import (
     TRUTH_CONTACT,
     LogLevel,
 )
-from companion.mission import CONTACT_PHASES, END_PHASES, FLYING_PHASES, Geometry, Mission, MissionInputs, Phase
+from companion.mission import (
+    CONTACT_PHASES,
+    END_PHASES,
+    FLYING_PHASES,
+    Geometry,
+    Mission,
+    MissionInputs,
+    MissionOutput,
+    Phase,
+)
 from companion.safety import SafetyInputs, SafetySupervisor, SafetyVerdict
 from companion.servo import ArmServo, ServoCommand
 
@@ -138,6 +147,24 @@ def _age(age: Any, which: str) -> float:
     return math.inf if v is None else float(v)
 
 
+def _tilt_rad(state: VehicleState | None) -> float:
+    """The tilt of the body z axis from vertical (rad; 0 without a state)."""
+    if state is None:
+        return 0.0
+    roll, pitch = state.euler_rad[0], state.euler_rad[1]
+    return math.acos(max(-1.0, min(1.0, math.cos(roll) * math.cos(pitch))))
+
+
+def _truth_fields(snap: Snapshot) -> dict[str, Any]:
+    """The ground truth's contact in the cycle record (rehearsals; None on the vehicle)."""
+    truth = snap.truth
+    return {
+        "truth_normal_force_n": None if truth is None else truth.normal_force_n,
+        "truth_penetration_m": None if truth is None else truth.penetration_m,
+        "truth_slipping": None if truth is None else truth.slipping,
+    }
+
+
 class ControlCycle:
     """One flight's control state and its cycle. Pure: time and telemetry come in the `Snapshot`."""
 
@@ -170,31 +197,22 @@ class ControlCycle:
     # ---- the cycle ---------------------------------------------------------------------------------------------
 
     def step(self, snap: Snapshot) -> CycleResult:
-        c = self.config
+        """One control cycle: the cycle's time, the force inputs and their fusion, the safety supervisor, the mission,
+        the command (flown or a fallback), the throttle and the hover calibration, the setpoint, the servo, the log
+        records; in that order (each part may read what the earlier ones left on `self`)."""
         events: list[tuple[LogLevel, str]] = []
+        t_s, dt = self._cycle_time(snap)
         state = self._vehicle_state(snap.attitude, snap.position)
-        att, pos = snap.attitude, snap.position
-        t_vehicle = None if att is None else att.t_vehicle_s
-        t_s = t_vehicle if t_vehicle is not None else (snap.vehicle_time_s or 0.0)
-        dt = c.control.period_s if self._last_cycle_t is None else t_s - self._last_cycle_t
-        if not dt > 0.0:
-            dt = c.control.period_s  # the same sample again (deadline cycle): hold the nominal period
-        self._last_cycle_t = t_s
+        if state is not None and not state.is_finite():
+            state = None
         status = snap.status
         armed = bool(status is not None and status.armed)
         attitude_mode = bool(status is not None and snap.attitude_mode)
-        if state is not None and not state.is_finite():
-            state = None
 
         est, load_cell = self._force_inputs(state, snap.load_cell_axial_n, dt)
         fused = self._fuse(t_s, dt, est, load_cell, events)
-
         phase = self.mission.phase
-        tilt = (
-            0.0
-            if state is None
-            else math.acos(max(-1.0, min(1.0, math.cos(state.euler_rad[0]) * math.cos(state.euler_rad[1]))))
-        )
+        tilt = _tilt_rad(state)
         verdict, stale = self._safety(snap, t_s, state, phase, est, load_cell, tilt)
         safety_event = None
         if verdict is not None and self.supervisor.tripped_now:
@@ -206,69 +224,185 @@ class ControlCycle:
             }
             events.append((LogLevel.ERROR, f"safety: {verdict.cause.value}: {verdict.message}"))
 
-        mo = self.mission.step(
-            MissionInputs(
-                t_s=t_s,
-                link_up=status is not None,
-                preflight_ok=snap.preflight_ok,
-                armed=armed,
-                attitude_mode=attitude_mode,
-                pos_m=None if state is None or stale else state.pos_m,
-                vel_m_s=None if state is None or stale else state.vel_m_s,
-                force_n=fused,
-                hover_calibrated=self.calibration is not None,
-                abort=None if verdict is None else f"{verdict.cause.value}: {verdict.message}",
-                failure=snap.failure,
-                force_scale=self.cell_ratio,
-                # the operator flow engages only in the air: the autopilot's landed state says so (unknown = no)
-                airborne=snap.landed_state == MAV_LANDED_STATE_IN_AIR,
-                # before the first HEARTBEAT: no wall clock, so the mission's wait does not time out; waiting for the
-                # flight controller is no failure (the app logs it once a minute, autopilot.link_timeout_s bounds it)
-                wall_s=None if status is None and self.last_phase in (None, Phase.WAIT_LINK) else snap.now_s,
-                link_silent_s=snap.link_silent_s,
-            )
-        )
-        if mo.message is not None and mo.phase == self.last_phase:  # a notice, no phase change
-            events.append(
+        mo = self.mission.step(self._mission_inputs(snap, t_s, state, stale, armed, attitude_mode, fused, verdict))
+        change = self._phase_change(mo, events)
+        out, thrust_n, q, rates = self._command(snap, state, mo, dt, fused)
+        throttle, failure = self._throttle(snap, t_s, dt, state, mo, out, thrust_n, tilt, armed, events)
+        setpoint = None
+        if (mo.stream or self._px4_prestream(snap, mo, armed, attitude_mode)) and snap.autopilot_known:
+            setpoint = Setpoint(int(t_s * 1000.0), tuple(q), throttle, None if rates is None else tuple(rates))  # type: ignore[arg-type]
+        sc = self._servo(snap, t_s, mo, armed)
+
+        records: list[tuple[str, dict[str, Any]]] = []
+        if sc is not None and sc.send:
+            records.append(
                 (
-                    LogLevel.INFO if mo.message.startswith("lift-off") else LogLevel.WARNING,
-                    f"{mo.phase.value}: {mo.message}",
+                    SERVO_COMMAND,
+                    {
+                        "t_vehicle_s": t_s,
+                        "angle_rad": sc.angle_rad,
+                        "pwm_us": sc.pwm_us,
+                        "clamped": sc.clamped,
+                        "target_rad": mo.arm_joint_rad,
+                    },
                 )
             )
-        change = None
-        if mo.phase != self.last_phase:
-            change = PhaseChange(mo.phase, self.last_phase, mo.message)
-            self.last_phase = mo.phase
+        cycle = {
+            "t_vehicle_s": t_s,
+            "phase": mo.phase.value,
+            "fresh_sample": snap.fresh,
+            "dt_s": dt,
+            "force_ref_n": mo.force_ref_n,
+            "force_estimate_n": est,
+            "load_cell_n": load_cell,
+            "force_used_n": fused,
+            **_truth_fields(snap),
+            "tilt_rad": tilt,
+            "thrust_n": thrust_n,
+            "throttle": throttle,
+            "armed": armed,
+            "attitude_mode": attitude_mode,
+            "arm_target_rad": mo.arm_joint_rad,
+            "setpoint_sent": bool(mo.stream and snap.autopilot_known),
+            "load_cell_tare_n": self.tare_n,
+        }
+        if state is not None:
+            cycle.update(pos_m=state.pos_m, vel_m_s=state.vel_m_s, euler_rad=state.euler_rad)
+        if out is not None:
+            cycle.update(output_record(out))
+        records.append((CONTROL_CYCLE, cycle))
+        self._last_reference = mo.reference
+        transform, scene = self._state_records(
+            snap, t_s, state, mo, est, load_cell, fused, armed, attitude_mode, records
+        )
+        return CycleResult(
+            t_s=t_s,
+            phase=mo.phase,
+            done=mo.phase in END_PHASES,
+            dt_s=dt,
+            setpoint=setpoint,
+            servo=sc,
+            servo_target_rad=mo.arm_joint_rad,
+            action=mo.action,
+            phase_change=change,
+            safety_event=safety_event,
+            events=events,
+            failure=failure,
+            force_ref_n=mo.force_ref_n,
+            force_used_n=fused,
+            records=records,
+            scene=scene,
+            transform=transform,
+        )
 
-        # control
-        out = None
+    # ---- the cycle's stages, in the order `step` runs them ---------------------------------------------------
+
+    def _cycle_time(self, snap: Snapshot) -> tuple[float, float]:
+        """(the cycle's vehicle time, the time since the last cycle) in s: the attitude sample's time, else the
+        snapshot's vehicle time; the nominal period for the first cycle and for the same sample again (a deadline
+        cycle)."""
+        att = snap.attitude
+        t_vehicle = None if att is None else att.t_vehicle_s
+        t_s = t_vehicle if t_vehicle is not None else (snap.vehicle_time_s or 0.0)
+        period = self.config.control.period_s
+        dt = period if self._last_cycle_t is None else t_s - self._last_cycle_t
+        if not dt > 0.0:
+            dt = period  # the same sample again (deadline cycle): hold the nominal period
+        self._last_cycle_t = t_s
+        return t_s, dt
+
+    def _mission_inputs(
+        self,
+        snap: Snapshot,
+        t_s: float,
+        state: VehicleState | None,
+        stale: bool,
+        armed: bool,
+        attitude_mode: bool,
+        fused: float | None,
+        verdict: SafetyVerdict | None,
+    ) -> MissionInputs:
+        status = snap.status
+        return MissionInputs(
+            t_s=t_s,
+            link_up=status is not None,
+            preflight_ok=snap.preflight_ok,
+            armed=armed,
+            attitude_mode=attitude_mode,
+            pos_m=None if state is None or stale else state.pos_m,
+            vel_m_s=None if state is None or stale else state.vel_m_s,
+            force_n=fused,
+            hover_calibrated=self.calibration is not None,
+            abort=None if verdict is None else f"{verdict.cause.value}: {verdict.message}",
+            failure=snap.failure,
+            force_scale=self.cell_ratio,
+            # the operator flow engages only in the air: the autopilot's landed state says so (unknown = no)
+            airborne=snap.landed_state == MAV_LANDED_STATE_IN_AIR,
+            # before the first HEARTBEAT: no wall clock, so the mission's wait does not time out; waiting for the
+            # flight controller is no failure (the app logs it once a minute, autopilot.link_timeout_s bounds it)
+            wall_s=None if status is None and self.last_phase in (None, Phase.WAIT_LINK) else snap.now_s,
+            link_silent_s=snap.link_silent_s,
+        )
+
+    def _phase_change(self, mo: MissionOutput, events: list[tuple[LogLevel, str]]) -> PhaseChange | None:
+        """The mission's phase change of this cycle (None: the same phase; a notice then goes to `events`)."""
+        if mo.message is not None and mo.phase == self.last_phase:  # a notice, no phase change
+            level = LogLevel.INFO if mo.message.startswith("lift-off") else LogLevel.WARNING
+            events.append((level, f"{mo.phase.value}: {mo.message}"))
+        if mo.phase == self.last_phase:
+            return None
+        change = PhaseChange(mo.phase, self.last_phase, mo.message)
+        self.last_phase = mo.phase
+        return change
+
+    def _command(
+        self, snap: Snapshot, state: VehicleState | None, mo: MissionOutput, dt: float, fused: float | None
+    ) -> tuple[FlightOutput | None, float, Any, Any]:
+        """(the flight controller's output or None, thrust N, attitude quaternion FRD, body-rate feed-forward or
+        None): the flown law on the mission's reference, or the fallback without one."""
+        c = self.config
         if mo.reference is not None and state is not None:
             out = self.controller.step(
                 state, mo.reference, dt, fused if mo.reference.in_contact else None, self.cell_ratio
             )
             self._last_output = out
-            thrust_n = out.thrust_n
             q = frames.mission_attitude_to_frd_quat(out.euler_rad, self.azimuth)
             rates = frames.mission_rates_to_frd(out.body_rates_ff_rad_s) if c.control.attitude_feedforward else None
+            return out, out.thrust_n, q, rates
+        if mo.liftoff_s is not None:
+            # take-off, still on the ground: an open-loop thrust ramp, level at the current yaw, until the
+            # vehicle leaves the ground (the mission then starts the climb's reference); the autopilot holds the
+            # motors at their minimum through its spool-up meanwhile, and no integrator runs
+            thrust_n = c.vehicle.weight_n * min(
+                LIFTOFF_THRUST_MAX, LIFTOFF_THRUST_START + LIFTOFF_THRUST_RATE_1_S * mo.liftoff_s
+            )
+        elif mo.phase in FLYING_PHASES and mo.phase != Phase.LAND:
+            # no valid state in flight: level with the thrust that holds the weight; the supervisor has (or is
+            # about to have) called the abort; the autopilot's own timeout is the last line
+            thrust_n = c.vehicle.weight_n
         else:
-            if mo.liftoff_s is not None:
-                # take-off, still on the ground: an open-loop thrust ramp, level at the current yaw, until the
-                # vehicle leaves the ground (the mission then starts the climb's reference); the autopilot holds the
-                # motors at their minimum through its spool-up meanwhile, and no integrator runs
-                thrust_n = c.vehicle.weight_n * min(
-                    LIFTOFF_THRUST_MAX, LIFTOFF_THRUST_START + LIFTOFF_THRUST_RATE_1_S * mo.liftoff_s
-                )
-            elif mo.phase in FLYING_PHASES and mo.phase != Phase.LAND:
-                # no valid state in flight: level with the thrust that holds the weight; the supervisor has (or is
-                # about to have) called the abort; the autopilot's own timeout is the last line
-                thrust_n = c.vehicle.weight_n
-            else:
-                # Not flying it: zero thrust when this companion takes off itself, the weight when an operator flies
-                # and may switch to the attitude mode at any moment.
-                thrust_n = 0.0 if c.mission.takeoff else c.vehicle.weight_n
-            yaw = 0.0 if att is None or not math.isfinite(att.value.yaw_rad) else att.value.yaw_rad
-            q = frames.quat_from_euler((0.0, 0.0, yaw))
-            rates = None
+            # Not flying it: zero thrust when this companion takes off itself, the weight when an operator flies
+            # and may switch to the attitude mode at any moment.
+            thrust_n = 0.0 if c.mission.takeoff else c.vehicle.weight_n
+        att = snap.attitude
+        yaw = 0.0 if att is None or not math.isfinite(att.value.yaw_rad) else att.value.yaw_rad
+        return None, thrust_n, frames.quat_from_euler((0.0, 0.0, yaw)), None
+
+    def _throttle(
+        self,
+        snap: Snapshot,
+        t_s: float,
+        dt: float,
+        state: VehicleState | None,
+        mo: MissionOutput,
+        out: FlightOutput | None,
+        thrust_n: float,
+        tilt: float,
+        armed: bool,
+        events: list[tuple[LogLevel, str]],
+    ) -> tuple[float, str | None]:
+        """(the throttle sent, in [0, 1], a failure or None): the motors' lag advanced, the thrust mapped through
+        the calibrated model with the autopilot's angle boost, and the hover calibration driven in CALIBRATE."""
         self._motor_lag(thrust_n if armed else 0.0, dt)
         model = self.calibration.model if self.calibration is not None else self.thrust_model
         throttle_raw = model.throttle(thrust_n) if thrust_n > 0.0 else 0.0
@@ -291,75 +425,48 @@ class ControlCycle:
                 )
             elif isinstance(res, HoverCalibrationRefused):
                 failure = f"hover calibration refused: {res.reason}"
+        return min(1.0, max(0.0, throttle)), failure
 
-        # the setpoint: one per cycle while the companion owns the vehicle (the lockstep SITL advances one period
-        # per setpoint); never otherwise: someone else flies it, or nobody has handed it over
-        throttle = min(1.0, max(0.0, throttle))
-        # PX4 enters OFFBOARD only with a setpoint stream already flowing, and applies it only in OFFBOARD: in the
-        # operator flow the companion streams (level at the current yaw, the weight's thrust) while the pilot flies
-        # the armed vehicle in another mode, so that the pilot can hand over; never once it is in OFFBOARD unseen
-        px4_prestream = (
+    def _px4_prestream(self, snap: Snapshot, mo: MissionOutput, armed: bool, attitude_mode: bool) -> bool:
+        """The setpoint goes out one per cycle while the companion owns the vehicle (the lockstep SITL advances one
+        period per setpoint), never otherwise: someone else flies it, or nobody has handed it over. But PX4 enters
+        OFFBOARD only with a setpoint stream already flowing, and applies it only in OFFBOARD: in the operator flow
+        the companion streams (level at the current yaw, the weight's thrust) while the pilot flies the armed
+        vehicle in another mode, so that the pilot can hand over; never once it is in OFFBOARD unseen."""
+        return (
             snap.px4
-            and not c.mission.takeoff
+            and not self.config.mission.takeoff
             and mo.phase == Phase.ARM
             and armed
             and not attitude_mode
             and snap.landed_state == MAV_LANDED_STATE_IN_AIR
         )
-        setpoint = None
-        if (mo.stream or px4_prestream) and snap.autopilot_known:
-            setpoint = Setpoint(int(t_s * 1000.0), tuple(q), throttle, None if rates is None else tuple(rates))  # type: ignore[arg-type]
 
-        # servo: moved while the companion flies, or stowed on the ground; held where it is otherwise (handed over,
-        # or found armed at start: the arm is not ours to move)
-        sc = None
-        on_ground = status is not None and not armed  # known to be disarmed (no status yet: unknown)
-        if mo.stream or (on_ground and mo.phase != Phase.PILOT and mo.phase not in END_PHASES):
-            sc = self.servo.command(t_s, mo.arm_joint_rad)  # vehicle time: rate limits repeat run after run
-            self.servo_angle_rad = sc.angle_rad
-        records: list[tuple[str, dict[str, Any]]] = []
-        if sc is not None and sc.send:
-            records.append(
-                (
-                    SERVO_COMMAND,
-                    {
-                        "t_vehicle_s": t_s,
-                        "angle_rad": sc.angle_rad,
-                        "pwm_us": sc.pwm_us,
-                        "clamped": sc.clamped,
-                        "target_rad": mo.arm_joint_rad,
-                    },
-                )
-            )
+    def _servo(self, snap: Snapshot, t_s: float, mo: MissionOutput, armed: bool) -> ServoCommand | None:
+        """The servo's command: moved while the companion flies, or stowed on the ground; None (held where it is)
+        otherwise: handed over, or found armed at start (the arm is not ours to move)."""
+        on_ground = snap.status is not None and not armed  # known to be disarmed (no status yet: unknown)
+        if not (mo.stream or (on_ground and mo.phase != Phase.PILOT and mo.phase not in END_PHASES)):
+            return None
+        sc = self.servo.command(t_s, mo.arm_joint_rad)  # vehicle time: rate limits repeat run after run
+        self.servo_angle_rad = sc.angle_rad
+        return sc
 
-        truth = snap.truth
-        cycle = {
-            "t_vehicle_s": t_s,
-            "phase": mo.phase.value,
-            "fresh_sample": snap.fresh,
-            "dt_s": dt,
-            "force_ref_n": mo.force_ref_n,
-            "force_estimate_n": est,
-            "load_cell_n": load_cell,
-            "force_used_n": fused,
-            "truth_normal_force_n": None if truth is None else truth.normal_force_n,
-            "truth_penetration_m": None if truth is None else truth.penetration_m,
-            "truth_slipping": None if truth is None else truth.slipping,
-            "tilt_rad": tilt,
-            "thrust_n": thrust_n,
-            "throttle": throttle,
-            "armed": armed,
-            "attitude_mode": attitude_mode,
-            "arm_target_rad": mo.arm_joint_rad,
-            "setpoint_sent": bool(mo.stream and snap.autopilot_known),
-            "load_cell_tare_n": self.tare_n,
-        }
-        if state is not None:
-            cycle.update(pos_m=state.pos_m, vel_m_s=state.vel_m_s, euler_rad=state.euler_rad)
-        if out is not None:
-            cycle.update(output_record(out))
-        records.append((CONTROL_CYCLE, cycle))
-        self._last_reference = mo.reference
+    def _state_records(
+        self,
+        snap: Snapshot,
+        t_s: float,
+        state: VehicleState | None,
+        mo: MissionOutput,
+        est: float | None,
+        load_cell: float | None,
+        fused: float | None,
+        armed: bool,
+        attitude_mode: bool,
+        records: list[tuple[str, dict[str, Any]]],
+    ) -> tuple[Any, dict[str, Any] | None]:
+        """The planner's, the estimator's, the ground truth's and the telemetry's records of the cycle, appended to
+        `records`; (the vehicle's transform or None, the 3D scene or None: every SCENE_EVERY_CYCLES cycles)."""
         if mo.reference is not None:
             records.append((PLANNER_SETPOINT, reference_record(t_s, mo.reference)))
         records.append(
@@ -375,6 +482,7 @@ class ControlCycle:
                 },
             )
         )
+        truth = snap.truth
         if truth is not None:
             records.append(
                 (
@@ -388,45 +496,28 @@ class ControlCycle:
                     },
                 )
             )
-        transform = scene = None
-        if pos is not None:
-            euler_frd = None if att is None else (att.value.roll_rad, att.value.pitch_rad, att.value.yaw_rad)
-            records.append(
-                (
-                    TELEMETRY_STATE,
-                    {
-                        "t_vehicle_s": t_s,
-                        "pos_ned_m": pos.value.pos_ned_m,
-                        "vel_ned_m_s": pos.value.vel_ned_m_s,
-                        "attitude_frd_rad": euler_frd,
-                        "armed": armed,
-                        "attitude_mode": attitude_mode,
-                    },
-                )
+        pos, att = snap.position, snap.attitude
+        if pos is None:
+            return None, None
+        euler_frd = None if att is None else (att.value.roll_rad, att.value.pitch_rad, att.value.yaw_rad)
+        records.append(
+            (
+                TELEMETRY_STATE,
+                {
+                    "t_vehicle_s": t_s,
+                    "pos_ned_m": pos.value.pos_ned_m,
+                    "vel_ned_m_s": pos.value.vel_ned_m_s,
+                    "attitude_frd_rad": euler_frd,
+                    "armed": armed,
+                    "attitude_mode": attitude_mode,
+                },
             )
-            if euler_frd is not None:
-                transform = (pos.value.pos_ned_m, frames.quat_from_euler(euler_frd))
-            if state is not None and snap.cycle_index % SCENE_EVERY_CYCLES == 0:
-                scene = self._scene(state, pos.value.pos_ned_m, mo.force_ref_n, fused)
-        return CycleResult(
-            t_s=t_s,
-            phase=mo.phase,
-            done=mo.phase in END_PHASES,
-            dt_s=dt,
-            setpoint=setpoint,
-            servo=sc,
-            servo_target_rad=mo.arm_joint_rad,
-            action=mo.action,
-            phase_change=change,
-            safety_event=safety_event,
-            events=events,
-            failure=failure,
-            force_ref_n=mo.force_ref_n,
-            force_used_n=fused,
-            records=records,
-            scene=scene,
-            transform=transform,
         )
+        transform = None if euler_frd is None else (pos.value.pos_ned_m, frames.quat_from_euler(euler_frd))
+        scene = None
+        if state is not None and snap.cycle_index % SCENE_EVERY_CYCLES == 0:
+            scene = self._scene(state, pos.value.pos_ned_m, mo.force_ref_n, fused)
+        return transform, scene
 
     # ---- its parts ---------------------------------------------------------------------------------------------
 
