@@ -127,7 +127,65 @@ class World:
         seqs = np.random.SeedSequence(seed).spawn(6)
         rngs = [np.random.Generator(np.random.PCG64(sq)) for sq in seqs]
 
-        body, gear, arm, aero = preset.body, preset.gear, preset.arm, preset.aero
+        self._init_vehicle(preset, scenario, dt)
+        self._init_contacts(preset, scenario)
+        self._init_state(preset, scenario)
+
+        # per-step held inputs
+        self._thrust_total = 0.0
+        self._rotor_torque = (0.0, 0.0, 0.0)
+        self._wind = (0.0, 0.0, 0.0)
+        self._ext_force = (0.0, 0.0, 0.0)
+        self._ext_torque = (0.0, 0.0, 0.0)
+        self._dist_force = (0.0, 0.0, 0.0)
+        self._dist_torque = (0.0, 0.0, 0.0)
+        self._tip_b: Vec3 = (0.0, 0.0, 0.0)
+        self._tip_rate_b: Vec3 = (0.0, 0.0, 0.0)
+        self._joint_torque = 0.0
+        self._tip_active = False
+        self._ground_active = False
+        self._paper_on = scenario.paper_disturbance.scale > 0.0
+        # servo angle and rate the held arm geometry was computed for (NaN: not yet)
+        self._tip_for = (math.nan, math.nan)
+        self._tip_held: tuple[float, ...] = ()  # the target's constants for `_rk4` while the tip is active
+        self._hold_inputs()
+
+        self.env = Environment(
+            scenario.wind,
+            scenario.fan,
+            scenario.paper_disturbance,
+            scenario.target.azimuth_rad,
+            dt,
+            rngs[0],
+            rngs[1],
+            rngs[2],
+        )
+        self._tip_contact: PointContact = NO_CONTACT
+        self._contact_state = _NO_CONTACT_STATE
+        self._feet_contact = [NO_CONTACT] * 4
+        self._on_ground = False
+        self._commit_contacts()
+        self.crashed = False
+        self.crash_reason: str | None = None
+        self._state: WorldState | None = None  # state() of the current step, built on first request
+        s = self._s
+        self.sensors = Sensors(
+            preset.sensors,
+            scenario.load_cell_fitted,
+            rngs[3],
+            rngs[4],
+            rngs[5],
+            (s[6], s[7], s[8], s[9]),
+            (s[10], s[11], s[12]),
+            (s[0], s[1], s[2]),
+            (s[3], s[4], s[5]),
+            self._axial_force(),
+        )
+
+    def _init_vehicle(self, preset: Preset, scenario: WorldScenario, dt: float) -> None:
+        """The vehicle: mass (with the scenario's mass error), inertia, drag, rotors (with its thrust-model error),
+        the arm and its servo."""
+        body, arm, aero = preset.body, preset.arm, preset.aero
         self.mass_kg = body.mass_kg * (1.0 + scenario.mass_error_fraction)
         self._inertia = (body.ixx_kg_m2, body.iyy_kg_m2, body.izz_kg_m2)
         self._g = body.gravity_m_s2
@@ -161,6 +219,10 @@ class World:
         self._arm_off = arm.arm_base_offset_m
         self._arm_inertia = arm.arm_inertia_about_joint_kg_m2
 
+    def _init_contacts(self, preset: Preset, scenario: WorldScenario) -> None:
+        """The target at the arm tip and the ground at the four feet (friction points with stick anchors), the
+        distances within which each is evaluated, and the crash limits."""
+        gear, arm = preset.gear, preset.arm
         tg = scenario.target
         self._target_point = tg.point_ned_m
         self._target_normal_ned = tg.normal_ned()
@@ -211,7 +273,10 @@ class World:
         self._cos_tilt_limit = math.cos(math.radians(gear.crash_tilt_deg))
         self._body_radius = gear.body_crash_radius_m
 
-        # initial state
+    def _init_state(self, preset: Preset, scenario: WorldScenario) -> None:
+        """The initial state (on its feet with the spring settled, or in the air as the scenario says) and the step
+        bookkeeping."""
+        gear = preset.gear
         pos = scenario.initial_pos_ned_m
         if scenario.initial_on_ground:
             # feet compressed by the static load so the vehicle starts at rest
@@ -225,57 +290,6 @@ class World:
         # the held inputs (`_held`) of a step that left the state unchanged (see `step`); None while moving
         self._rest_held: tuple[object, ...] | None = None
         self._time_s = 0.0
-
-        # per-step held inputs
-        self._thrust_total = 0.0
-        self._rotor_torque = (0.0, 0.0, 0.0)
-        self._wind = (0.0, 0.0, 0.0)
-        self._ext_force = (0.0, 0.0, 0.0)
-        self._ext_torque = (0.0, 0.0, 0.0)
-        self._dist_force = (0.0, 0.0, 0.0)
-        self._dist_torque = (0.0, 0.0, 0.0)
-        self._tip_b: Vec3 = (0.0, 0.0, 0.0)
-        self._tip_rate_b: Vec3 = (0.0, 0.0, 0.0)
-        self._joint_torque = 0.0
-        self._tip_active = False
-        self._ground_active = False
-        self._paper_on = scenario.paper_disturbance.scale > 0.0
-        # servo angle and rate the held arm geometry was computed for (NaN: not yet)
-        self._tip_for = (math.nan, math.nan)
-        self._tip_held: tuple[float, ...] = ()  # the target's constants for `_rk4` while the tip is active
-        self._hold_inputs()
-
-        self.env = Environment(
-            scenario.wind,
-            scenario.fan,
-            scenario.paper_disturbance,
-            tg.azimuth_rad,
-            dt,
-            rngs[0],
-            rngs[1],
-            rngs[2],
-        )
-        self._tip_contact: PointContact = NO_CONTACT
-        self._contact_state = _NO_CONTACT_STATE
-        self._feet_contact = [NO_CONTACT] * 4
-        self._on_ground = False
-        self._commit_contacts()
-        self.crashed = False
-        self.crash_reason: str | None = None
-        self._state: WorldState | None = None  # state() of the current step, built on first request
-        s = self._s
-        self.sensors = Sensors(
-            preset.sensors,
-            scenario.load_cell_fitted,
-            rngs[3],
-            rngs[4],
-            rngs[5],
-            (s[6], s[7], s[8], s[9]),
-            (s[10], s[11], s[12]),
-            (s[0], s[1], s[2]),
-            (s[3], s[4], s[5]),
-            self._axial_force(),
-        )
 
     @staticmethod
     def compiled_kernel_built() -> bool:
