@@ -152,15 +152,7 @@ class QuadXMixer:
         mixed value and its linearised command is divided by v_filt; 1 and 1 = no compensation.
         Non-finite demands raise ValueError (the caller must never send them to motors).
         """
-        isfinite = math.isfinite
-        roll, pitch, yaw, throttle = demands.roll, demands.pitch, demands.yaw, demands.throttle
-        if not (isfinite(roll) and isfinite(pitch) and isfinite(yaw) and isfinite(throttle)):
-            for name in ("roll", "pitch", "yaw", "throttle"):
-                v = getattr(demands, name)
-                if not isfinite(v):
-                    raise ValueError(f"QuadXMixer.mix: demands.{name} = {v!r} is not finite")
-        if not isfinite(spool) or not 0.0 <= spool <= 1.0:
-            raise ValueError(f"QuadXMixer.mix: spool = {spool!r} must lie in [0, 1]")
+        _check_inputs(demands, spool)
         p = self.params
         if not armed:
             pwm = p.pwm_min
@@ -169,13 +161,14 @@ class QuadXMixer:
             return self.idle(1.0)
 
         # _clamp(v, -1, 1) on each axis; every max/min below is written as the comparison it makes.
+        roll, pitch, yaw, throttle = demands.roll, demands.pitch, demands.yaw, demands.throttle
         roll = -1.0 if roll < -1.0 else 1.0 if roll > 1.0 else roll
         pitch = -1.0 if pitch < -1.0 else 1.0 if pitch > 1.0 else pitch
         yaw = -1.0 if yaw < -1.0 else 1.0 if yaw > 1.0 else yaw
         throttle_max = spool  # ArduPilot's _throttle_thrust_max, ramped while spooling up
         compensated = lift_max != 1.0 or v_filt != 1.0
         if compensated:
-            if not (isfinite(lift_max) and isfinite(v_filt) and lift_max > 0.0 and v_filt > 0.0):
+            if not (math.isfinite(lift_max) and math.isfinite(v_filt) and lift_max > 0.0 and v_filt > 0.0):
                 raise ValueError(f"QuadXMixer.mix: lift_max = {lift_max!r}, v_filt = {v_filt!r} must be positive")
             gain = 1.0 / lift_max
             roll, pitch, yaw = roll * gain, pitch * gain, yaw * gain
@@ -188,83 +181,29 @@ class QuadXMixer:
         if throttle >= throttle_max:
             throttle, lim_hi = throttle_max, True
         avg_max = 1.0 if throttle_avg_max is None else throttle_avg_max
-        if not isfinite(avg_max):
+        if not math.isfinite(avg_max):
             raise ValueError(f"QuadXMixer.mix: throttle_avg_max = {avg_max!r} is not finite")
         avg_max = throttle if avg_max < throttle else throttle_max if avg_max > throttle_max else avg_max
         best_rpy = avg_max if avg_max < 0.5 else 0.5
 
         # Roll and pitch first; the yaw each motor can still take around the best collective.
         (r1, p1, y1), (r2, p2, y2), (r3, p3, y3), (r4, p4, y4) = QUAD_X_FACTORS
-        rp1 = roll * r1 + pitch * p1
-        rp2 = roll * r2 + pitch * p2
-        rp3 = roll * r3 + pitch * p3
-        rp4 = roll * r4 + pitch * p4
-        # per motor (unrolled): the room its output leaves in the yaw demand's direction, / |yaw factor|
-        room = 1.0 - (best_rpy + rp1) if yaw * y1 > 0.0 else best_rpy + rp1
-        room = (0.0 if 0.0 > room else room) / abs(y1)
-        yaw_allowed = room if room < 1.0 else 1.0
-        room = 1.0 - (best_rpy + rp2) if yaw * y2 > 0.0 else best_rpy + rp2
-        room = (0.0 if 0.0 > room else room) / abs(y2)
-        yaw_allowed = room if room < yaw_allowed else yaw_allowed
-        room = 1.0 - (best_rpy + rp3) if yaw * y3 > 0.0 else best_rpy + rp3
-        room = (0.0 if 0.0 > room else room) / abs(y3)
-        yaw_allowed = room if room < yaw_allowed else yaw_allowed
-        room = 1.0 - (best_rpy + rp4) if yaw * y4 > 0.0 else best_rpy + rp4
-        room = (0.0 if 0.0 > room else room) / abs(y4)
-        yaw_allowed = room if room < yaw_allowed else yaw_allowed
-        headroom = p.yaw_headroom * 0.001
-        yaw_allowed = headroom if headroom > yaw_allowed else yaw_allowed
+        rp = (roll * r1 + pitch * p1, roll * r2 + pitch * p2, roll * r3 + pitch * p3, roll * r4 + pitch * p4)
+        yaw_allowed = _yaw_allowed(yaw, best_rpy, rp, p.yaw_headroom * 0.001)
         if abs(yaw) > yaw_allowed:
             yaw = -yaw_allowed if yaw < -yaw_allowed else yaw_allowed if yaw > yaw_allowed else yaw
             lim_yaw = True
-
-        v1 = rp1 + yaw * y1
-        v2 = rp2 + yaw * y2
-        v3 = rp3 + yaw * y3
-        v4 = rp4 + yaw * y4
-        # min() / max() of the four, keeping the first of equal values as they do
-        rpy_low = v1
-        if v2 < rpy_low:
-            rpy_low = v2
-        if v3 < rpy_low:
-            rpy_low = v3
-        if v4 < rpy_low:
-            rpy_low = v4
-        rpy_high = v1
-        if v2 > rpy_high:
-            rpy_high = v2
-        if v3 > rpy_high:
-            rpy_high = v3
-        if v4 > rpy_high:
-            rpy_high = v4
-        scale = 1.0
-        if rpy_high - rpy_low > 1.0:
-            scale = 1.0 / (rpy_high - rpy_low)
-        if avg_max + rpy_low < 0.0:
-            s = -avg_max / rpy_low
-            scale = s if s < scale else scale
-        rpy_low *= scale
-        rpy_high *= scale
-        best_rpy = -rpy_low
-        thr_adj = throttle - best_rpy
-        if scale < 1.0:
-            lim_rp = lim_yaw = True
-            if thr_adj > 0.0:
-                lim_hi = True
-            thr_adj = 0.0
-        elif thr_adj < 0.0:
-            # The collective cannot go as low as asked without losing roll/pitch/yaw.
-            thr_adj = 0.0
-            lim_lo = True
-        elif thr_adj > 1.0 - (best_rpy + rpy_high):
-            thr_adj = 1.0 - (best_rpy + rpy_high)
-            lim_hi = True
-        collective = best_rpy + thr_adj
+        v = (rp[0] + yaw * y1, rp[1] + yaw * y2, rp[2] + yaw * y3, rp[3] + yaw * y4)
+        scale, collective, lims = _desaturate(v, throttle, avg_max)
+        if lims is not None:
+            lim_rp, lim_yaw, lim_lo, lim_hi = (
+                a or b for a, b in zip((lim_rp, lim_yaw, lim_lo, lim_hi), lims, strict=True)
+            )
         # Float round-off only: by construction every value already lies in 0..1.
-        f1 = collective + scale * v1
-        f2 = collective + scale * v2
-        f3 = collective + scale * v3
-        f4 = collective + scale * v4
+        f1 = collective + scale * v[0]
+        f2 = collective + scale * v[1]
+        f3 = collective + scale * v[2]
+        f4 = collective + scale * v[3]
         fractions = (
             0.0 if f1 < 0.0 else 1.0 if f1 > 1.0 else f1,
             0.0 if f2 < 0.0 else 1.0 if f2 > 1.0 else f2,
@@ -275,7 +214,11 @@ class QuadXMixer:
             lim_rp = lim_yaw = lim_lo = lim_hi = True
         if compensated:
             return self._compensated_output(fractions, lift_max, v_filt, (lim_rp, lim_yaw, lim_lo, lim_hi))
-        # thrust_to_pwm (inverse_thrust_curve -> actuator_to_pwm) on each motor, inlined
+        return new_mixer_output(self._pwm(fractions), fractions, lim_rp, lim_yaw, lim_lo, lim_hi)
+
+    def _pwm(self, fractions: tuple[float, float, float, float]) -> tuple[float, float, float, float]:
+        """thrust_to_pwm (inverse_thrust_curve -> actuator_to_pwm) on each motor, written out."""
+        p = self.params
         expo = p.thst_expo
         spin_min = p.spin_min
         spin_span = p.spin_max - spin_min
@@ -290,16 +233,71 @@ class QuadXMixer:
             t2 = (-a + sqrt(aa + e4 * t2)) / e2
             t3 = (-a + sqrt(aa + e4 * t3)) / e2
             t4 = (-a + sqrt(aa + e4 * t4)) / e2
-        return new_mixer_output(
-            (
-                pwm_min + pwm_span * (spin_min + spin_span * t1),
-                pwm_min + pwm_span * (spin_min + spin_span * t2),
-                pwm_min + pwm_span * (spin_min + spin_span * t3),
-                pwm_min + pwm_span * (spin_min + spin_span * t4),
-            ),
-            fractions,
-            lim_rp,
-            lim_yaw,
-            lim_lo,
-            lim_hi,
+        return (
+            pwm_min + pwm_span * (spin_min + spin_span * t1),
+            pwm_min + pwm_span * (spin_min + spin_span * t2),
+            pwm_min + pwm_span * (spin_min + spin_span * t3),
+            pwm_min + pwm_span * (spin_min + spin_span * t4),
         )
+
+
+def _check_inputs(demands: AxisDemands, spool: float) -> None:
+    """ValueError for a non-finite demand or a spool outside [0, 1] (never sent to motors)."""
+    isfinite = math.isfinite
+    if not (
+        isfinite(demands.roll) and isfinite(demands.pitch) and isfinite(demands.yaw) and isfinite(demands.throttle)
+    ):
+        for name in ("roll", "pitch", "yaw", "throttle"):
+            v = getattr(demands, name)
+            if not isfinite(v):
+                raise ValueError(f"QuadXMixer.mix: demands.{name} = {v!r} is not finite")
+    if not isfinite(spool) or not 0.0 <= spool <= 1.0:
+        raise ValueError(f"QuadXMixer.mix: spool = {spool!r} must lie in [0, 1]")
+
+
+def _yaw_allowed(yaw: float, best_rpy: float, rp: tuple[float, float, float, float], headroom: float) -> float:
+    """The yaw the motors can still take around the best collective: per motor the room its roll-and-pitch output
+    leaves in the yaw demand's direction over |its yaw factor|, the least of the four, at least the headroom."""
+    allowed = 1.0
+    for rpi, (_, _, yi) in zip(rp, QUAD_X_FACTORS, strict=True):
+        room = 1.0 - (best_rpy + rpi) if yaw * yi > 0.0 else best_rpy + rpi
+        room = (0.0 if 0.0 > room else room) / abs(yi)
+        allowed = room if room < allowed else allowed
+    return headroom if headroom > allowed else allowed
+
+
+def _desaturate(
+    v: tuple[float, float, float, float], throttle: float, avg_max: float
+) -> tuple[float, float, tuple[bool, bool, bool, bool] | None]:
+    """(the roll-pitch-yaw scale, the collective, the limits it sets or None): ArduPilot's output_armed_stabilizing
+    after the yaw: the attitude outputs scaled into 0..1 around the best collective, the throttle adjusted."""
+    # min() / max() of the four, keeping the first of equal values as they do
+    rpy_low = v[0]
+    rpy_high = v[0]
+    for x in v[1:]:
+        if x < rpy_low:
+            rpy_low = x
+        if x > rpy_high:
+            rpy_high = x
+    scale = 1.0
+    if rpy_high - rpy_low > 1.0:
+        scale = 1.0 / (rpy_high - rpy_low)
+    if avg_max + rpy_low < 0.0:
+        s = -avg_max / rpy_low
+        scale = s if s < scale else scale
+    rpy_low *= scale
+    rpy_high *= scale
+    best_rpy = -rpy_low
+    thr_adj = throttle - best_rpy
+    lims = None
+    if scale < 1.0:
+        lims = (True, True, False, thr_adj > 0.0)
+        thr_adj = 0.0
+    elif thr_adj < 0.0:
+        # The collective cannot go as low as asked without losing roll/pitch/yaw.
+        thr_adj = 0.0
+        lims = (False, False, True, False)
+    elif thr_adj > 1.0 - (best_rpy + rpy_high):
+        thr_adj = 1.0 - (best_rpy + rpy_high)
+        lims = (False, False, False, True)
+    return scale, best_rpy + thr_adj, lims
