@@ -29,7 +29,7 @@ import dataclasses
 import math
 from typing import Literal
 
-from companion.control.equilibrium import equilibrium, pitch_rate_per_force_rad_n
+from companion.control.equilibrium import Equilibrium, equilibrium, pitch_rate_per_force_rad_n
 from companion.control.frames import Vec3
 from companion.control.model import RbfParams, SlidingModeGains
 from companion.control.params import param, validate
@@ -193,95 +193,22 @@ class FlightController:
         trim holds); `force_scale` is the measured normal force per commanded newton, when a sensor shows it (the
         load cell's ratio to the thrust-and-attitude estimate, m_true / m_configured; 1 = none). Raises
         ValueError, changing nothing, on a non-finite state, a bad dt or a bad scale."""
-        if not state.is_finite():
-            raise ValueError(f"vehicle state is not finite: {state}")
-        if not (math.isfinite(dt_s) and dt_s > 0.0):
-            raise ValueError(f"dt_s = {dt_s!r} must be a finite positive number of seconds")
-        if ref.force_n < 0.0 or not math.isfinite(ref.force_n) or (ref.force_n > 0.0 and not ref.in_contact):
-            raise ValueError(f"reference force_n = {ref.force_n!r} N: must be >= 0, and 0 out of contact")
-        if not (math.isfinite(force_scale) and 0.25 <= force_scale <= 4.0):
-            raise ValueError(f"force_scale = {force_scale!r} must be finite, in [0.25, 4]")
-        if not math.isfinite(ref.force_rate_n_s):
-            raise ValueError(f"reference force_rate_n_s = {ref.force_rate_n_s!r} N/s must be finite")
+        _check_inputs(state, ref, dt_s, force_scale)
         dt_s = min(dt_s, MAX_DT_S)
         p = self.params
         m = p.mass_kg
         n = ref.normal
         contact = ref.in_contact
-        err = _tangent(
-            (state.pos_m[0] - ref.pos_m[0], state.pos_m[1] - ref.pos_m[1], state.pos_m[2] - ref.pos_m[2]), n, contact
-        )
-        err_rate = _tangent(
-            (state.vel_m_s[0] - ref.vel_m_s[0], state.vel_m_s[1] - ref.vel_m_s[1], state.vel_m_s[2] - ref.vel_m_s[2]),
-            n,
-            contact,
-        )
-        acc = _tangent(ref.acc_m_s2, n, contact)
-        err_seen = err
-        if contact:
-            # Pinned by friction, the centre can move only by swinging about the tip with the attitude: the
-            # tangent loop then acts on a stiffer, kinematic plant, and a little more gain holds it better.
-            # Sideways (mission y, always in the surface) the centre of a vehicle pinned at the tip moves by yawing
-            # about the tip, and yaw is the autopilot's weakest axis at low collective: a soft lateral loop lets
-            # the vehicle walk round the tip until the tip slips, so it gets more gain still.
-            k = p.contact_error_gain
-            ky = k * p.contact_lateral_gain
-            err = (err[0] * k, err[1] * ky, err[2] * k)
-            err_rate = (err_rate[0] * k, err_rate[1] * ky, err_rate[2] * k)
+        err, err_rate, acc, err_seen = self._errors(state, ref)
         outs = tuple(ch.step(err[i], err_rate[i], 0.0, 0.0, m, dt_s) for i, ch in enumerate(self.channels))
-        u = _tangent((outs[0].u, outs[1].u, outs[2].u), n, contact)
-        if contact and p.contact_filter_s > 0.0:
-            # Pressed on the target, the vehicle sits on the contact's stiffness: a lightly damped mode near
-            # sqrt(k / m) (about 10 Hz for a 1.4-1.8 kg vehicle on 5 kN/m) that the channels' share of the
-            # position and velocity noise (the cycle-to-cycle chatter of the attitude target, larger the
-            # smaller the collective) keeps ringing. A first-order low-pass well above the loop's bandwidth
-            # (1.55 rad/s) and below that mode takes the chatter out; it starts from the output it takes over.
-            uf = u if self._u_filt is None else self._u_filt
-            k = min(1.0, dt_s / p.contact_filter_s)
-            # Sideways the low-pass's lag costs the lateral loop the margin that keeps a pinned vehicle from
-            # walking round the tip (seen: -15 % thrust error, +20 % mass without the load cell), so it filters
-            # mission y only as the collective falls (W / |T| from contact_lateral_filter_from to _full, the
-            # previous cycle's |T|): there the same u makes the most roll chatter (seen: -20 % mass with the
-            # load cell, W / |T| ~ 2.9, the mode ringing at +-0.9 N without it).
-            lo, hi = p.contact_lateral_filter_from, p.contact_lateral_filter_full
-            r = p.weight_n / max(self._thrust_prev_n, 1e-6)
-            ky = 1.0 - max(0.0, min(1.0, (r - lo) / (hi - lo))) * (1.0 - k)
-            u = (uf[0] + (u[0] - uf[0]) * k, uf[1] + (u[1] - uf[1]) * ky, uf[2] + (u[2] - uf[2]) * k)
-            self._u_filt = u
-        else:
-            self._u_filt = None
+        u = self._contact_filter(_tangent((outs[0].u, outs[1].u, outs[2].u), n, contact), contact, dt_s)
         plan = equilibrium(ref.force_n, n, p.weight_n)  # the planned equilibrium: one evaluation a cycle
-        if contact:
-            if measured_force_n is not None and math.isfinite(measured_force_n):
-                # The trim acts through the whole thrust vector; how fast the realized force follows depends on the
-                # collective the equilibrium needs: little thrust (a slope pushed from above carries part of the
-                # weight) leaves the motors near their low end, where the autopilot's attitude authority is least,
-                # so the gain is raised by W / |T_plan| (capped at 2).
-                t_plan = plan.thrust_n if ref.force_n > 0.0 else p.weight_n  # |T| at f = 0 is the weight
-                # The loop's gain from commanded to measured force is force_scale: divided out, it stays the one
-                # the trim was tuned for.
-                gain = p.force_trim_gain_1_s * min(2.0, p.weight_n / max(t_plan, 1e-6)) / force_scale
-                trim = self._trim_n + gain * (ref.force_n - measured_force_n) * dt_s
-                self._trim_n = max(-p.force_trim_max_n, min(p.force_trim_max_n, trim))
-            # A measured scale (the load cell's: a mass error) is a feed-forward: the profile divided by it is the
-            # force to command, so the trim is left with what the scale does not explain, and a release ramps the
-            # whole command down with the profile instead of leaving a fixed trim to cross zero before it ends.
-            f_cmd = max(0.0, ref.force_n / force_scale + self._trim_n)
-        else:
-            f_cmd = 0.0
+        f_cmd = self._force_command(ref, plan, measured_force_n, force_scale, dt_s)
         w = p.weight_n
         tx = m * acc[0] + u[0] - f_cmd * n[0]
         ty = m * acc[1] + u[1] - f_cmd * n[1]
         tz = w + m * acc[2] + u[2] - f_cmd * n[2]
-        # Tilt limit: keep the vertical part (weight support first), shorten the horizontal part.
-        tilt_limited = False
-        tan_max = math.tan(math.radians(p.tilt_max_deg))
-        horiz = math.hypot(tx, ty)
-        tz = max(tz, 0.1 * w)  # never command thrust pointing down or sideways only
-        if horiz > tz * tan_max:
-            k = tz * tan_max / horiz
-            tx, ty = tx * k, ty * k
-            tilt_limited = True
+        (tx, ty, tz), tilt_limited = self._tilt_limited((tx, ty, tz))
         mag = math.sqrt(tx * tx + ty * ty + tz * tz)
         thrust = min(max(mag, p.thrust_min_n), p.thrust_max_n)
         thrust_limited = thrust != mag
@@ -312,3 +239,112 @@ class FlightController:
             tilt_limited=tilt_limited,
             thrust_limited=thrust_limited,
         )
+
+    def _tilt_limited(self, t: tuple[float, float, float]) -> tuple[tuple[float, float, float], bool]:
+        """(the thrust vector within the tilt limit, whether it was limited): the vertical part kept (weight support
+        first, never below a tenth of the weight: never down or sideways only), the horizontal part shortened."""
+        p = self.params
+        tx, ty, tz = t
+        tan_max = math.tan(math.radians(p.tilt_max_deg))
+        horiz = math.hypot(tx, ty)
+        tz = max(tz, 0.1 * p.weight_n)
+        if horiz > tz * tan_max:
+            k = tz * tan_max / horiz
+            return (tx * k, ty * k, tz), True
+        return (tx, ty, tz), False
+
+    def _errors(
+        self, state: VehicleState, ref: FlightReference
+    ) -> tuple[tuple[float, float, float], tuple[float, float, float], tuple[float, float, float], tuple[float, ...]]:
+        """(position error, its rate, the reference acceleration, the position error as seen): in contact the
+        normal parts dropped (force control along n) and the tangent errors scaled up."""
+        p = self.params
+        n = ref.normal
+        contact = ref.in_contact
+        err = _tangent(
+            (state.pos_m[0] - ref.pos_m[0], state.pos_m[1] - ref.pos_m[1], state.pos_m[2] - ref.pos_m[2]), n, contact
+        )
+        err_rate = _tangent(
+            (state.vel_m_s[0] - ref.vel_m_s[0], state.vel_m_s[1] - ref.vel_m_s[1], state.vel_m_s[2] - ref.vel_m_s[2]),
+            n,
+            contact,
+        )
+        acc = _tangent(ref.acc_m_s2, n, contact)
+        err_seen = err
+        if contact:
+            # Pinned by friction, the centre can move only by swinging about the tip with the attitude: the
+            # tangent loop then acts on a stiffer, kinematic plant, and a little more gain holds it better.
+            # Sideways (mission y, always in the surface) the centre of a vehicle pinned at the tip moves by yawing
+            # about the tip, and yaw is the autopilot's weakest axis at low collective: a soft lateral loop lets
+            # the vehicle walk round the tip until the tip slips, so it gets more gain still.
+            k = p.contact_error_gain
+            ky = k * p.contact_lateral_gain
+            err = (err[0] * k, err[1] * ky, err[2] * k)
+            err_rate = (err_rate[0] * k, err_rate[1] * ky, err_rate[2] * k)
+        return err, err_rate, acc, err_seen
+
+    def _contact_filter(self, u: tuple[float, float, float], contact: bool, dt_s: float) -> tuple[float, float, float]:
+        """The channels' output, low-passed while pressed on the target (see below); as it is otherwise."""
+        p = self.params
+        if contact and p.contact_filter_s > 0.0:
+            # Pressed on the target, the vehicle sits on the contact's stiffness: a lightly damped mode near
+            # sqrt(k / m) (about 10 Hz for a 1.4-1.8 kg vehicle on 5 kN/m) that the channels' share of the
+            # position and velocity noise (the cycle-to-cycle chatter of the attitude target, larger the
+            # smaller the collective) keeps ringing. A first-order low-pass well above the loop's bandwidth
+            # (1.55 rad/s) and below that mode takes the chatter out; it starts from the output it takes over.
+            uf = u if self._u_filt is None else self._u_filt
+            k = min(1.0, dt_s / p.contact_filter_s)
+            # Sideways the low-pass's lag costs the lateral loop the margin that keeps a pinned vehicle from
+            # walking round the tip (seen: -15 % thrust error, +20 % mass without the load cell), so it filters
+            # mission y only as the collective falls (W / |T| from contact_lateral_filter_from to _full, the
+            # previous cycle's |T|): there the same u makes the most roll chatter (seen: -20 % mass with the
+            # load cell, W / |T| ~ 2.9, the mode ringing at +-0.9 N without it).
+            lo, hi = p.contact_lateral_filter_from, p.contact_lateral_filter_full
+            r = p.weight_n / max(self._thrust_prev_n, 1e-6)
+            ky = 1.0 - max(0.0, min(1.0, (r - lo) / (hi - lo))) * (1.0 - k)
+            u = (uf[0] + (u[0] - uf[0]) * k, uf[1] + (u[1] - uf[1]) * ky, uf[2] + (u[2] - uf[2]) * k)
+            self._u_filt = u
+        else:
+            self._u_filt = None
+        return u
+
+    def _force_command(
+        self, ref: FlightReference, plan: Equilibrium, measured_force_n: float | None, force_scale: float, dt_s: float
+    ) -> float:
+        """The normal force to command (N): in contact the profile over the measured scale plus the trim, which
+        integrates the measured force error; 0 out of contact."""
+        p = self.params
+        contact = ref.in_contact
+        if contact:
+            if measured_force_n is not None and math.isfinite(measured_force_n):
+                # The trim acts through the whole thrust vector; how fast the realized force follows depends on the
+                # collective the equilibrium needs: little thrust (a slope pushed from above carries part of the
+                # weight) leaves the motors near their low end, where the autopilot's attitude authority is least,
+                # so the gain is raised by W / |T_plan| (capped at 2).
+                t_plan = plan.thrust_n if ref.force_n > 0.0 else p.weight_n  # |T| at f = 0 is the weight
+                # The loop's gain from commanded to measured force is force_scale: divided out, it stays the one
+                # the trim was tuned for.
+                gain = p.force_trim_gain_1_s * min(2.0, p.weight_n / max(t_plan, 1e-6)) / force_scale
+                trim = self._trim_n + gain * (ref.force_n - measured_force_n) * dt_s
+                self._trim_n = max(-p.force_trim_max_n, min(p.force_trim_max_n, trim))
+            # A measured scale (the load cell's: a mass error) is a feed-forward: the profile divided by it is the
+            # force to command, so the trim is left with what the scale does not explain, and a release ramps the
+            # whole command down with the profile instead of leaving a fixed trim to cross zero before it ends.
+            f_cmd = max(0.0, ref.force_n / force_scale + self._trim_n)
+        else:
+            f_cmd = 0.0
+        return f_cmd
+
+
+def _check_inputs(state: VehicleState, ref: FlightReference, dt_s: float, force_scale: float) -> None:
+    """ValueError, changing nothing, on a non-finite state, a bad dt, a bad reference force or a bad scale."""
+    if not state.is_finite():
+        raise ValueError(f"vehicle state is not finite: {state}")
+    if not (math.isfinite(dt_s) and dt_s > 0.0):
+        raise ValueError(f"dt_s = {dt_s!r} must be a finite positive number of seconds")
+    if ref.force_n < 0.0 or not math.isfinite(ref.force_n) or (ref.force_n > 0.0 and not ref.in_contact):
+        raise ValueError(f"reference force_n = {ref.force_n!r} N: must be >= 0, and 0 out of contact")
+    if not (math.isfinite(force_scale) and 0.25 <= force_scale <= 4.0):
+        raise ValueError(f"force_scale = {force_scale!r} must be finite, in [0.25, 4]")
+    if not math.isfinite(ref.force_rate_n_s):
+        raise ValueError(f"reference force_rate_n_s = {ref.force_rate_n_s!r} N/s must be finite")
