@@ -182,7 +182,9 @@ run_venv "$VENV/bin/pip" install --upgrade pip
 # What `uam fly` needs: the package with pyproject.toml's dependencies and no extras (its desktop extra, MAVSDK for
 # the rehearsal and matplotlib for the plots, stays on the desktop). Not editable: the service runs what was
 # installed, whatever later happens to this checkout. Eager: an update brings the dependencies up to date too.
-run_venv "$VENV/bin/pip" install --upgrade --upgrade-strategy eager "$SRC_DIR"
+# UAM_BUILD_KERNEL=0: the simulator's optional compiled kernel (setup.py) is not built here (the Pi flies, it does
+# not simulate), so nothing compiles on the Pi.
+run_venv env UAM_BUILD_KERNEL=0 "$VENV/bin/pip" install --upgrade --upgrade-strategy eager "$SRC_DIR"
 if [[ $WITH_PCA9685 -eq 1 ]]; then
     run_venv "$VENV/bin/pip" install --upgrade smbus2
 fi

@@ -46,7 +46,9 @@ def package_install(install_output: str) -> list[str]:
     """The pip command install.sh runs to put this repository into the Pi's venv (the dry run prints it quoted)."""
     for line in install_output.splitlines():
         words = shlex.split(line.strip().removeprefix("+ "))
-        if len(words) > 3 and words[0].endswith("venv/bin/pip") and words[1] == "install" and words[-1] == str(ROOT):
+        env = words[: words.index("env") + 2] if words[:1] == ["env"] else []  # env NAME=VALUE pip ...
+        cmd = words[len(env) :]
+        if len(cmd) > 3 and cmd[0].endswith("venv/bin/pip") and cmd[1] == "install" and cmd[-1] == str(ROOT):
             return words
     raise AssertionError(f"no install of {ROOT} in:\n{install_output}")
 
@@ -75,7 +77,8 @@ def test_dry_run_prints_every_step_and_changes_nothing():
     # the Pi carries what `uam fly` needs: the package with its dependencies (the same install updates them) and no
     # extras, so no MAVSDK (the rehearsal), no matplotlib (the plots): the desktop extra
     pip = ["/opt/uam/venv/bin/pip", "install", "--upgrade", "--upgrade-strategy", "eager"]
-    assert package_install(text) == [*pip, str(ROOT)]
+    # and without the simulator's optional compiled kernel: nothing compiles on the Pi (setup.py reads the variable)
+    assert package_install(text) == ["env", "UAM_BUILD_KERNEL=0", *pip, str(ROOT)]
     assert "--no-deps" not in text and "[desktop]" not in text
     deps = requirement_names(pi_dependencies())
     assert {"numpy", "pyyaml", "pymavlink", "mcap", "pyserial"} <= deps

@@ -182,3 +182,21 @@ def test_the_world_says_which_kernel_it_runs() -> None:
     assert World(X680, scn, seed=1, readable=True).kernel == "readable"
     assert World(X680, scn, seed=1, compiled=False).kernel == "python"
     assert World(X680, scn, seed=1).kernel == ("python" if world_module._compiled is None else "c")
+
+
+def test_without_the_compiled_kernel_the_world_steps_the_python_kernel(monkeypatch: pytest.MonkeyPatch) -> None:
+    """An install without a C compiler has no `_kernel` module: the world then runs the Python kernel (and the
+    SITL says so), with the results the compiled kernel gives where it is built."""
+    scn, inputs = _free_flight()
+    reference = World(X680, scn, seed=1)  # the compiled kernel where built, stepped before it is taken away
+    states = []
+    for k in range(500):
+        reference.step(*inputs(k))
+        states.append(list(reference._s))
+    monkeypatch.setattr(world_module, "_compiled", None)
+    assert not World.compiled_kernel_built()
+    fallback = World(X680, scn, seed=1)
+    assert fallback.kernel == "python"
+    for k in range(500):
+        fallback.step(*inputs(k))
+        assert fallback._s == states[k], f"step {k}"
