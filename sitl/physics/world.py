@@ -50,8 +50,6 @@ try:  # the compiled kernel: `_rk4` in C (sitl/physics/_kernel.c), built by the 
 except ImportError:  # not built (no compiler at install): the Python kernel `_rk4`, same results, slower
     _compiled = None
 
-KERNELS = ("c", "python", "readable")  # what `World.kernel` may be
-
 _NO_CONTACT_STATE = ContactState(False, 0.0, 0.0, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), False)
 _GROUND_NORMAL_NED = (0.0, 0.0, -1.0)  # out of the ground = up
 _CONTACT_MARGIN_M = 0.1  # contacts are evaluated only when their point could be this close to the plane
@@ -121,6 +119,8 @@ class World:
         self.preset = preset
         self.readable = readable
         self.kernel = "readable" if readable else "c" if compiled and _compiled is not None else "python"
+        # one step of the kernel this world runs, or with first_only the derivative at the state (RK4's k1)
+        self._kernel_step = {"c": self._c_rk4, "python": self._rk4, "readable": self._readable_rk4}[self.kernel]
         self.scenario = scenario
         self.physics_step_s: float = preset.physics_step_s
         dt = self.physics_step_s
@@ -595,13 +595,9 @@ class World:
             (feet[0].anchor, feet[1].anchor, feet[2].anchor, feet[3].anchor) if ground else None,
         )
 
-    def _derivative_or_step(self, s: list[float], dt_s: float, first_only: bool = False) -> list[float]:
-        """One step of the kernel this world runs (`kernel`), or the derivative at `s` (`first_only`)."""
-        if self.readable:
-            return readable.derivative(self, s) if first_only else readable.step_state(self, s, dt_s)
-        if self.kernel == "c":
-            return self._c_rk4(s, dt_s, first_only)
-        return self._rk4(s, dt_s, first_only)
+    def _readable_rk4(self, s: list[float], dt_s: float, first_only: bool = False) -> list[float]:
+        """The readable model's step (`readable.step_state`), or its derivative at `s` (`first_only`)."""
+        return readable.derivative(self, s) if first_only else readable.step_state(self, s, dt_s)
 
     def _commit_contacts(self) -> None:
         """Evaluate the contacts at the current state, update the stick anchors and record the contact state."""
@@ -733,13 +729,7 @@ class World:
                 self._advance_time()
                 return
             self._rest_held = None  # an input changed: integrate again
-        kernel = self.kernel
-        if kernel == "c":
-            new = self._c_rk4(s, dt)
-        elif kernel == "python":
-            new = self._rk4(s, dt)
-        else:
-            new = readable.step_state(self, s, dt)
+        new = self._kernel_step(s, dt)
         self._s = new
         # the mean acceleration over the step (what an accelerometer integrates) is taken from the two states
         # when state() is built, so it needs no extra derivative evaluation
@@ -842,7 +832,7 @@ class World:
         else:
             p = self._step_from
             if p is None:  # before the first step
-                d = self._derivative_or_step(s, self.physics_step_s, first_only=True)
+                d = self._kernel_step(s, self.physics_step_s, True)
                 an, ae, ad = d[3], d[4], d[5]
             else:  # the mean acceleration over the last step
                 dt = self.physics_step_s
