@@ -812,3 +812,11 @@ def test_writer_thread_is_not_the_callers_thread(tmp_path):
     with FlightLog(tmp_path / "t.mcap", {}, opener=lambda p: _RecordingFile(open(p, "xb"))) as log:
         log.write(T.SAFETY_EVENT, {"t_vehicle_s": 1.0, "cause": "tilt"})
     assert writer_threads and threading.get_ident() not in writer_threads
+
+
+def test_a_hostile_string_or_a_non_finite_value_is_still_written():
+    """A forged frame's text may decode to a lone surrogate, which orjson refuses: the record is still written
+    (by `json`, escaped), and NaN or infinity never appears as a token."""
+    data = encode_payload({"text": "ok\ud800", "roll": math.nan, "v": [math.inf, 1.0]})
+    assert b"NaN" not in data and b"Infinity" not in data
+    assert json.loads(data) == {"text": "ok\ud800", "roll": None, "v": [None, 1.0]}
