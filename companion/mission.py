@@ -52,6 +52,7 @@ from companion.control.planner import smoothstep5
 # real time; the wall bound exists for when vehicle time stops, not to race it)
 WALL_TIMEOUT_FACTOR = 2.0
 LIFTOFF_HEIGHT_M = 0.03  # above the take-off point: off the ground (well above the position noise)
+TIME_EPS_S = 1e-9  # a phase's duration counts as elapsed this close to it (Mission._lasted)
 NOTICE_PERIOD_S = 10.0  # a wait says what it waits for this often
 HANDOVER_NOTICE_PERIOD_S = 60.0  # the operator flow's wait for the pilot's hand-over may last hours: less often
 
@@ -116,8 +117,24 @@ class MissionParams:
     release_s: float = param(3.0, unit="s", min=0.1, max=120.0, doc="ramp back down to the preload")
     preload_n: float = param(1.0, unit="N", min=0.2, max=5.0, doc="force held between contact and ramp")
     contact_force_n: float = param(0.8, unit="N", min=0.1, max=5.0, doc="estimated force that means contact")
-    contact_confirm_s: float = param(0.05, unit="s", min=0.0, max=1.0, doc="contact held this long = detected")
+    contact_confirm_s: float = param(
+        0.2, unit="s", min=0.0, max=1.0, doc="force read and the vehicle still along n this long = contact detected"
+    )
+    contact_still_m_s: float = param(
+        0.025,
+        unit="m/s",
+        min=0.005,
+        max=0.2,
+        doc="speed along n below which the vehicle counts as still on the target (contact, and before the ramp)",
+    )
     contact_settle_s: float = param(1.0, unit="s", min=0.0, max=10.0, doc="preload held before the ramp")
+    contact_settle_timeout_s: float = param(
+        4.0,
+        unit="s",
+        min=0.5,
+        max=60.0,
+        doc="the preload not still (bouncing on the target) this long past contact_settle_s: abort",
+    )
     contact_window_m: float = param(
         0.1,
         unit="m",
@@ -126,7 +143,10 @@ class MissionParams:
         doc="a contact force counts only with the tip within this distance of the configured surface (along n)",
     )
     standoff_m: float = param(0.3, unit="m", min=0.05, max=3.0, doc="tip distance from the surface at standoff")
-    approach_speed_m_s: float = param(0.1, unit="m/s", min=0.01, max=0.5, doc="speed along -n towards contact")
+    # Faster touches bounce harder: into the rehearsal's 5 kN/m target a first touch at 0.1 m/s peaks at 4-7 N, at
+    # 0.25 m/s at 12-15 N (still held: 0.13-0.18 N largest hold error at 50-250 Hz on both flavours), at 0.5 m/s
+    # at 28 N, and the tip slipped and lost contact in the ramp
+    approach_speed_m_s: float = param(0.1, unit="m/s", min=0.01, max=0.25, doc="peak speed along -n towards contact")
     approach_overshoot_m: float = param(
         0.1,
         unit="m",
@@ -333,6 +353,7 @@ class Mission:
         self._tip_m: Vec3 | None = None  # where the tip touched the target
         self._home_m: Vec3 | None = None  # where the flight started (taken off or engaged): landing goes there
         self._contact_since_s: float | None = None
+        self._still_since_s: float | None = None  # still along n since (contact, before the ramp)
         self._settled_since_s: float | None = None
         self._force_at_phase_n = 0.0
         self._force_ref_n = 0.0
@@ -348,6 +369,7 @@ class Mission:
         self._link_was_up = False
         self._notices = 0
         self._far_force_noted = False
+        self._touched_s: float | None = None  # first force on the surface in the approach (still or not)
         self._lifted = False
         self._top_m: Vec3 | None = None
         self._t_s: float | None = None
@@ -363,6 +385,11 @@ class Mission:
 
     def _elapsed(self, t_s: float) -> float:
         return 0.0 if self.phase_since_s is None else t_s - self.phase_since_s
+
+    def _lasted(self, t_s: float, duration_s: float) -> bool:
+        """The phase has lasted `duration_s` (within TIME_EPS_S: a cycle's time k * dt rounds either way, and a
+        phase entered on another cycle of the same grid must not end one cycle later for it)."""
+        return self._elapsed(t_s) >= duration_s - TIME_EPS_S
 
     def _waiting(self, t_s: float, what: str, period_s: float = NOTICE_PERIOD_S) -> str | None:
         """Once per `period_s` in the phase (vehicle or wall time, whichever ran further): the notice saying what it
@@ -405,6 +432,17 @@ class Mission:
         """How far the tip is from the configured surface along its normal (m; <= 0 at or past it)."""
         tip, n = self.geometry.tip_for_centre(centre_m, self._pose, force_n), self.geometry.normal
         return tip[0] * n[0] + tip[1] * n[1] + tip[2] * n[2]
+
+    def _still(self, inp: MissionInputs) -> bool:
+        """The vehicle is still along the target's normal (|v . n| <= contact_still_m_s). The force estimate is a
+        quasi-static balance of thrust and attitude: off the surface mid-bounce it reads the loop's push (seen:
+        0.8 N for 50 ms with the tip in the air), so a contact needs the one independent sign of the surface as
+        well: the vehicle has stopped while the approach reference moves on."""
+        v = inp.vel_m_s
+        if v is None:
+            return False
+        n = self.geometry.normal
+        return abs(v[0] * n[0] + v[1] * n[1] + v[2] * n[2]) <= self.params.contact_still_m_s
 
     def _standoff(self) -> Vec3:
         n, s = self.geometry.normal, self.params.standoff_m
@@ -714,39 +752,71 @@ class Mission:
                     f"force {f:.2f} N read with the tip {gap:.3f} m from the configured surface (window "
                     f"{p.contact_window_m:g} m): not taken as contact"
                 )
-        elif f is not None and f >= p.contact_force_n:
+        elif f is not None and f >= p.contact_force_n and self._still(inp):
+            self._touched_s = t if self._touched_s is None else self._touched_s
             if self._contact_since_s is None:
                 self._contact_since_s = t
             if t - self._contact_since_s >= p.contact_confirm_s:
+                self._still_since_s = self._contact_since_s
                 self._enter(Phase.CONTACT, t)
                 self._tip_m = self.geometry.tip_for_centre(inp.pos_m, self._pose, f)
                 self._force_ref_n = p.preload_n
                 return self._out(self._contact(p.preload_n), self._pose, None, f"contact detected at {f:.2f} N")
         else:
+            if f is not None and f >= p.contact_force_n:  # a force on the surface, the vehicle moving: a bounce
+                self._touched_s = t if self._touched_s is None else self._touched_s
             self._contact_since_s = None
         assert self._segment is not None
-        if t > self._segment.end_s + 1.0:
+        if self._touched_s is None and t > self._segment.end_s + 1.0:
             return self._start_abort(inp, "no contact by the end of the approach: is the target where configured?")
+        if self._touched_s is not None and t > max(
+            self._segment.end_s + 1.0, self._touched_s + p.contact_settle_timeout_s
+        ):
+            return self._start_abort(
+                inp,
+                f"touched the target but not still on it {p.contact_settle_timeout_s:g} s later (moving faster than "
+                f"{p.contact_still_m_s:g} m/s along the normal: bouncing? approach slower)",
+            )
         return self._out(self._follow(t), self._pose, None, notice)
 
     def _steady(self, inp: MissionInputs, force_n: float, duration_s: float, then: Phase, why: str) -> MissionOutput:
         """Press a steady `force_n` for `duration_s` of the phase, then enter `then` saying `why`."""
         self._force_ref_n = force_n
-        if self._elapsed(inp.t_s) >= duration_s:
+        if self._lasted(inp.t_s, duration_s):
             self._enter(then, inp.t_s)
             return self._out(self._contact(force_n), self._pose, None, why)
         return self._out(self._contact(force_n), self._pose, None, None)
 
     def _on_contact(self, inp: MissionInputs) -> MissionOutput:
-        p = self.params
-        return self._steady(inp, p.preload_n, p.contact_settle_s, Phase.RAMP, "preload settled: ramping")
+        # The ramp starts once the preload has been held for contact_settle_s AND the vehicle has been still along n
+        # for the last contact_confirm_s: a first touch bounces (seen: 4-12 N spikes at 0.1-0.2 m/s into 5 kN/m), and
+        # with the normal force-controlled nothing but the contact's own damping takes a bounce out, slowly at a
+        # 1 N preload; a ramp started on a bounce lost contact in it.
+        p, t = self.params, inp.t_s
+        self._force_ref_n = p.preload_n
+        if self._still(inp):
+            if self._still_since_s is None:
+                self._still_since_s = t
+        else:
+            self._still_since_s = None
+        still = self._still_since_s is not None and t - self._still_since_s >= p.contact_confirm_s
+        if self._lasted(t, p.contact_settle_s) and still:
+            self._enter(Phase.RAMP, t)
+            return self._out(self._contact(p.preload_n), self._pose, None, "preload settled: ramping")
+        if self._waited(t, p.contact_settle_s + p.contact_settle_timeout_s):
+            return self._start_abort(
+                inp,
+                f"contact not settling: moving faster than {p.contact_still_m_s:g} m/s along the normal "
+                f"{p.contact_settle_timeout_s:g} s after the preload's settle time (bouncing on the target?)",
+            )
+        return self._out(self._contact(p.preload_n), self._pose, None, None)
 
     def _on_ramp(self, inp: MissionInputs) -> MissionOutput:
         p, t = self.params, inp.t_s
         s, ds, _ = smoothstep5(self._elapsed(t) / p.ramp_s)
         self._force_ref_n = p.preload_n + (p.force_n - p.preload_n) * s
         rate = (p.force_n - p.preload_n) * ds / p.ramp_s
-        if self._elapsed(t) >= p.ramp_s:
+        if self._lasted(t, p.ramp_s):
             self._enter(Phase.HOLD, t)
             self._force_ref_n = p.force_n
             return self._out(self._contact(p.force_n), self._pose, None, f"holding {p.force_n:g} N")
@@ -761,7 +831,7 @@ class Mission:
         s, ds, _ = smoothstep5(self._elapsed(t) / p.release_s)
         self._force_ref_n = p.force_n - (p.force_n - p.preload_n) * s
         rate = -(p.force_n - p.preload_n) * ds / p.release_s
-        if self._elapsed(t) >= p.release_s:
+        if self._lasted(t, p.release_s):
             self._enter(Phase.RETRACT, t)
             self._force_ref_n = 0.0
             self._move(inp, self._standoff(), p.approach_speed_m_s * 2.0)
@@ -782,7 +852,7 @@ class Mission:
 
     def _on_hover(self, inp: MissionInputs) -> MissionOutput:
         p, t = self.params, inp.t_s
-        if p.land_after and self._elapsed(t) >= p.hover_after_s:
+        if p.land_after and self._lasted(t, p.hover_after_s):
             return self._start_return(inp, "returning to land")
         return self._out(self._follow(t), self._stow, None, None)
 

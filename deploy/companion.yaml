@@ -62,6 +62,9 @@ mission:
   release_s: 3.0                  # ramp down slowly enough for the autopilot to follow the pitch back
   preload_n: 1.0
   contact_force_n: 0.8
+  contact_still_m_s: 0.025        # contact, and the ramp's start, need |velocity along n| under this for
+                                  # contact_confirm_s (0.2 s): a bouncing touch is not contact. Raise it if the EKF's
+                                  # velocity noise at rest on the target is larger (else the approach aborts saying so)
   standoff_m: 0.3                 # tip distance from the surface before the approach
   approach_speed_m_s: 0.1
   takeoff: false                  # on the vehicle the pilot takes off and engages (switches to GUIDED_NOGPS /

@@ -64,7 +64,8 @@ def sub(a, b):
 
 class FakeVehicle:
     """Tracks the mission's reference exactly (one cycle late) and pushes the force the reference asks for once
-    the tip is at or below the surface (a stiff spring on the tip's penetration before that).
+    the tip is at or below the surface (a stiff spring on the reference's penetration before that, the surface
+    stopping the tip: the vehicle still along n there).
 
     `t_s` is the time of the next step; knobs (`armed`, `attitude_mode`, `abort`, ...) may be set between steps."""
 
@@ -82,6 +83,8 @@ class FakeVehicle:
         self.force_override: float | None = None
         self.force_missing = False  # no force estimate at all (None)
         self.force_scale = 1.0  # the load cell's measured force per commanded newton
+        self.block = True  # the surface stops the tip (False: the vehicle follows the reference through it)
+        self.vel_override: tuple[float, float, float] | None = None  # the velocity reported instead of the vehicle's
         self.react_to_arm = True
         self.force = 0.0
         self.out: MissionOutput | None = None
@@ -109,7 +112,7 @@ class FakeVehicle:
             armed=self.armed,
             attitude_mode=self.attitude_mode,
             pos_m=self.pos,
-            vel_m_s=self.vel,
+            vel_m_s=self.vel if self.vel_override is None else self.vel_override,
             force_n=None if self.force_missing else self.force if self.force_override is None else self.force_override,
             hover_calibrated=calibrated,
             abort=self.abort,
@@ -140,6 +143,11 @@ class FakeVehicle:
         elif self.pos is not None:
             depth = -dot(self.tip(0.0), self.geo.normal)
             self.force = max(0.0, 200.0 * depth)
+            if depth > 0.0 and ref is not None and self.block:  # the surface stops the tip; the reference goes on
+                n = self.geo.normal
+                self.pos = tuple(c + depth * k for c, k in zip(self.pos, n, strict=True))
+                vn = dot(self.vel, n)
+                self.vel = tuple(c - vn * k for c, k in zip(self.vel, n, strict=True))
         self.k += 1
         return out
 
@@ -365,6 +373,60 @@ def test_a_gap_in_the_force_restarts_the_confirmation():
     for _ in range(5):
         assert v.step().phase == Phase.APPROACH
     assert v.step().phase == Phase.CONTACT
+
+
+def test_a_force_read_while_the_vehicle_moves_along_the_normal_is_not_contact():
+    # Mid-bounce the thrust-and-attitude estimate reads the loop's push with the tip in the air (seen at 50 Hz on
+    # PX4: >= 0.8 N for 50 ms, the true force 0). Contact needs the vehicle still along n as well.
+    v = at_approach(contact_confirm_s=0.09, contact_window_m=1.0)
+    n = v.geo.normal
+    v.force_override = 2.0
+    for vn in (0.05, -0.05, 0.03):  # off the surface, back towards it, slowing at the top of a hop
+        v.vel_override = (vn * n[0], 0.2, vn * n[2])  # moving along the surface (y) does not count
+        for _ in range(10):
+            assert v.step().phase == Phase.APPROACH
+    v.vel_override = (0.02 * n[0], 0.0, 0.02 * n[2])  # still: under contact_still_m_s (0.025 m/s)
+    for _ in range(4):  # 0.08 s of the 0.09 s
+        assert v.step().phase == Phase.APPROACH
+    v.vel_override = (0.04 * n[0], 0.0, 0.04 * n[2])  # one moving sample restarts the confirmation
+    assert v.step().phase == Phase.APPROACH
+    v.vel_override = (0.0, 0.3, 0.0)
+    for _ in range(5):
+        assert v.step().phase == Phase.APPROACH
+    assert v.step().phase == Phase.CONTACT
+    v.vel_override = None
+    assert v.step().phase == Phase.CONTACT
+
+
+def test_the_ramp_waits_for_the_vehicle_still_on_the_target_and_a_bounce_that_never_settles_aborts():
+    p = fast_params(contact_settle_s=0.4, contact_confirm_s=0.1, contact_settle_timeout_s=1.0)
+    v = FakeVehicle(p, geometry(30.0))
+    v.run_to(Phase.CONTACT)
+    t_contact = v.trace[-1][0]
+    n = v.geo.normal
+    hop = [0.06, 0.03, 0.0, -0.03, -0.06, -0.02]  # the vehicle's speed along n bouncing on the target
+    k = 0
+    while v.t_s < t_contact + 0.8:  # twice the settle time: still bouncing, no ramp
+        vn = hop[k % len(hop)]
+        v.vel_override = (vn * n[0], 0.0, vn * n[2])
+        assert v.step().phase == Phase.CONTACT
+        k += 1
+    v.vel_override = None  # settled: the ramp after contact_confirm_s of stillness
+    out = v.run_to(Phase.RAMP, max_s=v.t_s + 0.2)
+    assert out.message == "preload settled: ramping"
+    assert v.trace[-1][0] - t_contact >= 0.8 + p.contact_confirm_s - 1e-9
+    assert all(o.force_ref_n == p.preload_n for _, _, o in v.rows(Phase.CONTACT))
+    # a bounce that does not settle: abort (back off, land) once settle + timeout has passed
+    w = FakeVehicle(p, geometry(30.0))
+    w.run_to(Phase.CONTACT)
+    t_contact = w.trace[-1][0]
+    w.vel_override = (0.05 * n[0], 0.0, 0.05 * n[2])
+    out = w.run_until(lambda o: o.phase != Phase.CONTACT, max_s=t_contact + 3.0)
+    assert out.phase == Phase.ABORT and "contact not settling" in out.message, out.message
+    assert w.trace[-1][0] - t_contact == pytest.approx(p.contact_settle_s + p.contact_settle_timeout_s, abs=2 * DT)
+    w.vel_override = None
+    w.run_to(Phase.DONE)
+    assert w.phases()[-4:] == [Phase.ABORT, Phase.RETURN, Phase.LAND, Phase.DONE]
 
 
 def test_a_force_far_from_the_configured_surface_is_not_contact():

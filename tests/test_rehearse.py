@@ -161,6 +161,38 @@ def test_every_supported_control_rate_flies_the_default_mission_paced(tmp_path: 
         assert s["loop_rate_hz"] <= 1.05 * float(rate), (name, s["loop_rate_hz"])
 
 
+def test_a_hard_first_touch_bounces_and_contact_and_the_ramp_wait_for_the_vehicle_to_be_still(tmp_path: Path) -> None:
+    """Issue 10: at 50 Hz on PX4 paced, about one run in nine lost contact at the ramp's start. The first touch
+    bounces; the thrust-and-attitude estimate reads the loop's push, not the contact, so mid-bounce it read >= 0.8 N
+    with the tip in the air, contact was taken, and with the normal force-controlled the bounce kept on at the 1 N
+    preload into the ramp. The fastest approach the config accepts (0.25 m/s) makes that bounce every time: before
+    the fix every rate and flavour lost contact at 0.2 m/s (50 Hz PX4: the true force 0-6 N through the preload).
+    Contact and the ramp now wait for the vehicle to be still along the normal."""
+    from companion.log.reader import read_log_report
+    from companion.log.topics import CONTROL_CYCLE
+
+    extra = "{mission: {approach_speed_m_s: 0.25}}"
+    code, s = rehearse(tmp_path, "--in-process", "--rate-hz", "50", "--flavor", "px4", "--companion-extra", extra)
+    assert_flight_met_limits(code, s, 0.7 * 5.0 * 50.0)
+    records = read_log_report(tmp_path / "run" / "flight.mcap", [CONTROL_CYCLE]).records
+    cycles = [r.payload for r in records]
+    touch = max(float(p["truth_normal_force_n"] or 0.0) for p in cycles if p["phase"] == "approach")
+    assert touch >= 8.0, touch  # a hard touch (at 0.1 m/s: 4-7 N), so the bounce this is about happened
+    ramp = [float(p["truth_normal_force_n"] or 0.0) for p in cycles if p["phase"] == "ramp"]
+    assert min(ramp) > 0.5, min(ramp)  # the ramp started on a settled contact
+
+
+def test_an_approach_faster_than_a_touch_can_be_held_is_refused_before_anything_flies(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    # at 0.5 m/s (the old limit) the first touch peaked at 28 N, the tip slipped and contact was lost in the ramp
+    line = refused(capsys, "--in-process", "--companion-extra", "{mission: {approach_speed_m_s: 0.3}}")
+    assert line == (
+        "uam rehearse: the companion would refuse its config: mission: MissionParams.approach_speed_m_s = 0.3 is out "
+        "of range; allowed: [0.01, 0.25] (m/s)"
+    ), line
+
+
 @pytest.mark.parametrize(
     "mass_error",
     [

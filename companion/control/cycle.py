@@ -630,7 +630,15 @@ class ControlCycle:
             ph == Phase.APPROACH and self.mission.tip_gap_m(state.pos_m) > self.config.mission.contact_window_m
         )
         if free and not self._contact_seen:
-            self.free_bias_n += (est_n - self.free_bias_n) * min(1.0, dt_s / FREE_BIAS_TIME_CONSTANT_S)
+            # in free flight T - m g e3 = m a, so the estimate reads -m (a . n) besides its bias: the reference's
+            # acceleration (what the loop flies) is added back, or the approach's speed-up along -n is learnt as a
+            # bias and pressed as a force error (seen: +0.16 N through the hold at 0.25 m/s, 0.03 N with this)
+            sample = est_n
+            ref = self._last_reference
+            if ref is not None:
+                n, a = self.normal, ref.acc_m_s2
+                sample += self.config.vehicle.mass_kg * (a[0] * n[0] + a[1] * n[1] + a[2] * n[2])
+            self.free_bias_n += (sample - self.free_bias_n) * min(1.0, dt_s / FREE_BIAS_TIME_CONSTANT_S)
         elif ph in CONTACT_PHASES:
             self._contact_seen = True
         return est_n - self.free_bias_n
