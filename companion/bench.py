@@ -84,6 +84,19 @@ def add_arguments(p: argparse.ArgumentParser, parents: Sequence[argparse.Argumen
     r.add_argument("--plots", action="store_true", help="also time writing the plots and the report")
     r.add_argument("--json", action="store_true", help="print the figures as JSON")
     r.set_defaults(func=bench_review_main)
+    cp = sub.add_parser(
+        "campaign",
+        parents=list(parents),
+        help="campaign runs per minute on this machine's cores, beside one run flown alone",
+        description="Fly a small campaign (`uam campaign`: each run the SITL and the companion back to back in a "
+        "worker process over the in-memory transport) of the default mission with a 1 s hold, on one worker per "
+        "core, and print runs per minute; beside it, the same mission flown once alone in this process first (the "
+        "host's speed for one run, same moment). Goal: 200 ten-second missions in under 5 minutes (40 runs per "
+        "minute) on this 2-core machine.",
+    )
+    cp.add_argument("--runs", type=int, default=8, help="campaign runs (default 8)")
+    cp.add_argument("--json", action="store_true", help="print the figures as JSON")
+    cp.set_defaults(func=bench_campaign_main)
 
 
 REFERENCE_MULTIPLY_ADDS = 200
@@ -515,4 +528,73 @@ def bench_review_main(args: argparse.Namespace) -> int:
     if "plots_and_report_s" in res:
         print(f"plots and report.html: {res['plots_and_report_s']:.3f} s")
     print(f"goal review <= 2 s: {'met' if res['goal_met'] else 'MISSED'}")
+    return 0
+
+
+CAMPAIGN_GOAL_RUNS_PER_MINUTE = 200 / 5.0  # issue 15: 200 ten-second missions in under 5 minutes
+
+
+def bench_campaign(runs: int, bar: Progress) -> dict[str, Any]:
+    import os
+    import tempfile
+
+    from companion.campaign.command import add_arguments as campaign_arguments
+    from companion.campaign.command import run as run_campaign
+    from companion.campaign.runner import fly_run
+    from companion.campaign.scenario import scenario_from_mapping
+
+    doc = {"runs": runs, "seed": 1, "sweep": {"hold_s": 1.0}}
+    with tempfile.TemporaryDirectory() as tmp:
+        bar.update(None, "one run alone in this process (the reference)")
+        spec = scenario_from_mapping(doc).run(0)
+        t0 = time.monotonic()
+        alone = fly_run(spec.index, spec.seed, dict(spec.values), str(Path(tmp) / "alone"))
+        alone_s = time.monotonic() - t0
+        bar.update(None, f"a campaign of {runs} runs on {os.cpu_count()} workers")
+        scenario = Path(tmp) / "scenario.yaml"
+        scenario.write_text(json.dumps(doc))
+        p = argparse.ArgumentParser()
+        campaign_arguments(p)
+        s = run_campaign(p.parse_args(["--scenario", str(scenario), "--out", str(Path(tmp) / "campaign")]))
+    flight_s = float(alone["flight_time_s"] or 0.0)
+    rpm = s["runs_per_minute"] or 0.0
+    return {
+        "runs": runs,
+        "workers": os.cpu_count(),
+        "runs_per_minute": rpm,
+        "campaign_wall_time_s": s["wall_time_s"],
+        "passed": s["passed"],
+        "alone_wall_time_s": round(alone_s, 2),
+        "alone_runs_per_minute": round(60.0 / alone_s, 2),
+        "flight_time_s": flight_s,
+        "alone_real_time_factor": round(flight_s / alone_s, 2) if alone_s > 0 else None,
+        "goal_runs_per_minute": CAMPAIGN_GOAL_RUNS_PER_MINUTE,
+        "goal_met": rpm >= CAMPAIGN_GOAL_RUNS_PER_MINUTE,
+        "goal_note": "the goal's runs are ten-second missions starting in hover near the target; these runs fly "
+        "the whole mission from the ground (take-off, transit, approach, contact, ramp, hold, return, landing)",
+    }
+
+
+def bench_campaign_main(args: argparse.Namespace) -> int:
+    if not 1 <= args.runs <= 1000:
+        print(f"uam bench campaign: --runs = {args.runs}; allowed: [1, 1000]", file=sys.stderr)
+        return 2
+    with Progress("uam bench campaign", on_terminal(args.json)) as bar:
+        res = bench_campaign(args.runs, bar)
+    if args.json:
+        print(json.dumps(res, indent=2))
+        return 0
+    print(
+        f"uam campaign, {res['runs']} runs of the default mission (1 s hold, {res['flight_time_s']:.0f} s of flight "
+        f"each) on {res['workers']} workers: {res['runs_per_minute']:.1f} runs per minute "
+        f"({res['campaign_wall_time_s']:.0f} s; {res['passed']} passed)"
+    )
+    print(
+        f"  one run alone in this process, same run: {res['alone_wall_time_s']:.1f} s "
+        f"({res['alone_runs_per_minute']:.1f} runs per minute, {res['alone_real_time_factor']:.1f}x real time)"
+    )
+    print(
+        f"  goal >= {res['goal_runs_per_minute']:.0f} runs per minute: {'met' if res['goal_met'] else 'MISSED'} "
+        f"({res['goal_note']})"
+    )
     return 0

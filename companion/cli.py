@@ -25,6 +25,7 @@ COMMANDS: tuple[tuple[str, str, str], ...] = (
     ("sitl", "sitl.app", "MAVLink-speaking UAM simulator with ArduPilot or PX4 emulation"),
     ("fly", "companion.fly", "the onboard companion: fly the contact mission"),
     ("rehearse", "companion.rehearse", "fly the whole contact mission against the SITL, scored on ground truth"),
+    ("campaign", "companion.campaign.command", "many rehearsals over swept scenarios: the measured envelope"),
     ("keygen", "companion.keygen", "write a new MAVLink 2 signing key file (mode 0600)"),
     ("review", "companion.review.command", "metrics, plots and a report of a flight log; --check gates on limits"),
     ("bench", "companion.bench", "benchmarks that print figures"),

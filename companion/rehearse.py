@@ -94,7 +94,8 @@ class RehearsalFlags:
     force_n: float = _same_as(MissionParams, "force_n", 10.0)
     ramp_s: float = _same_as(MissionParams, "ramp_s", 5.0)
     hold_s: float = _same_as(MissionParams, "hold_s", 5.0)
-    wind_m_s: float = param(0.0, unit="m/s", min=0.0, max=20.0, doc="mean wind from the east")
+    wind_m_s: float = param(0.0, unit="m/s", min=0.0, max=20.0, doc="mean wind")
+    wind_from_deg: float = param(90.0, unit="deg", min=0.0, max=360.0, doc="where the mean wind comes from")
     gust_m_s: float = param(0.0, unit="m/s", min=0.0, max=20.0, doc="largest random gust")
     friction: float = param(0.5, unit="-", min=0.0, max=2.0, doc="Coulomb friction coefficient of the tip")
     mass_error: float = _same_as(WorldScenario, "mass_error_fraction", 0.0)
@@ -125,7 +126,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--force-n", type=float, default=10.0, help="force to form and hold (default 10 N)")
     p.add_argument("--ramp-s", type=float, default=5.0, help="ramp duration (default 5 s, the paper's flight)")
     p.add_argument("--hold-s", type=float, default=5.0, help="hold duration (default 5 s)")
-    p.add_argument("--wind-m-s", type=float, default=0.0, help="mean wind from the east, m/s (default 0)")
+    p.add_argument("--wind-m-s", type=float, default=0.0, help="mean wind, m/s (default 0)")
+    p.add_argument(
+        "--wind-from-deg",
+        type=float,
+        default=90.0,
+        help="where the mean wind comes from, degrees clockwise from north (default 90: from the east, across the "
+        "approach to the target 3 m north; 0: head-on, 180: from behind)",
+    )
     p.add_argument("--gust-m-s", type=float, default=0.0, help="largest random gust, m/s (default 0; the fan is on)")
     p.add_argument(
         "--friction", type=float, default=0.5, help="Coulomb friction coefficient of the tip (default 0.5; 0 = none)"
@@ -166,6 +174,15 @@ def _merge(base: dict[str, Any], extra: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
+def wind_ned_m_s(speed_m_s: float, from_deg: float) -> list[float]:
+    """The mean wind's velocity (NED, m/s) of a wind of `speed_m_s` coming from `from_deg` (clockwise from north):
+    it blows towards the opposite bearing. From the east (90 deg): (0, -speed, 0)."""
+    b = math.radians(from_deg)
+    # exact zeros for the four cardinal bearings (a wind from the east has no north part, not -6e-17)
+    north, east = (round(-math.cos(b), 12) + 0.0) * speed_m_s, (round(-math.sin(b), 12) + 0.0) * speed_m_s
+    return [north, east, 0.0]
+
+
 def target_point_ned(slope_deg: float) -> list[float]:
     """The contact point, 3 m north of home. Up to 1 m high, lower for shallow slopes so that the (infinite)
     plane meets the ground between home and the point: home stays outside the target."""
@@ -196,7 +213,7 @@ def build_configs(
         "scenario": {
             "target": {"point_ned_m": point, "inclination_deg": args.slope_deg, "mu": args.friction},
             "fan": {"enabled": not args.no_fan},
-            "wind": {"mean_ned_m_s": [0.0, -args.wind_m_s, 0.0], "gust_max_m_s": args.gust_m_s},
+            "wind": {"mean_ned_m_s": wind_ned_m_s(args.wind_m_s, args.wind_from_deg), "gust_max_m_s": args.gust_m_s},
             "load_cell_fitted": bool(args.load_cell),
             "mass_error_fraction": args.mass_error,
             "thrust_error_fraction": args.thrust_error,

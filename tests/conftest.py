@@ -31,6 +31,14 @@ for pkg in (companion, sitl):
 """
 
 
+def pytest_xdist_auto_num_workers(config: pytest.Config) -> int:
+    """`-n logical` (addopts): one worker per logical core, plus one. Several tests fly paced at real time (a paced
+    flight lasts its flight time whatever the host, on about a third of a core), so with a worker per core a core
+    idles while one of them flies; one more worker keeps the cores busy. Measured on a 2-core host, the same day:
+    611 s with 2 workers, 533 s with 3 (and other work running beside it)."""
+    return (os.cpu_count() or 1) + 1
+
+
 def pytest_configure(config: pytest.Config) -> None:
     if not (sys.flags.dont_write_bytecode or os.environ.get("PYTHONDONTWRITEBYTECODE")):
         return  # bytecode is written and reused as usual

@@ -45,3 +45,10 @@ def test_bench_refuses_too_few_steps():
         [sys.executable, "-m", "companion.cli", "bench", "control", "--steps", "10"], capture_output=True, text=True
     )
     assert out.returncode == 2
+
+
+def test_bench_campaign_refuses_a_run_count_out_of_range():
+    out = subprocess.run(
+        [sys.executable, "-m", "companion.cli", "bench", "campaign", "--runs", "0"], capture_output=True, text=True
+    )
+    assert out.returncode == 2 and out.stderr.strip() == "uam bench campaign: --runs = 0; allowed: [1, 1000]"

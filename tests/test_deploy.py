@@ -82,11 +82,12 @@ def test_dry_run_prints_every_step_and_changes_nothing():
     assert "--no-deps" not in text and "[desktop]" not in text
     deps = requirement_names(pi_dependencies())
     assert {"numpy", "pyyaml", "pymavlink", "mcap", "pyserial"} <= deps
-    assert not deps & {"mavsdk", "matplotlib"}
+    assert not deps & {"mavsdk", "matplotlib", "distributed"}
     with open(ROOT / "pyproject.toml", "rb") as f:
         extras = tomllib.load(f)["project"]["optional-dependencies"]
     assert requirement_names(extras["desktop"]) == {"mavsdk", "matplotlib"}
-    assert "uam-contact[desktop]" in extras["dev"]  # the tests need the desktop jobs too
+    assert requirement_names(extras["campaign"]) == {"distributed"}
+    assert "uam-contact[desktop,campaign]" in extras["dev"]  # the tests need the desktop jobs and Dask too
     assert "useradd --system" in text or "user uam exists" in text
     assert "install -C -m 0644 " + str(UNIT) + " /etc/systemd/system/uam-companion.service" in text
     assert "systemctl enable uam-companion.service" in text
