@@ -161,6 +161,11 @@ def build_world_and_flavour(cfg: SitlConfig) -> tuple[Any, Any]:
 
 
 def build_server(cfg: SitlConfig) -> SitlServer:
+    if cfg.link_faults.active:
+        raise ValueError(
+            "link_faults apply to the in-process transport only (uam rehearse --in-process, uam campaign); over a "
+            "socket the operating system carries the bytes (on Linux, tc netem injects loss and delay there)"
+        )
     # one SigningKey for all endpoints: one stream-timestamp table, so a frame replayed across links is old
     key = SigningKey(load_signing_key(Path(cfg.signing.key_file))) if cfg.signing.key_file is not None else None
     world, flavour = build_world_and_flavour(cfg)

@@ -24,12 +24,15 @@ from companion.mavlink.signing import load_signing_key
 from companion.yamlfile import load_yaml_config
 from sitl.autopilot.flavour import FlavourConfig
 from sitl.endpoints import EndpointSpec, parse_endpoint
+from sitl.linkfaults import LinkFaultParams
 from sitl.physics.world import WorldScenario
 from sitl.server import ClockConfig
 
 FLAVORS = ("ardupilot", "px4")
 DEFAULT_ENDPOINT = "udpout:127.0.0.1:14550"
-_TOP_KEYS = ("vehicle", "flavor", "seed", "physics_model", "mavlink", "clock", "signing", "scenario", "autopilot")
+_TOP_KEYS = (
+    "vehicle", "flavor", "seed", "physics_model", "mavlink", "clock", "signing", "scenario", "autopilot", "link_faults"
+)  # fmt: skip
 # kernel: `World._rk4`, the laws written out (the default); readable: sitl/physics/readable.py, one function per
 # law (the same results within float rounding, slower: for checking the kernel)
 # kernel: the compiled kernel where the package built it, else the Python kernel; python-kernel: the Python kernel
@@ -68,6 +71,7 @@ class SitlConfig:
     signing: SigningConfig = dataclasses.field(default_factory=SigningConfig)
     scenario: WorldScenario = dataclasses.field(default_factory=WorldScenario)
     autopilot: FlavourConfig = dataclasses.field(default_factory=FlavourConfig)
+    link_faults: LinkFaultParams = dataclasses.field(default_factory=LinkFaultParams)  # in-process links only
 
     def __post_init__(self) -> None:
         if self.flavor not in FLAVORS:
@@ -113,6 +117,8 @@ def config_from_mapping(raw: Mapping[str, Any]) -> SitlConfig:
         kwargs["scenario"] = _section(WorldScenario, raw["scenario"], "scenario")
     if "autopilot" in raw:
         kwargs["autopilot"] = _section(FlavourConfig, raw["autopilot"], "autopilot")
+    if "link_faults" in raw:
+        kwargs["link_faults"] = _section(LinkFaultParams, raw["link_faults"], "link_faults")
     return SitlConfig(**kwargs)
 
 

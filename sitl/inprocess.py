@@ -24,6 +24,7 @@ from companion.mavlink.transport import Transport
 from sitl.app import build_world_and_flavour
 from sitl.config import SitlConfig
 from sitl.endpoints import MEMORY_SPEC
+from sitl.linkfaults import FaultyTransport
 from sitl.server import LOCKSTEP_IDLE_S, SitlServer
 
 log = logging.getLogger(__name__)
@@ -42,6 +43,11 @@ class InProcessSitl:
         key = SigningKey(load_signing_key(Path(cfg.signing.key_file))) if cfg.signing.key_file is not None else None
         world, flavour = build_world_and_flavour(cfg)
         self.cfg = cfg
+        self.faults: FaultyTransport | None = None
+        if cfg.link_faults.active:  # the link's faults on the SITL's end, timed on the simulation's clock
+            transport = self.faults = FaultyTransport(
+                transport, cfg.link_faults, cfg.seed, lambda: self.server.sim_time_s
+            )
         self.server = SitlServer(world, flavour, (MEMORY_SPEC,), cfg.clock, key, cfg.signing.require, {0: transport})
         self.server.links[0].conn.on_input = self._on_input
         self._loop: asyncio.AbstractEventLoop | None = None
@@ -83,6 +89,8 @@ class InProcessSitl:
             for ep in server.links:
                 st = ep.stats
                 log.info("link %s: rx %d, tx %d, bad %d", ep.spec, st.rx_messages, st.tx_messages, st.rx_bad)
+            if self.faults is not None:
+                log.info("link faults: %s", self.faults.summary())
         server.close()
 
     def _fail(self, exc: BaseException) -> None:

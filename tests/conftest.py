@@ -65,3 +65,16 @@ def default_udp_flight(tmp_path_factory: pytest.TempPathFactory) -> tuple[dict[s
     proc = subprocess.run(cmd, capture_output=True, timeout=400, check=False)
     assert proc.stdout, f"no summary printed; stderr:\n{proc.stderr.decode(errors='replace')[-3000:]}"
     return json.loads(proc.stdout), proc.returncode, out
+
+
+@pytest.fixture(scope="session")
+def rehearse_helpers() -> Any:
+    """tests/test_rehearse.py's runner and limits, for other modules' flights (the suite imports test modules by
+    path, `--import-mode=importlib`, not as a package)."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("_rehearse_helpers", Path(__file__).with_name("test_rehearse.py"))
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module

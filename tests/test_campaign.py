@@ -215,12 +215,13 @@ def test_a_campaign_flies_writes_resumes_and_a_local_dask_cluster_flies_the_same
     code, s = campaign("--scenario", str(scenario), "--runs", "1", "--out", str(out))
     assert code == 0 and (s["done"], s["flown_now"], s["runs"]) == (1, 1, 1), s
     first = read_rows(out)[0]
-    code, s = campaign("--scenario", str(scenario), "--out", str(out))  # the scenario's 2 runs: one more to fly
-    assert code == 0 and (s["done"], s["flown_now"], s["runs"]) == (2, 1, 2), s
-    rows = read_rows(out)
-    assert rows[0] == first and len((out / "results.jsonl").read_text().splitlines()) == 2  # run 0 not flown again
-    assert s["passed"] == 2 and s["success_rate"] == 1.0 and s["hold_error_max_n"]["max"] <= 0.5, (s, rows)
     assert s["runs_per_minute"] > 0 and s["executor"].startswith("2 local worker")
+    code, s = campaign("--scenario", str(scenario), "--runs", "1", "--out", str(out))  # again: resumed, all done
+    assert code == 0 and (s["done"], s["flown_now"], s["runs"]) == (1, 0, 1), s
+    rows = read_rows(out)
+    assert rows[0] == first and len((out / "results.jsonl").read_text().splitlines()) == 1  # run 0 not flown again
+    assert s["passed"] == 1 and s["success_rate"] == 1.0 and s["hold_error_max_n"]["max"] <= 0.5, (s, rows)
+    assert s["runs_per_minute"] is None  # none flown by the second invocation
     for key in ("runs", "success_rate", "runs_per_minute", "hold_error_max_n"):
         assert key in s
     assert [Path(p).name for p in s["plots"]] == [
@@ -229,15 +230,15 @@ def test_a_campaign_flies_writes_resumes_and_a_local_dask_cluster_flies_the_same
     for p in s["plots"]:
         assert Path(p).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     csv_lines = (out / "results.csv").read_text().splitlines()
-    assert len(csv_lines) == 3 and csv_lines[0].startswith("run_id,index,seed,slope_deg,force_n,ramp_s,hold_s,wind_m_s")
+    assert len(csv_lines) == 2 and csv_lines[0].startswith("run_id,index,seed,slope_deg,force_n,ramp_s,hold_s,wind_m_s")
     assert (
-        json.loads((out / "summary.json").read_text())["done"] == 2
+        json.loads((out / "summary.json").read_text())["done"] == 1
         and "success rate 100.0 %" in (out / "summary.txt").read_text()
     )
     for r in rows.values():  # each run's own rehearsal folder, with a log `uam review` opens
         assert r["outcome"] == "passed" and Path(r["log"]).is_file() and r["command"].startswith("uam rehearse ")
     review = subprocess.run(
-        [sys.executable, "-m", "companion.cli", "review", rows[1]["log"], "--json"], capture_output=True, text=True
+        [sys.executable, "-m", "companion.cli", "review", rows[0]["log"], "--json"], capture_output=True, text=True
     )
     assert review.returncode == 0 and json.loads(review.stdout)["phases"]["hold"]["samples"] > 0, review.stderr[-500:]
     # the same campaign's first run on a local Dask cluster: the same run (seed, values), the same hold

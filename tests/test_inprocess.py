@@ -5,7 +5,6 @@ with the SITL and the companion in one process and holds the force as the UDP re
 from __future__ import annotations
 
 import asyncio
-import importlib.util
 from pathlib import Path
 from typing import Any
 
@@ -17,15 +16,6 @@ from sitl.config import SitlConfig
 from sitl.endpoints import MEMORY_SPEC, Endpoint
 from sitl.inprocess import InProcessSitl
 from sitl.server import ClockConfig
-
-
-def _rehearsal_helpers() -> Any:
-    """tests/test_rehearse.py's runner and limits (the suite imports test modules by path, not as a package)."""
-    spec = importlib.util.spec_from_file_location("_rehearse_helpers", Path(__file__).with_name("test_rehearse.py"))
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 def test_in_memory_pair_carries_exact_bytes_both_ways_as_whole_datagrams() -> None:
@@ -115,9 +105,9 @@ HOLD_SAMPLES_TOLERANCE = 5
 
 @pytest.mark.xdist_group("default-udp-flight")  # the worker that flies the session's default UDP rehearsal
 def test_in_process_rehearsal_holds_as_the_udp_one(
-    tmp_path: Path, default_udp_flight: tuple[dict[str, Any], int, Path]
+    tmp_path: Path, default_udp_flight: tuple[dict[str, Any], int, Path], rehearse_helpers: Any
 ) -> None:
-    h = _rehearsal_helpers()
+    h = rehearse_helpers
     code, s = h.rehearse(tmp_path / "memory", "--in-process", "--seed", "1")
     h.assert_flight_met_limits(code, s)
     assert s["in_process"] is True and s["ground_station"] is None
@@ -144,6 +134,8 @@ def test_in_process_rehearsal_holds_as_the_udp_one(
         (("--companion-port", "14600"), "--in-process opens no sockets"),
     ],
 )
-def test_in_process_refuses_flags_that_need_processes_or_sockets(args: tuple[str, ...], pattern: str) -> None:
-    line = _rehearsal_helpers().refused_by_subprocess("--in-process", *args)  # exit 2, one line, nothing started
+def test_in_process_refuses_flags_that_need_processes_or_sockets(
+    args: tuple[str, ...], pattern: str, rehearse_helpers: Any
+) -> None:
+    line = rehearse_helpers.refused_by_subprocess("--in-process", *args)  # exit 2, one line, nothing started
     assert line.startswith(f"uam rehearse: {pattern}"), line

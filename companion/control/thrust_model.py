@@ -290,9 +290,12 @@ class HoverCalibrator:
         if self._first_t_s is None:
             self._first_t_s = t_s
         last = self._last_t_s
+        if last is not None and t_s <= last:
+            # no news (a cycle on the same sample: a deadline cycle, a duplicated frame): the window is kept
+            return None
         self._last_t_s = t_s
         reason = self._unsteady_reason(throttle_cmd, thrust_cmd_n, vz_m_s, tilt_rad)
-        if not reason and last is not None and (t_s <= last or t_s - last > p.max_gap_s + _TIME_EPS_S):
+        if not reason and last is not None and t_s - last > p.max_gap_s + _TIME_EPS_S:
             reason = f"time step {t_s - last:.3f} s outside (0, {p.max_gap_s:g}] s"
         if reason:
             self._restart(reason)

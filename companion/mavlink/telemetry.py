@@ -11,6 +11,11 @@ deterministic; on the vehicle both matter. A message with any non-finite value i
 is not stored: `rejected_non_finite[kind]` counts it and `last_rejected(kind)` says when and which field,
 so the safety supervisor can act.
 
+A sample stamped at or before the one held (a duplicated datagram, or one a newer sample overtook on the way) is
+no news: it is not stored, `out_of_order[kind]` counts it, and `update` returns None for it (no control cycle runs
+on it), so a reordering link never turns the state back. A stamp more than `TIME_RESET_S` behind is the autopilot's
+clock restarting (a reboot), taken as the new time.
+
 Pure: no asyncio, no clock (times come from the frames and the caller).
 """
 
@@ -180,6 +185,9 @@ def _first_non_finite(names: tuple[str, ...], values: tuple[float, ...]) -> str 
     return None
 
 
+TIME_RESET_S = 5.0  # a sample stamped this far behind the held one: the autopilot's clock restarted (reboot)
+
+
 class Telemetry:
     """The latest sample of each kind, with ages, non-finite rejection and the STATUSTEXT history."""
 
@@ -188,6 +196,7 @@ class Telemetry:
         self._latest: dict[str, Stamped[Any]] = {}
         self._rejected: dict[str, Rejection] = {}
         self.rejected_non_finite: collections.Counter[str] = collections.Counter()
+        self.out_of_order: collections.Counter[str] = collections.Counter()  # duplicates and overtaken samples
         self.statustexts: collections.deque[StatusText] = collections.deque(maxlen=STATUSTEXT_HISTORY)
         self.vehicle_time_s: float | None = None  # newest autopilot time stamp seen, s
         s = self.sources
@@ -261,7 +270,12 @@ class Telemetry:
         if self.vehicle_time_s is None or t_s > self.vehicle_time_s:
             self.vehicle_time_s = t_s
 
-    def _store(self, kind: str, value: Any, t_mono_s: float, t_vehicle_s: float | None) -> str:
+    def _store(self, kind: str, value: Any, t_mono_s: float, t_vehicle_s: float | None) -> str | None:
+        held = self._latest.get(kind)
+        if held is not None and t_vehicle_s is not None and held.t_vehicle_s is not None:
+            if 0.0 <= held.t_vehicle_s - t_vehicle_s <= TIME_RESET_S:  # a duplicate, or overtaken: no news
+                self.out_of_order[kind] += 1
+                return None
         self._latest[kind] = Stamped(value, t_mono_s, t_vehicle_s)
         return kind
 

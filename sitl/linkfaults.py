@@ -1,0 +1,170 @@
+"""Link faults between the SITL and the companion: lost, duplicated, reordered and corrupted datagrams, garbage
+and mutated frames, and outages (issue 15's fault injection, the link's part).
+
+`FaultyTransport` wraps the SITL's end of the in-memory transport (`uam rehearse --in-process`, `uam campaign`), so
+each fault hits real MAVLink bytes on their way, in both directions (telemetry to the companion, setpoints and
+commands to the SITL), drawn from the SITL's seed: the same faults on every run of a seed. Over UDP the operating
+system's own loopback carries the bytes; `uam sitl` refuses link faults there rather than pretend to apply them.
+
+What each fault should do to a flight, and the tests that show it (tests/test_link_faults.py):
+- loss, duplication, reordering, corruption, garbage and mutated frames, at the rates of a poor radio link: the
+  companion drops what does not parse or verify (pymavlink's CRC; signing where a key is set), takes a duplicate or
+  an older frame as no news, keeps its loop on rate and keeps holding (a mutated frame that happens to pass the CRC
+  is a forged frame: the link-trust rules of issue 10 answer it, signing above all).
+- an outage (nothing in either direction for `outage_s` from `outage_start_s` of simulation time): the SITL's
+  autopilot emulation loses the setpoint stream and takes the vehicle (its own failsafe), the companion sees its
+  telemetry go stale and aborts; the flight ends safely in bounded wall time with the log complete.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import random
+from collections.abc import Callable
+
+from companion.control.params import param, validate
+from companion.mavlink.transport import Address, Receiver, Transport
+
+DIRECTIONS = ("both", "to_companion", "to_sitl")
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class LinkFaultParams:
+    """Per-datagram fault probabilities (each direction draws its own) and one optional outage."""
+
+    loss: float = param(0.0, unit="-", min=0.0, max=0.5, doc="share of datagrams lost")
+    duplicate: float = param(0.0, unit="-", min=0.0, max=0.5, doc="share of datagrams delivered twice")
+    reorder: float = param(0.0, unit="-", min=0.0, max=0.5, doc="share held back behind the next datagram")
+    corrupt: float = param(0.0, unit="-", min=0.0, max=0.5, doc="share with 1-3 bytes flipped")
+    garbage: float = param(0.0, unit="-", min=0.0, max=2.0, doc="random datagrams injected per datagram sent")
+    mutate: float = param(
+        0.0, unit="-", min=0.0, max=2.0, doc="copies of a datagram with one byte changed, injected per datagram"
+    )
+    direction: str = "both"  # both | to_companion (telemetry) | to_sitl (setpoints, commands)
+    outage_start_s: float | None = None  # simulation time of the outage's start (None: no outage)
+    outage_s: float = param(0.0, unit="s", min=0.0, max=600.0, doc="how long nothing gets through")
+
+    def __post_init__(self) -> None:
+        validate(self)
+        if self.direction not in DIRECTIONS:
+            raise ValueError(f"LinkFaultParams.direction = {self.direction!r}; allowed: {', '.join(DIRECTIONS)}")
+        start = self.outage_start_s
+        if start is not None and (isinstance(start, bool) or not isinstance(start, int | float) or not start >= 0.0):
+            raise ValueError(f"LinkFaultParams.outage_start_s = {start!r}: a time >= 0 s, or null for none")
+
+    @property
+    def active(self) -> bool:
+        return any((self.loss, self.duplicate, self.reorder, self.corrupt, self.garbage, self.mutate)) or (
+            self.outage_start_s is not None and self.outage_s > 0.0
+        )
+
+    def in_outage(self, t_s: float) -> bool:
+        start = self.outage_start_s
+        return start is not None and start <= t_s < start + self.outage_s
+
+
+@dataclasses.dataclass(slots=True)
+class FaultCounts:
+    passed: int = 0
+    lost: int = 0
+    duplicated: int = 0
+    reordered: int = 0
+    corrupted: int = 0
+    garbage: int = 0
+    mutated: int = 0
+    outage: int = 0
+
+
+class _Direction:
+    """The faults of one direction: `emit(data, deliver)` hands on what survives, in the order it arrives."""
+
+    def __init__(self, params: LinkFaultParams, rng: random.Random, clock: Callable[[], float]) -> None:
+        self.p, self.rng, self.clock = params, rng, clock
+        self.counts = FaultCounts()
+        self._held: bytes | None = None  # a datagram held back behind the next one (reordering)
+
+    def _flip(self, data: bytes, n: int) -> bytes:
+        b = bytearray(data)
+        for _ in range(n):
+            i = self.rng.randrange(len(b))
+            b[i] ^= 1 << self.rng.randrange(8)
+        return bytes(b)
+
+    def _extra(self, rate: float) -> int:
+        """How many injections `rate` (a mean per datagram, up to 2) makes now."""
+        whole = int(rate)
+        return whole + (1 if self.rng.random() < rate - whole else 0)
+
+    def emit(self, data: bytes, deliver: Callable[[bytes], None]) -> None:
+        p, rng, c = self.p, self.rng, self.counts
+        if p.in_outage(self.clock()):
+            c.outage += 1
+            self._held = None
+            return
+        for _ in range(self._extra(p.garbage)):
+            c.garbage += 1
+            junk = bytes(rng.randrange(256) for _ in range(rng.randrange(1, 280)))
+            deliver(b"\xfd" + junk if rng.random() < 0.5 else junk)  # half of them open like a MAVLink 2 frame
+        for _ in range(self._extra(p.mutate)):
+            c.mutated += 1
+            deliver(self._flip(data, 1) if data else data)
+        if rng.random() < p.loss:
+            c.lost += 1
+            return
+        if data and rng.random() < p.corrupt:
+            c.corrupted += 1
+            data = self._flip(data, rng.randrange(1, 4))
+        if self._held is None and rng.random() < p.reorder:
+            c.reordered += 1
+            self._held = data
+            return
+        c.passed += 1
+        deliver(data)
+        if rng.random() < p.duplicate:
+            c.duplicated += 1
+            deliver(data)
+        if self._held is not None:
+            held, self._held = self._held, None
+            deliver(held)
+
+
+class FaultyTransport:
+    """`inner` (the SITL's end of a link) with `params`' faults on what it sends and what it receives. `clock` is
+    the simulation time (s) the outage is timed on; `seed` draws every fault."""
+
+    def __init__(self, inner: Transport, params: LinkFaultParams, seed: int, clock: Callable[[], float]) -> None:
+        self.inner, self.params = inner, params
+        rng = random.Random(f"uam-link-faults-{seed}")
+        none = LinkFaultParams()
+        d = params.direction
+        self.down = _Direction(params if d != "to_sitl" else none, random.Random(rng.random()), clock)  # to companion
+        self.up = _Direction(params if d != "to_companion" else none, random.Random(rng.random()), clock)  # to SITL
+
+    @property
+    def name(self) -> str:
+        return f"{self.inner.name} (with link faults)"
+
+    def start(self, receive: Receiver) -> None:
+        def faulty(data: bytes, source: Address) -> None:
+            self.up.emit(data, lambda d: receive(d, source))
+
+        self.inner.start(faulty)
+
+    def send(self, data: bytes) -> bool:
+        ok = True
+
+        def deliver(d: bytes) -> None:
+            nonlocal ok
+            ok = self.inner.send(d) and ok
+
+        self.down.emit(data, deliver)
+        return ok
+
+    def close(self) -> None:
+        self.inner.close()
+
+    def summary(self) -> str:
+        def line(c: FaultCounts) -> str:
+            return ", ".join(f"{k} {v}" for k, v in dataclasses.asdict(c).items() if v or k == "passed")
+
+        return f"to the companion: {line(self.down.counts)}; from it: {line(self.up.counts)}"

@@ -1,0 +1,189 @@
+"""Issue 15, fault injection on the link: the faults are real bytes on their way, drawn from the seed; the companion
+takes a duplicated or overtaken sample as no news (telemetry and the hover calibration); and a flight whose telemetry
+is fuzzed (garbage and mutated frames, duplicates, reordering) keeps its loop on rate and holds the force."""
+
+from __future__ import annotations
+
+import itertools
+import math
+from pathlib import Path
+from typing import Any
+
+import pytest
+from pymavlink.dialects.v20 import common as mavlink
+
+from companion.control.thrust_model import HoverCalibrationParams, HoverCalibrator, ThrustModel, ThrustModelParams
+from companion.mavlink.link import Frame
+from companion.mavlink.telemetry import ATTITUDE, TIME_RESET_S, Telemetry
+from sitl.config import config_from_mapping
+from sitl.linkfaults import FaultyTransport, LinkFaultParams
+
+
+class Recorder:
+    """A Transport that keeps what is sent on it and hands `feed` to whoever started it."""
+
+    name = "recorder"
+
+    def __init__(self) -> None:
+        self.sent: list[bytes] = []
+        self.receive: Any = None
+
+    def start(self, receive: Any) -> None:
+        self.receive = receive
+
+    def send(self, data: bytes) -> bool:
+        self.sent.append(data)
+        return True
+
+    def feed(self, data: bytes) -> None:
+        self.receive(data, ("peer",))
+
+    def close(self) -> None:
+        pass
+
+
+def frames(n: int) -> list[bytes]:
+    return [bytes([0xFD, 9, 0, 0, i % 256, 1, 1, 30, 0, 0]) + bytes(range(11)) for i in range(n)]
+
+
+def run_faults(params: LinkFaultParams, seed: int = 3, n: int = 4000, t_s: float = 0.0) -> tuple[Any, list, list]:
+    inner = Recorder()
+    ft = FaultyTransport(inner, params, seed, lambda: t_s)
+    up: list[bytes] = []
+    ft.start(lambda d, _src: up.append(d))
+    for f in frames(n):
+        ft.send(f)
+        inner.feed(f)
+    return ft, inner.sent, up
+
+
+def test_each_fault_hits_its_share_of_the_datagrams_and_the_same_seed_draws_the_same_faults() -> None:
+    p = LinkFaultParams(loss=0.1, duplicate=0.1, reorder=0.1, corrupt=0.1, garbage=0.5, mutate=0.5)
+    ft, down, up = run_faults(p)
+    n = 4000
+    for c in (ft.down.counts, ft.up.counts):
+        for share, count in ((0.1, c.lost), (0.1 * 0.9, c.corrupted), (0.5, c.garbage), (0.5, c.mutated)):
+            assert abs(count / n - share) < 0.03, (share, count, c)
+        assert c.reordered > 0.05 * n and c.duplicated > 0.05 * n, c
+    c = ft.down.counts
+    delivered = c.passed + c.duplicated + c.reordered + c.garbage + c.mutated
+    assert delivered - 1 <= len(down) <= delivered  # (the last one may still be held back)
+    sent = set(frames(n))
+    order = [d[4] for d in down if d in sent]  # reordered: a datagram delivered after the one behind it
+    assert any(b < a for a, b in itertools.pairwise(order))
+    # the same seed: the same bytes both ways; another seed: other faults
+    _, down2, up2 = run_faults(p)
+    assert down2 == down and up2 == up
+    _, down3, _ = run_faults(p, seed=4)
+    assert down3 != down
+
+
+def test_a_direction_and_an_outage_are_honoured() -> None:
+    ft, down, up = run_faults(LinkFaultParams(loss=0.3, direction="to_companion"), n=500)
+    assert ft.up.counts.lost == 0 and len(up) == 500 and ft.down.counts.lost > 100
+    ft, down, up = run_faults(LinkFaultParams(garbage=1.0, direction="to_sitl"), n=500)
+    assert len(down) == 500 and len(up) == 1000
+    outage = LinkFaultParams(outage_start_s=10.0, outage_s=2.0)
+    assert outage.active and outage.in_outage(10.0) and outage.in_outage(11.99) and not outage.in_outage(12.0)
+    ft, down, up = run_faults(outage, n=50, t_s=11.0)
+    assert down == [] and up == [] and ft.down.counts.outage == 50
+    _, down, _ = run_faults(outage, n=50, t_s=12.5)
+    assert len(down) == 50
+
+
+@pytest.mark.parametrize(
+    ("raw", "message"),
+    [
+        ({"loss": 0.9}, "loss = 0.9 is out of range"),
+        ({"direction": "sideways"}, "direction = 'sideways'; allowed: both, to_companion, to_sitl"),
+        ({"outage_start_s": -1}, "outage_start_s = -1"),
+        ({"losss": 0.1}, "losss"),
+    ],
+)
+def test_bad_link_fault_settings_are_refused(raw: dict[str, Any], message: str) -> None:
+    with pytest.raises(ValueError, match=None) as e:
+        config_from_mapping({"link_faults": raw})
+    assert message in str(e.value), str(e.value)
+
+
+def test_uam_sitl_refuses_link_faults_it_could_not_apply(tmp_path: Path) -> None:
+    import subprocess
+    import sys
+
+    cfg = tmp_path / "sitl.yaml"
+    cfg.write_text("link_faults: {loss: 0.1}\n")
+    out = subprocess.run(
+        [sys.executable, "-m", "companion.cli", "sitl", "--config", str(cfg)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert out.returncode == 2 and "link_faults apply to the in-process transport only" in out.stderr, out.stderr
+
+
+# ---- the companion takes a duplicate or an overtaken sample as no news -----------------------------------------
+
+
+def attitude_frame(t_ms: int, roll: float) -> Frame:
+    """An ATTITUDE from the flight controller (1/1), packed and decoded by pymavlink as the link delivers it."""
+    raw = mavlink.MAVLink_attitude_message(t_ms, roll, 0.0, 0.0, 0.0, 0.0, 0.0).pack(mavlink.MAVLink(None, 1, 1))
+    return Frame(mavlink.MAVLink(None, 0, 0).parse_buffer(raw)[0], raw, t_ms * 1e-3, "rx")
+
+
+def test_telemetry_keeps_the_newest_sample_whatever_order_frames_arrive_in() -> None:
+    tel = Telemetry()
+    assert tel.update(attitude_frame(1000, 0.1)) == ATTITUDE
+    assert tel.update(attitude_frame(1020, 0.2)) == ATTITUDE
+    assert tel.update(attitude_frame(1010, 0.15)) is None  # overtaken on the way: no news, the state kept
+    assert tel.update(attitude_frame(1020, 0.2)) is None  # a duplicate: no news
+    latest = tel.latest(ATTITUDE)
+    assert latest is not None and latest.value.roll_rad == pytest.approx(0.2) and latest.t_vehicle_s == 1.02
+    assert tel.out_of_order[ATTITUDE] == 2
+    # the autopilot's clock restarting (a reboot): far behind is the new time
+    back = int((1.02 + TIME_RESET_S + 1.0) * 1000)
+    assert tel.update(attitude_frame(3000 + back, 0.3)) == ATTITUDE
+    assert tel.update(attitude_frame(100, 0.4)) == ATTITUDE
+    assert tel.latest(ATTITUDE).value.roll_rad == pytest.approx(0.4)
+
+
+def test_a_repeated_or_older_sample_does_not_restart_the_hover_calibration() -> None:
+    model = ThrustModel(ThrustModelParams(), 17.65)
+    p = HoverCalibrationParams()
+    cal = HoverCalibrator(model, p)
+    t = 0.0
+    out = None
+    k = 0
+    while out is None and t < p.timeout_s:
+        out = cal.update(t, 0.37, 17.65, 0.0, 0.0)
+        if k % 7 == 3:  # a deadline cycle or a duplicated frame: the same time again, then an older one
+            assert cal.update(t, 0.37, 17.65, 0.0, 0.0) is None
+            assert cal.update(t - 0.005, 0.37, 17.65, 0.0, 0.0) is None
+        t += 0.01
+        k += 1
+    assert out is not None and not hasattr(out, "reason"), out  # calibrated after one window, not refused
+    assert math.isclose(out.hover_throttle, 0.37, rel_tol=1e-9)  # type: ignore[union-attr]
+    assert t <= p.window_s + 0.05
+
+
+# ---- a flight with its telemetry fuzzed -----------------------------------------------------------------
+
+
+def test_a_flight_whose_telemetry_is_fuzzed_keeps_its_loop_on_rate_and_holds(
+    tmp_path: Path, rehearse_helpers: Any
+) -> None:
+    """Every datagram to the companion comes with a random one (half open like a MAVLink 2 frame) and a copy with one
+    bit flipped; 5 % are duplicated and 0.5 % overtaken by the next (in lockstep a held-back ATTITUDE that ends a
+    period stalls the flight until the SITL's 0.2 s guard, so more would only cost time). The companion drops what
+    does not parse (each datagram parsed on its own), takes duplicates and overtaken samples as no news, and flies
+    the mission: written outcome "recover and keep holding". (The faults go one way: the SITL, like ArduPilot,
+    parses its link as one byte stream, where a garbage datagram can swallow the next setpoint; lockstep then waits
+    for it.)"""
+    h = rehearse_helpers
+    faults = "{link_faults: {garbage: 1.0, mutate: 1.0, duplicate: 0.05, reorder: 0.005, direction: to_companion}}"
+    code, s = h.rehearse(tmp_path, "--in-process", "--sitl-extra", faults)
+    h.assert_flight_met_limits(code, s)
+    assert s["loop_rate_hz"] >= 90.0, s["loop_rate_hz"]  # 100 Hz less the overtaken samples' cycles
+    sitl_log = (tmp_path / "run" / "sitl.log").read_text()
+    line = next(x for x in sitl_log.splitlines() if "link faults:" in x)
+    counts = dict(kv.rsplit(" ", 1) for kv in line.split("to the companion: ")[1].split(";")[0].split(", "))
+    assert int(counts["garbage"]) > 5000 and int(counts["mutated"]) > 5000 and int(counts["reordered"]) > 10, line
