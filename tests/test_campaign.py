@@ -186,6 +186,9 @@ def test_resuming_keeps_what_is_done_skips_a_torn_line_and_refuses_another_campa
         prepare(tmp_path, scenario_from_mapping({**SMALL, "seed": 8}))
     with pytest.raises(CampaignError, match="holds another campaign"):
         prepare(tmp_path, scenario_from_mapping({**SMALL, "sweep": {"hold_s": 2.0}}))
+    (tmp_path / "a-file").write_text("x")
+    with pytest.raises(CampaignError, match="cannot write there"):
+        prepare(tmp_path / "a-file", sc)  # --out naming a file
 
 
 # ---- real campaigns ------------------------------------------------------------------------------------

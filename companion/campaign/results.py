@@ -34,7 +34,13 @@ class CampaignError(ValueError):
 def prepare(out: Path, scenario: Scenario) -> dict[int, dict[str, Any]]:
     """Make `out` ready for `scenario`: the rows already done there (by index), empty for a new campaign. Raises
     CampaignError when `out` holds another campaign (another seed or sweep)."""
-    out.mkdir(parents=True, exist_ok=True)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        probe = out / ".writable"
+        probe.write_text("")
+        probe.unlink()
+    except OSError as exc:
+        raise CampaignError(f"--out {out}: cannot write there ({exc.strerror or exc})") from None
     meta = out / "campaign.json"
     want = scenario.to_jsonable()
     if meta.is_file():
