@@ -263,7 +263,33 @@ def test_a_campaign_flies_writes_resumes_and_a_local_dask_cluster_flies_the_same
     assert abs(on_dask["hold_error_rms_n"] - first["hold_error_rms_n"]) <= 0.02, (on_dask, first)
 
 
-def test_ctrl_c_ends_a_campaign_within_seconds_writing_what_is_done(tmp_path: Path) -> None:
+def _children(pid: int) -> set[int]:
+    """The processes whose parent is `pid` (Linux /proc)."""
+    out = set()
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid:
+            out.add(int(stat.parent.name))
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"
+
+
+@pytest.mark.parametrize("how", ["sigterm", "ctrl-c"])
+def test_a_signal_ends_a_campaign_within_seconds_its_workers_too_writing_what_is_done(tmp_path: Path, how: str) -> None:
+    """SIGTERM to the campaign (a service manager, a CI runner), or Ctrl-C at a terminal (SIGINT to the whole process
+    group): the campaign ends its workers and writes what is done, within seconds. The workers leave the terminal's
+    process group, so a Ctrl-C does not reach the runs in flight (their companion would take it as an operator abort
+    and the run would be recorded as aborted)."""
     import signal
     import time
 
@@ -271,15 +297,27 @@ def test_ctrl_c_ends_a_campaign_within_seconds_writing_what_is_done(tmp_path: Pa
     scenario.write_text(json.dumps(SMALL))
     out = tmp_path / "c"
     cmd = [sys.executable, "-m", "companion.cli", "campaign", "--json", "--scenario", str(scenario), "--out", str(out)]
-    # its own process group, as a terminal's Ctrl-C reaches it: the campaign and its workers
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    # its own process group, as at a terminal; SIGINT at its default whatever this process inherited (a shell starts
+    # background jobs with SIGINT ignored, and Python keeps an ignored SIGINT ignored)
+    proc = subprocess.Popen(
+        cmd,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+    )
     try:
         deadline = time.monotonic() + 60.0
         while not (out / "runs").is_dir() and time.monotonic() < deadline:  # a worker has started a run
             time.sleep(0.1)
         time.sleep(1.0)
+        workers = _children(proc.pid)
         t0 = time.monotonic()
-        os.killpg(proc.pid, signal.SIGINT)
+        if how == "sigterm":
+            os.kill(proc.pid, signal.SIGTERM)
+        else:
+            os.killpg(proc.pid, signal.SIGINT)
         stdout, stderr = proc.communicate(timeout=20)
         took = time.monotonic() - t0
     finally:
@@ -288,8 +326,14 @@ def test_ctrl_c_ends_a_campaign_within_seconds_writing_what_is_done(tmp_path: Pa
     assert proc.returncode == 130 and took < 10.0, (proc.returncode, took, stderr[-2000:])
     s = json.loads(stdout)
     assert s["interrupted"] is True and s["done"] == len(read_rows(out)) < 2, s
+    assert s["aborted"] == 0, s  # no run in flight was taken down as an aborted run
     assert "interrupted; run it again with the same --out to resume" in stderr
     assert json.loads((out / "summary.json").read_text())["interrupted"] is True
+    assert workers, "no worker process seen"
+    end = time.monotonic() + 5.0
+    while any(_alive(w) for w in workers) and time.monotonic() < end:
+        time.sleep(0.1)
+    assert not any(_alive(w) for w in workers), [w for w in workers if _alive(w)]
 
 
 def test_the_wind_comes_from_the_bearing_given(capsys: pytest.CaptureFixture[str]) -> None:

@@ -6,7 +6,9 @@ import argparse
 import datetime
 import json
 import os
+import signal
 import sys
+import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -25,7 +27,7 @@ DESCRIPTION = (
     "hold-phase force error distribution, aborts by cause, runs per minute) and envelope plots to --out; run "
     "again with the same --out to resume an interrupted campaign. Each run's `uam rehearse` command is in its row. "
     f"Scenario dimensions: {', '.join(DIMENSIONS)}. Exit status 0 when every run is done, 1 when a worker died, 2 when "
-    "refused, 130 when interrupted (what was done is written either way)."
+    "refused, 130 when interrupted by Ctrl-C or SIGTERM (what was done is written either way)."
 )
 EXIT_REFUSED = 2
 EXIT_INTERRUPTED = 130
@@ -79,6 +81,10 @@ def _executor(args: argparse.Namespace) -> LocalExecutor | DaskExecutor:
     return LocalExecutor(workers)
 
 
+def _stop_on_sigterm(signum: int, _frame: Any) -> None:
+    raise KeyboardInterrupt(f"signal {signum}")
+
+
 def run(args: argparse.Namespace, show_progress: bool = False) -> dict[str, Any]:
     """The campaign `args` describe; its summary. Raises ScenarioError or CampaignError before anything flies;
     KeyboardInterrupt after writing what was done (the summary then says `interrupted`)."""
@@ -95,6 +101,10 @@ def run(args: argparse.Namespace, show_progress: bool = False) -> dict[str, Any]
         flown = failed = 0
         interrupted = False
         lost: str | None = None
+        # SIGTERM (a service manager, a CI runner, `kill`) ends it as Ctrl-C does: the workers ended, what is done
+        # written; in the main thread only (a Dask or test caller may run this elsewhere)
+        main_thread = threading.current_thread() is threading.main_thread()
+        previous = signal.signal(signal.SIGTERM, _stop_on_sigterm) if main_thread else None
         with Progress("uam campaign", show_progress) as bar:
             if done:
                 bar.line(f"resuming: {len(done)} of {scenario.runs} runs already done in {out}")
@@ -120,6 +130,8 @@ def run(args: argparse.Namespace, show_progress: bool = False) -> dict[str, Any]
                 executor.stop()
             finally:
                 log.close()
+                if main_thread:
+                    signal.signal(signal.SIGTERM, previous if previous is not None else signal.SIG_DFL)
         wall = time.monotonic() - t0
         all_rows = list(rows.values())
         summary = summarize(scenario, all_rows, wall, flown, executor.description)

@@ -15,6 +15,7 @@ import argparse
 import concurrent.futures
 import logging
 import multiprocessing
+import os
 import re
 import shutil
 import signal
@@ -129,9 +130,12 @@ class WorkersLost(RuntimeError):
     what is done is kept, and the same command resumes it."""
 
 
-def _ignore_sigint() -> None:
-    """A local worker ignores SIGINT: Ctrl-C at a terminal reaches the whole process group, and the campaign's own
-    process ends the workers itself (`LocalExecutor.stop`) after writing what is done."""
+def _worker_init() -> None:
+    """A local worker leaves the terminal's process group and ignores SIGINT: Ctrl-C reaches the campaign's own
+    process alone, which ends the workers itself (`LocalExecutor.stop`) after writing what is done. (A run's
+    companion installs its own SIGINT handler, an operator abort: reached by a Ctrl-C, the run in flight would end
+    as an aborted run and be recorded as one.)"""
+    os.setpgrp()
     signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
@@ -146,7 +150,7 @@ class LocalExecutor:
     def run(self, specs: Iterable[RunSpec], out_root: Path, on_start: Callable[[int], None]) -> Rows:
         ctx = multiprocessing.get_context("spawn")
         self._pool = pool = concurrent.futures.ProcessPoolExecutor(
-            self.workers, mp_context=ctx, initializer=_ignore_sigint
+            self.workers, mp_context=ctx, initializer=_worker_init
         )
         futures = [pool.submit(fly_run, s.index, s.seed, dict(s.values), str(out_root)) for s in specs]
         on_start(len(futures))
