@@ -6,14 +6,18 @@ each fault hits real MAVLink bytes on their way, in both directions (telemetry t
 commands to the SITL), drawn from the SITL's seed: the same faults on every run of a seed. Over UDP the operating
 system's own loopback carries the bytes; `uam sitl` refuses link faults there rather than pretend to apply them.
 
-What each fault should do to a flight, and the tests that show it (tests/test_link_faults.py):
-- loss, duplication, reordering, corruption, garbage and mutated frames, at the rates of a poor radio link: the
-  companion drops what does not parse or verify (pymavlink's CRC; signing where a key is set), takes a duplicate or
-  an older frame as no news, keeps its loop on rate and keeps holding (a mutated frame that happens to pass the CRC
-  is a forged frame: the link-trust rules of issue 10 answer it, signing above all).
-- an outage (nothing in either direction for `outage_s` from `outage_start_s` of simulation time): the SITL's
-  autopilot emulation loses the setpoint stream and takes the vehicle (its own failsafe), the companion sees its
-  telemetry go stale and aborts; the flight ends safely in bounded wall time with the log complete.
+What each fault should do to a flight (tests/test_link_faults.py shows the first; the second is written, not yet
+shown by a test):
+- garbage and mutated frames, duplication and reordering on the way to the companion, at the rates of a poor radio
+  link: the companion drops what does not parse or verify (each datagram parsed on its own; pymavlink's CRC;
+  signing where a key is set), takes a duplicate or an overtaken sample as no news, keeps its loop on rate and
+  keeps holding (a mutated frame that happens to pass the CRC is a forged frame: the link-trust rules of issue 10
+  answer it, signing above all).
+- an outage (nothing in either direction for `outage_s` from `outage_start_s` of simulation time): the autopilot
+  loses the setpoint stream and takes the vehicle (its own failsafe), the companion sees its telemetry go stale and
+  aborts; the flight ends safely in bounded wall time with the log complete.
+Loss and corruption toward the SITL stall a lockstep flight (the SITL waits its 0.2 s wall-time guard for each
+setpoint lost), so they are not yet usable in lockstep; latency and jitter are not implemented.
 """
 
 from __future__ import annotations
