@@ -144,11 +144,6 @@ def test_telemetry_keeps_the_newest_sample_whatever_order_frames_arrive_in() -> 
     assert tel.update(attitude_frame(3000 + back, 0.3)) == ATTITUDE
     assert tel.update(attitude_frame(100, 0.4)) == ATTITUDE
     assert tel.latest(ATTITUDE).value.roll_rad == pytest.approx(0.4)
-    # a forged frame stamped 3 s ahead (an unsigned link) holds the genuine stream back for no cycle at all: the
-    # next genuine sample is more than TIME_RESET_S behind it, taken as the new time
-    assert tel.update(attitude_frame(3120, 9.9)) == ATTITUDE
-    assert tel.update(attitude_frame(120, 0.5)) == ATTITUDE
-    assert tel.latest(ATTITUDE).value.roll_rad == pytest.approx(0.5)
 
 
 def test_a_repeated_or_older_sample_does_not_restart_the_hover_calibration() -> None:

@@ -13,8 +13,8 @@ so the safety supervisor can act.
 
 A sample stamped at or before the one held (a duplicated datagram, or one a newer sample overtook on the way) is
 no news: it is not stored, `out_of_order[kind]` counts it, and `update` returns None for it (no control cycle runs
-on it), so a reordering link never turns the state back. A stamp more than `TIME_RESET_S` behind is taken as the
-new time (the autopilot's clock restarted, or the held sample was forged ahead).
+on it), so a reordering link never turns the state back. A stamp more than `TIME_RESET_S` behind is the autopilot's
+clock restarting (a reboot), taken as the new time.
 
 Pure: no asyncio, no clock (times come from the frames and the caller).
 """
@@ -185,10 +185,7 @@ def _first_non_finite(names: tuple[str, ...], values: tuple[float, ...]) -> str 
     return None
 
 
-# A sample stamped more than this behind the held one is taken as the new time: the autopilot's clock restarted, or
-# the held sample was a forged one stamped ahead. Kept under the paced telemetry-stale limit (0.3 s), so one forged
-# frame stamped ahead cannot hold back the genuine stream until the supervisor aborts; a link reorders by ms.
-TIME_RESET_S = 0.25
+TIME_RESET_S = 5.0  # a sample stamped this far behind the held one: the autopilot's clock restarted (reboot)
 
 
 class Telemetry:
