@@ -567,6 +567,8 @@ class CompanionApp:
             link_silent_s=0.0 if self._last_fc_rx_s is None else max(0.0, now - self._last_fc_rx_s),
             setpoint_gap_s=0.0 if self._last_setpoint_s is None else now - self._last_setpoint_s,
             cycle_index=self.stats.cycles,
+            telemetry_frozen_s=max(tel.frozen_s(k) for k in (tm.ATTITUDE, tm.ATTITUDE_QUATERNION, tm.LOCAL_POSITION)),
+            position_step_m=tel.take_position_step_peak(),
         )
 
     def _cycle(self, fresh: bool) -> bool:

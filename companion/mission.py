@@ -48,6 +48,12 @@ from companion.control.frames import Vec3
 from companion.control.params import param, validate
 from companion.control.planner import smoothstep5
 
+# abort causes (the supervisor's AbortCause values) after which the force is dropped at once, not released (see
+# Mission._start_abort)
+CONTACT_LOST_CAUSE, POSITION_JUMP_CAUSE = "contact_lost", "position_jump"
+FORCE_LIMIT_CAUSE, TILT_LIMIT_CAUSE = "force_limit", "tilt_limit"
+DROP_FORCE_CAUSES = (CONTACT_LOST_CAUSE, POSITION_JUMP_CAUSE, FORCE_LIMIT_CAUSE, TILT_LIMIT_CAUSE)
+
 # a wait's wall-time bound is this many times its vehicle-time bound (a lockstep simulation may run slower than
 # real time; the wall bound exists for when vehicle time stops, not to race it)
 WALL_TIMEOUT_FACTOR = 2.0
@@ -508,7 +514,15 @@ class Mission:
             self.failure = cause
             self._enter(Phase.FAILED, inp.t_s)
             return self._out(None, self._stow, None, f"failed in {before.value}: {cause}")
-        self._force_at_phase_n = self._force_ref_n if before in CONTACT_PHASES else 0.0
+        # The force is released over abort_release_s, except after these causes, when it is dropped at once and the
+        # back-off starts from the position as now reported: the contact lost (with nothing to push on, the force
+        # drives the vehicle at the surface: friction 0, the tip slid off, 8 N pushed on into nothing, the body
+        # struck the target); the position jumped (the contact's reference, where the tip touched in the old frame,
+        # pulls the vehicle along the surface by the jump: 0.3 m, a rotor struck the target); the force or the tilt
+        # limit (pushing on is what endangers: a 1.4 s ramp with the vehicle 20 % heavier reached the 11 N limit
+        # pivoting about the tip, and the 1.5 s release kept it pivoting until a rotor struck the target).
+        lost = cause.startswith(DROP_FORCE_CAUSES)
+        self._force_at_phase_n = self._force_ref_n if before in CONTACT_PHASES and not lost else 0.0
         self._enter(Phase.ABORT, inp.t_s)
         n, b = self.geometry.normal, self.params.abort_backoff_m
         start = inp.pos_m if inp.pos_m is not None else self._standoff()

@@ -389,6 +389,8 @@ def summarize(log_path: Path, args: argparse.Namespace, exit_code: int | None) -
     """Score a flight log against the ground truth it carries (SITL component 25, logged by the companion)."""
     from companion.log.reader import read_log_report
     from companion.log.topics import CONTROL_CYCLE, MAVLINK_RX, MISSION_PHASE, SAFETY_EVENT, SERVO_COMMAND, TIMING_CYCLE
+    from companion.mavlink.telemetry import GROUND_TRUTH_COMPONENT
+    from sitl.server import SIM_CRASH_PREFIX
 
     topics = [CONTROL_CYCLE, MISSION_PHASE, SAFETY_EVENT, TIMING_CYCLE, SERVO_COMMAND, MAVLINK_RX]
     # no log: the companion was stopped (or failed) before it opened one; the summary says what it can
@@ -406,9 +408,12 @@ def summarize(log_path: Path, args: argparse.Namespace, exit_code: int | None) -
     servo_cmds: list[tuple[float, int]] = []
     servo_errors: list[float] = []
     overruns = 0
+    sim_events: list[dict[str, Any]] = []  # the SITL's own word (faults on and off, a crash), from its truth rig
+    t_now = 0.0
     for r in records:
         p = r.payload
         if r.topic == CONTROL_CYCLE:
+            t_now = p["t_vehicle_s"] if p.get("t_vehicle_s") is not None else t_now
             ph = p["phase"]
             truth = p.get("truth_normal_force_n")
             if ph in errors and truth is not None:
@@ -434,6 +439,10 @@ def summarize(log_path: Path, args: argparse.Namespace, exit_code: int | None) -
             overruns = max(overruns, int(p.get("overruns") or 0))
         elif r.topic == SERVO_COMMAND:
             servo_cmds.append((r.log_time_ns * 1e-9, int(p["pwm_us"])))
+        elif r.topic == MAVLINK_RX and p["type"] == "STATUSTEXT" and p["src_component"] == GROUND_TRUTH_COMPONENT:
+            text = str(p["fields"]["text"])
+            if text.startswith("SIM "):
+                sim_events.append({"t_s": round(t_now, 3), "text": text})
         elif r.topic == MAVLINK_RX and p["type"] == "SERVO_OUTPUT_RAW" and servo_cmds:
             t_rx = r.log_time_ns * 1e-9
             done = [pwm for t, pwm in servo_cmds if t <= t_rx - 0.05]
@@ -458,6 +467,9 @@ def summarize(log_path: Path, args: argparse.Namespace, exit_code: int | None) -
         first = aborts[0]
         mission_end = first["cause"] in ABORT_PHASES  # its message says where and why ("abort in calibrate: ...")
         failures.append(f"ended early: {first['message']}" if mission_end else f"aborted: {first['cause']}")
+    crash = next((e["text"] for e in sim_events if e["text"].startswith(SIM_CRASH_PREFIX)), None)
+    if crash is not None:
+        failures.insert(0, f"the vehicle crashed in the simulation: {crash}")
     span = (t_last - t_first) if (t_first is not None and t_last is not None) else 0.0
     warnings = []
     if not args.load_cell:
@@ -479,6 +491,8 @@ def summarize(log_path: Path, args: argparse.Namespace, exit_code: int | None) -
         "phases": phase_stats,
         "phase_log": phases,
         "aborts": aborts,
+        "crash": crash,  # the SITL's "SIM crash <t> s: <reason>", or None
+        "sim_events": sim_events,  # the SITL's faults on and off, its crash: [{t_s, text}]
         "max_tilt_deg": round(math.degrees(tilt_max), 2),
         "servo_tracking_max_us": round(max(servo_errors), 1) if servo_errors else None,
         "loop_rate_hz": round(cycles_flying / span, 2) if span > 0 else None,

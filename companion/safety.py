@@ -10,7 +10,8 @@ Which checks apply when:
 - contact phases only (`in_contact_phase`): force limit on the estimate. The estimate balances thrust,
   weight and contact force in quasi-static contact (SPEC section 3); in free flight (a climb, a gust) it
   reads the vehicle's acceleration as force and would abort for nothing;
-- airborne only: telemetry stale (before take-off the companion waits for the link instead), setpoint gap;
+- airborne only: telemetry stale (before take-off the companion waits for the link instead), telemetry frozen,
+  a position jump, setpoint gap;
 - hold only: contact lost.
 When several fire in one cycle the first in `_PRIORITY` is reported: causes that make other measurements
 untrustworthy come first.
@@ -46,6 +47,8 @@ class AbortCause(enum.Enum):
     TILT_LIMIT = "tilt_limit"
     POSITION_ERROR = "position_error"
     TELEMETRY_STALE = "telemetry_stale"
+    TELEMETRY_FROZEN = "telemetry_frozen"  # values unchanged while the stamps go on: a hung estimator
+    POSITION_JUMP = "position_jump"  # a position sample far off where its predecessor's velocity carried it
     NON_FINITE_TELEMETRY = "non_finite_telemetry"
     CONTACT_LOST = "contact_lost"
     SETPOINT_GAP = "setpoint_gap"  # the setpoint stream paused long enough to near the autopilot's timeout
@@ -67,6 +70,22 @@ class SafetyLimits:
         min=0.01,
         max=60.0,
         doc="attitude / position age limit on wall time (a lockstep simulation may pause: set it longer there)",
+    )
+    telemetry_frozen_s: float = param(
+        0.25,
+        unit="s",
+        min=0.02,
+        max=10.0,
+        doc="attitude or position values repeated bit for bit this long (vehicle time) while flying: a hung "
+        "estimator (a real one never repeats: the reference capture has no two equal consecutive samples)",
+    )
+    position_jump_max_m: float = param(
+        0.1,
+        unit="m",
+        min=0.01,
+        max=10.0,
+        doc="a position sample this far from its predecessor carried on by their velocities (an estimator reset, "
+        "a motion-capture glitch; the reference capture's largest is 5 mm at 50 Hz)",
     )
     contact_loss_s: float = param(0.2, unit="s", min=0.0, max=10.0, doc="force below the threshold this long in hold")
     contact_loss_force_n: float = param(2.0, unit="N", min=0.0, max=100.0, doc="below this the contact counts lost")
@@ -120,6 +139,8 @@ class SafetyInputs:
     setpoint_gap_s: float = 0.0  # wall time since the previous setpoint was sent (0 = none sent yet)
     normal_travel_m: float | None = None  # in contact: how far the centre went past its reference along -n
     link_lost: bool = False  # the transport failed (serial port gone, socket error): added beyond the brief
+    telemetry_frozen_s: float = 0.0  # how long (vehicle time) attitude or position values have repeated, s
+    position_jump_m: float = 0.0  # the largest position step off its velocity since the last cycle, m
 
 
 @dataclasses.dataclass(frozen=True, slots=True)
@@ -134,6 +155,8 @@ _PRIORITY: tuple[AbortCause, ...] = (
     AbortCause.LINK_LOST,
     AbortCause.NON_FINITE_TELEMETRY,
     AbortCause.TELEMETRY_STALE,
+    AbortCause.TELEMETRY_FROZEN,
+    AbortCause.POSITION_JUMP,
     AbortCause.SETPOINT_GAP,
     AbortCause.FORCE_LIMIT,
     AbortCause.TILT_LIMIT,
@@ -235,6 +258,16 @@ class SafetySupervisor:
                 found[AbortCause.TELEMETRY_STALE] = (
                     f"telemetry stale: {what} (limits: vehicle time {lim.telemetry_stale_s:g} s, "
                     f"wall time {lim.telemetry_stale_wall_s:g} s)"
+                )
+            if i.telemetry_frozen_s >= lim.telemetry_frozen_s:
+                found[AbortCause.TELEMETRY_FROZEN] = (
+                    f"telemetry frozen: attitude or position values repeated for {i.telemetry_frozen_s:.3f} s of "
+                    f"vehicle time (limit {lim.telemetry_frozen_s:g} s)"
+                )
+            if i.position_jump_m >= lim.position_jump_max_m:
+                found[AbortCause.POSITION_JUMP] = (
+                    f"position jumped {i.position_jump_m:.3f} m off its velocity in one sample "
+                    f"(limit {lim.position_jump_max_m:g} m)"
                 )
             if i.setpoint_gap_s >= lim.setpoint_gap_max_s:
                 found[AbortCause.SETPOINT_GAP] = (

@@ -169,7 +169,7 @@ def build_server(cfg: SitlConfig) -> SitlServer:
     # one SigningKey for all endpoints: one stream-timestamp table, so a frame replayed across links is old
     key = SigningKey(load_signing_key(Path(cfg.signing.key_file))) if cfg.signing.key_file is not None else None
     world, flavour = build_world_and_flavour(cfg)
-    return SitlServer(world, flavour, cfg.mavlink, cfg.clock, key, cfg.signing.require)
+    return SitlServer(world, flavour, cfg.mavlink, cfg.clock, key, cfg.signing.require, faults=cfg.faults)
 
 
 def summary_dict(summary: RunSummary) -> dict[str, Any]:

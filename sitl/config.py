@@ -9,6 +9,8 @@ clock: {lockstep: false, speedup: 1.0, control_period_s: 0.01, lockstep_guard_s:
 signing: {key_file: null, require: false}
 scenario: {...}               # sitl.physics.world.WorldScenario: target, wind, fan, load cell, errors, ...
 autopilot: {...}              # sitl.autopilot.flavour.FlavourConfig: arming settle, servo map, param values, ...
+link_faults: {...}            # sitl.linkfaults.LinkFaultParams (in-process links only)
+faults: [{kind: telemetry_nan, start_s: 35.3, duration_s: 0.3}, ...]   # sitl.faults: telemetry, vehicle, target
 ```
 """
 
@@ -24,6 +26,7 @@ from companion.mavlink.signing import load_signing_key
 from companion.yamlfile import load_yaml_config
 from sitl.autopilot.flavour import FlavourConfig
 from sitl.endpoints import EndpointSpec, parse_endpoint
+from sitl.faults import Fault, faults_from_raw
 from sitl.linkfaults import LinkFaultParams
 from sitl.physics.world import WorldScenario
 from sitl.server import ClockConfig
@@ -31,7 +34,8 @@ from sitl.server import ClockConfig
 FLAVORS = ("ardupilot", "px4")
 DEFAULT_ENDPOINT = "udpout:127.0.0.1:14550"
 _TOP_KEYS = (
-    "vehicle", "flavor", "seed", "physics_model", "mavlink", "clock", "signing", "scenario", "autopilot", "link_faults"
+    "vehicle", "flavor", "seed", "physics_model", "mavlink", "clock", "signing", "scenario", "autopilot", "link_faults",
+    "faults",
 )  # fmt: skip
 # kernel: `World._rk4`, the laws written out (the default); readable: sitl/physics/readable.py, one function per
 # law (the same results within float rounding, slower: for checking the kernel)
@@ -72,6 +76,7 @@ class SitlConfig:
     scenario: WorldScenario = dataclasses.field(default_factory=WorldScenario)
     autopilot: FlavourConfig = dataclasses.field(default_factory=FlavourConfig)
     link_faults: LinkFaultParams = dataclasses.field(default_factory=LinkFaultParams)  # in-process links only
+    faults: tuple[Fault, ...] = ()  # telemetry, vehicle and target faults on simulation time (sitl/faults.py)
 
     def __post_init__(self) -> None:
         if self.flavor not in FLAVORS:
@@ -117,6 +122,8 @@ def config_from_mapping(raw: Mapping[str, Any]) -> SitlConfig:
         kwargs["scenario"] = _section(WorldScenario, raw["scenario"], "scenario")
     if "autopilot" in raw:
         kwargs["autopilot"] = _section(FlavourConfig, raw["autopilot"], "autopilot")
+    if "faults" in raw:
+        kwargs["faults"] = faults_from_raw(raw["faults"])
     if "link_faults" in raw:
         kwargs["link_faults"] = _section(LinkFaultParams, raw["link_faults"], "link_faults")
     return SitlConfig(**kwargs)

@@ -48,7 +48,9 @@ class InProcessSitl:
             transport = self.faults = FaultyTransport(
                 transport, cfg.link_faults, cfg.seed, lambda: self.server.sim_time_s
             )
-        self.server = SitlServer(world, flavour, (MEMORY_SPEC,), cfg.clock, key, cfg.signing.require, {0: transport})
+        self.server = SitlServer(
+            world, flavour, (MEMORY_SPEC,), cfg.clock, key, cfg.signing.require, {0: transport}, cfg.faults
+        )
         self.server.links[0].conn.on_input = self._on_input
         self._loop: asyncio.AbstractEventLoop | None = None
         self._timer: asyncio.TimerHandle | None = None

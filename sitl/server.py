@@ -33,10 +33,15 @@ import time
 from collections.abc import Mapping, Sequence
 from typing import Any, Protocol
 
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
 from companion.mavlink.transport import Transport
+from sitl.autopilot.flavour import Outgoing
 from sitl.endpoints import Endpoint, EndpointSpec, LinkStats
+from sitl.faults import Fault, FaultInjector
 
 log = logging.getLogger(__name__)
+SIM_CRASH_PREFIX = "SIM crash"  # the truth rig's STATUSTEXT when the world crashes: "SIM crash 33.61 s: <reason>"
 
 MAX_MESSAGES_PER_POLL = 200
 LOCKSTEP_IDLE_S = 1.0  # lockstep: wall time without any setpoint after which the clock runs paced
@@ -166,9 +171,11 @@ class SitlServer:
         signing_key: bytes | None = None,
         require_signing: bool = False,
         transports: Mapping[int, Transport] | None = None,
+        faults: Sequence[Fault] = (),
     ) -> None:
         """`transports`: endpoint index -> a transport that carries that link instead of opening its spec (an
-        in-memory pair's end, sitl/inprocess.py)."""
+        in-memory pair's end, sitl/inprocess.py). `faults`: the scheduled telemetry, vehicle and target faults
+        (sitl/faults.py)."""
         if require_signing and signing_key is None:
             raise ValueError("require_signing needs a signing key")
         if not endpoints:
@@ -194,6 +201,9 @@ class SitlServer:
         self._setpoints_pending = 0
         self.router = MavlinkRouter(flavour.system_id)
         cfg = getattr(flavour, "config", None)
+        self.faults = FaultInjector(faults, world) if faults else None
+        self._crash_told = False
+        self._rig_component = cfg.ground_truth_component if cfg is not None else 25
         self._own_components = {1} | (
             {cfg.ground_truth_component, cfg.load_cell_component} if cfg is not None else set()
         )  # lockstep: SET_ATTITUDE_TARGETs received, not yet paid for in time
@@ -222,17 +232,23 @@ class SitlServer:
         """Tick the flight controller, send what it emitted, advance the physics one step."""
         world = self.world
         now = self.sim_time_s
+        inj = self.faults
+        if inj is not None:
+            self._step_faults(inj, now)
         # the state as a function: the flavour builds it only on the steps that read it
         attitude, position, load_cell = world.sensor_samples()
         out = self.flavour.tick(now, world.state, attitude, position, load_cell, world.imu_truth)
         if out.outgoing:  # most steps send nothing
-            self._send(out.outgoing)
+            self._send(out.outgoing if inj is None or not inj.telemetry_active else self._faulted(inj, out.outgoing))
             # A step's frames leave together, as soon as the step has produced them (UDP: one datagram).
             # Sending before the physics step (not at the end of a lockstep period) lets the client decode
             # and answer while the rest of the period is computed: on two cores the messaging overlaps the
             # simulation. The setpoint it sends is handled after the period either way (lockstep semantics).
             self.flush()
-        world.step(out.motor_pwm_us, out.servo_angle_cmd_rad)
+        servo = out.servo_angle_cmd_rad
+        world.step(out.motor_pwm_us, servo if inj is None or not inj.servo_active else inj.servo_command(servo))
+        if not self._crash_told and getattr(world, "crashed", False):
+            self._tell_crash(now)
         self.physics_steps += 1
         self.sim_time_s = self.physics_steps * world.physics_step_s
         self._last = out
@@ -250,6 +266,32 @@ class SitlServer:
     def flush(self) -> None:
         for ep in self._links:
             ep.flush()
+
+    # -- faults ----------------------------------------------------------------------------------
+    def _step_faults(self, inj: FaultInjector, now: float) -> None:
+        inj.world_step(now)
+        if inj.announcements:
+            for line in inj.log_lines:
+                log.warning("%s", line)
+            self._send([Outgoing(m, self._rig_component) for m in inj.announcements])
+            self.flush()
+            inj.announcements.clear()
+            inj.log_lines.clear()
+
+    def _tell_crash(self, now: float) -> None:
+        """The world crashed: said once, in the SITL's log and from the truth rig (a STATUSTEXT the companion logs),
+        so a rehearsal's summary and a campaign's row say so whichever process ran the simulation."""
+        self._crash_told = True
+        reason = getattr(self.world, "crash_reason", None) or "unknown"
+        log.error("the vehicle crashed at sim time %.3f s: %s", now, reason)
+        text = f"{SIM_CRASH_PREFIX} {now:.2f} s: {reason}"[:50]
+        msg = mavlink.MAVLink_statustext_message(mavlink.MAV_SEVERITY_CRITICAL, text.encode())
+        self._send([Outgoing(msg, self._rig_component)])
+        self.flush()
+
+    @staticmethod
+    def _faulted(inj: FaultInjector, outgoing: Sequence[Any]) -> list[Any]:
+        return [o if o.component != 1 else dataclasses.replace(o, msg=inj.message(o.msg)) for o in outgoing]
 
     # -- messages --------------------------------------------------------------------------------
     def _send(self, outgoing: Sequence[Any]) -> None:

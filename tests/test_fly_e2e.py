@@ -617,6 +617,10 @@ def test_excess_force_on_the_load_cell_aborts(tmp_path: Path) -> None:
     t_abort = events[0]["t_vehicle_s"]
     late = [c["truth_normal_force_n"] for c in cycles if c["t_vehicle_s"] > t_abort + 1.0 and c["truth_normal_force_n"]]
     assert max(late, default=0.0) < 11.0
+    # and flown home: before the force was dropped at once, the 1.5 s release kept the vehicle pivoting about the
+    # tip until a rotor struck the target ~1 s after the abort (frozen there, pressing 9.5 N: the check above passed)
+    assert summary["crash"] is None, summary["crash"]
+    assert [p["phase"] for p in summary["phase_log"]][-3:] == ["return", "land", "done"], summary["phase_log"]
 
 
 # ---- 7. SIGKILL mid-hold -----------------------------------------------------------------------------------------

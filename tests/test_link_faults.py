@@ -14,7 +14,7 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from companion.control.thrust_model import HoverCalibrationParams, HoverCalibrator, ThrustModel, ThrustModelParams
 from companion.mavlink.link import Frame
-from companion.mavlink.telemetry import ATTITUDE, TIME_RESET_S, Telemetry
+from companion.mavlink.telemetry import ATTITUDE, CLOCK_RESET_SAMPLES, Telemetry
 from sitl.config import config_from_mapping
 from sitl.linkfaults import FaultyTransport, LinkFaultParams
 
@@ -139,11 +139,22 @@ def test_telemetry_keeps_the_newest_sample_whatever_order_frames_arrive_in() -> 
     latest = tel.latest(ATTITUDE)
     assert latest is not None and latest.value.roll_rad == pytest.approx(0.2) and latest.t_vehicle_s == 1.02
     assert tel.out_of_order[ATTITUDE] == 2
-    # the autopilot's clock restarting (a reboot): far behind is the new time
-    back = int((1.02 + TIME_RESET_S + 1.0) * 1000)
-    assert tel.update(attitude_frame(3000 + back, 0.3)) == ATTITUDE
-    assert tel.update(attitude_frame(100, 0.4)) == ATTITUDE
-    assert tel.latest(ATTITUDE).value.roll_rad == pytest.approx(0.4)
+    # one frame stamped 3 s ahead (corrupted, or forged on an unsigned link) is not taken: it neither holds the
+    # genuine stream back nor moves the vehicle time (which would make every other kind look stale)
+    assert tel.update(attitude_frame(4020, 9.9)) is None
+    assert tel.clock_jumps[ATTITUDE] == 1 and tel.vehicle_time_s == pytest.approx(1.02)
+    assert tel.update(attitude_frame(1040, 0.3)) == ATTITUDE
+    assert tel.latest(ATTITUDE).value.roll_rad == pytest.approx(0.3) and tel.vehicle_time_s == pytest.approx(1.04)
+    # the stream resuming after a 2 s gap: the first sample waits, the next confirms it
+    assert tel.update(attitude_frame(3040, 0.4)) is None
+    assert tel.update(attitude_frame(3060, 0.5)) == ATTITUDE
+    assert tel.latest(ATTITUDE).value.roll_rad == pytest.approx(0.5) and tel.vehicle_time_s == pytest.approx(3.06)
+    # the autopilot's clock restarting (a reboot): CLOCK_RESET_SAMPLES successive samples behind are the new time
+    for k in range(CLOCK_RESET_SAMPLES - 1):
+        assert tel.update(attitude_frame(100 + 20 * k, 0.6)) is None
+    assert tel.update(attitude_frame(100 + 20 * (CLOCK_RESET_SAMPLES - 1), 0.7)) == ATTITUDE
+    assert tel.latest(ATTITUDE).value.roll_rad == pytest.approx(0.7)
+    assert tel.vehicle_time_s == pytest.approx(0.1 + 0.02 * (CLOCK_RESET_SAMPLES - 1))
 
 
 def test_a_repeated_or_older_sample_does_not_restart_the_hover_calibration() -> None:

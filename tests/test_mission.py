@@ -8,7 +8,9 @@ import pytest
 
 from companion.mission import (
     BLIND_PHASES,
+    CONTACT_LOST_CAUSE,
     CONTACT_PHASES,
+    DROP_FORCE_CAUSES,
     END_PHASES,
     POSITION_PHASES,
     Action,
@@ -19,6 +21,7 @@ from companion.mission import (
     MissionParams,
     Phase,
 )
+from companion.safety import AbortCause
 
 DT = 0.02
 MASS, G = 1.8, 9.80665
@@ -466,6 +469,7 @@ def test_approach_without_contact_aborts_with_a_message_and_lands():
 
 
 def test_abort_in_hold_releases_the_force_backs_off_along_n_then_returns_and_lands():
+    # an operator's abort: the force is released over abort_release_s (a lost contact, a jump or a limit drop it)
     p = fast_params(hold_s=5.0, abort_release_s=0.4, abort_backoff_m=0.5, hover_after_s=0.4)
     geo = geometry(30.0)
     n = geo.normal
@@ -473,11 +477,11 @@ def test_abort_in_hold_releases_the_force_backs_off_along_n_then_returns_and_lan
     v.run_to(Phase.HOLD)
     for _ in range(10):
         v.step()
-    v.abort = "force_limit: 25 N"
+    v.abort = "operator: operator abort: SIGTERM"
     start = v.pos
     out = v.step()
     assert out.phase == Phase.ABORT
-    assert out.message == "abort in hold: force_limit: 25 N"
+    assert out.message == "abort in hold: operator: operator abort: SIGTERM"
     assert out.force_ref_n == pytest.approx(p.force_n)  # the release starts from the held force
     v.abort = None
     t_abort = v.trace[-1][0]
@@ -497,7 +501,35 @@ def test_abort_in_hold_releases_the_force_backs_off_along_n_then_returns_and_lan
     assert sub(last, start) == pytest.approx(tuple(p.abort_backoff_m * c for c in n), abs=1e-6)
     assert v.phases()[-4:] == [Phase.ABORT, Phase.RETURN, Phase.LAND, Phase.DONE]
     assert [o.action for _, _, o in v.trace if o.action is not None] == [Action.ARM, Action.LAND]
-    assert v.mission.abort_cause == "force_limit: 25 N" and v.mission.failure is None
+    assert v.mission.abort_cause == "operator: operator abort: SIGTERM" and v.mission.failure is None
+
+
+@pytest.mark.parametrize(
+    "cause",
+    [
+        AbortCause.CONTACT_LOST.value + ": contact lost: the vehicle moved 0.061 m past the surface along -n",
+        AbortCause.POSITION_JUMP.value + ": position jumped 0.300 m off its velocity in one sample",
+        AbortCause.FORCE_LIMIT.value + ": contact force 11.14 N (load cell) reached the limit 11 N",
+        AbortCause.TILT_LIMIT.value + ": tilt 45.0 deg reached the limit 45 deg",
+    ],
+)
+def test_an_abort_for_a_lost_contact_a_position_jump_or_a_limit_drops_the_force_at_once(cause):
+    """Pushing on is what endangers after these: into nothing (the surface gone), along the surface (the contact's
+    reference in the frame before the jump), harder or more tilted (a limit). The force is not released over
+    abort_release_s but dropped (tests/test_faults.py and test_fly_e2e.py show flights that struck the target
+    before)."""
+    assert cause.startswith(DROP_FORCE_CAUSES) and CONTACT_LOST_CAUSE in DROP_FORCE_CAUSES
+    p = fast_params(hold_s=5.0, abort_release_s=0.4)
+    v = FakeVehicle(p, geometry(30.0))
+    v.run_to(Phase.HOLD)
+    v.step()
+    v.abort = cause
+    out = v.step()
+    assert out.phase == Phase.ABORT and out.force_ref_n == 0.0 and not out.reference.in_contact
+    v.abort = None
+    v.run_to(Phase.DONE)
+    assert all(o.force_ref_n == 0.0 for _, _, o in v.rows(Phase.ABORT))
+    assert v.phases()[-4:] == [Phase.ABORT, Phase.RETURN, Phase.LAND, Phase.DONE]
 
 
 def test_later_causes_after_an_abort_change_nothing():

@@ -239,6 +239,7 @@ def test_target_retreat_in_hold_is_a_contact_loss_abort(tmp_path: Path) -> None:
     phases = [p["phase"] for p in s["phase_log"]]
     assert phases[phases.index("hold") + 1] == "abort"
     assert phases[-3:] == ["return", "land", "done"]  # backed off, returned and landed: a safe end
+    assert s["crash"] is None and s["sim_events"] == [], (s["crash"], s["sim_events"])
 
 
 # ---- issue 10: refusals up front, child failures, mission aborts ----------------------------------------

@@ -221,3 +221,14 @@ def test_contact_loss_by_travel_past_the_surface():
     assert v is not None and v.cause == AbortCause.CONTACT_LOST and "0.050 m past the surface" in v.message
     # only in contact phases
     assert step(in_contact_phase=False, in_hold=False, normal_travel_m=0.5) is None
+
+
+def test_frozen_telemetry_and_a_position_jump_abort_in_the_air_only():
+    v = step(telemetry_frozen_s=0.25)
+    assert v is not None and v.cause == AbortCause.TELEMETRY_FROZEN and "repeated for 0.250 s" in v.message
+    assert step(telemetry_frozen_s=0.249) is None
+    v = step(position_jump_m=0.1)
+    assert v is not None and v.cause == AbortCause.POSITION_JUMP and "jumped 0.100 m" in v.message
+    assert step(position_jump_m=0.099) is None
+    ground = dict(airborne=False, in_contact_phase=False, in_hold=False)
+    assert step(telemetry_frozen_s=5.0, **ground) is None and step(position_jump_m=3.0, **ground) is None

@@ -135,7 +135,7 @@ def summarize(
         "hold_limit_n": HOLD_LIMIT_N,
         "aborts_by_cause": dict(Counter(r["cause"] for r in rows if r["outcome"] == "aborted").most_common()),
         "failures_by_cause": dict(
-            Counter(r["cause"] for r in rows if r["outcome"] in ("failed", "error")).most_common()
+            Counter(r["cause"] for r in rows if r["outcome"] in ("failed", "error", "crashed")).most_common()
         ),
         "refusals_by_cause": dict(Counter(r["cause"] for r in rows if r["outcome"] == "refused").most_common()),
         "flown_now": flown_now,
@@ -193,7 +193,7 @@ def plot_envelope(out: Path, rows: Sequence[dict[str, Any]]) -> list[Path]:
             ax.scatter(
                 [r[x] for r in refused], [r[y] for r in refused], c="0.6", marker=".", label=f"refused ({len(refused)})"
             )
-        for outcome, marker in (("passed", "o"), ("failed", "x"), ("aborted", "s"), ("error", "X")):
+        for outcome, marker in (("passed", "o"), ("failed", "x"), ("aborted", "s"), ("error", "X"), ("crashed", "*")):
             sel = [r for r in pts if r["outcome"] == outcome]
             if not sel:
                 continue

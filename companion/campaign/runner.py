@@ -26,7 +26,7 @@ from typing import Any
 
 from companion.campaign.scenario import RunSpec
 
-OUTCOMES = ("passed", "failed", "aborted", "refused", "error")
+OUTCOMES = ("passed", "failed", "aborted", "refused", "error", "crashed")
 SAFE_END_PHASES = ("abort", "land", "pilot", "link_lost")  # the phases a flight that ends early ends through
 
 
@@ -102,10 +102,13 @@ def fly_run(index: int, seed: int, values: dict[str, Any], out_root: str) -> dic
 
 
 def classify(s: dict[str, Any]) -> tuple[str, str]:
-    """(outcome, reason) of a flown rehearsal's summary: passed; aborted (a safe end: the abort sequence, or the
-    take-off handed to the autopilot's land mode); error (the flight did not finish, the companion died); failed
-    (flown to the end, a limit missed)."""
-    if s["passed"]:
+    """(outcome, reason) of a flown rehearsal's summary: crashed (the simulated vehicle crashed, whatever the
+    companion did: never a safe end); passed; aborted (a safe end: the abort sequence, or the take-off handed to the
+    autopilot's land mode); error (the flight did not finish, the companion died); failed (flown to the end, a
+    limit missed)."""
+    if s.get("crash"):
+        outcome, reason = "crashed", s["crash"]
+    elif s["passed"]:
         outcome, reason = "passed", ""
     elif s["aborts"]:
         outcome, reason = "aborted", s["aborts"][0]["message"]

@@ -97,6 +97,8 @@ class Snapshot:
     link_silent_s: float  # wall time since the last frame from the autopilot
     setpoint_gap_s: float  # wall time since the last setpoint sent (0 while not streaming)
     cycle_index: int  # cycles run before this one (the scene's decimation)
+    telemetry_frozen_s: float = 0.0  # how long attitude or position values have repeated bit for bit (vehicle s)
+    position_step_m: float = 0.0  # the largest position step off its velocity since the last cycle, m
 
 
 @dataclasses.dataclass(frozen=True, slots=True)
@@ -579,7 +581,8 @@ class ControlCycle:
         )
         self._rejected_seen = rejected
         lim = self.config.safety
-        stale = any(
+        # a frozen stream is as old as its first repeated sample: not flown on either
+        stale = snap.telemetry_frozen_s >= lim.telemetry_frozen_s or any(
             _age(a, "vehicle") >= lim.telemetry_stale_s or _age(a, "wall") >= lim.telemetry_stale_wall_s
             for a in (att_age, pos_age)
         )
@@ -607,6 +610,8 @@ class ControlCycle:
                 operator_abort=snap.operator_abort,
                 setpoint_gap_s=snap.setpoint_gap_s,
                 normal_travel_m=self._normal_travel(state, phase),
+                telemetry_frozen_s=snap.telemetry_frozen_s,
+                position_jump_m=snap.position_step_m,
             )
         )
         return verdict, stale

@@ -6,15 +6,21 @@ mission frame is the controller's job (`companion.control.frames`). Every sample
 sender's own time stamp (time_boot_ms / time_usec, s; None when the message has none).
 
 Two ages per sample (`age_s`): wall age (now - receive time) and vehicle-time age (the newest autopilot
-time seen in any message minus the sample's stamp). In a lockstep simulation only the second is
+time taken, see below, minus the sample's stamp). In a lockstep simulation only the second is
 deterministic; on the vehicle both matter. A message with any non-finite value in the fields decoded here
 is not stored: `rejected_non_finite[kind]` counts it and `last_rejected(kind)` says when and which field,
 so the safety supervisor can act.
 
-A sample stamped at or before the one held (a duplicated datagram, or one a newer sample overtook on the way) is
-no news: it is not stored, `out_of_order[kind]` counts it, and `update` returns None for it (no control cycle runs
-on it), so a reordering link never turns the state back. A stamp more than `TIME_RESET_S` behind is the autopilot's
-clock restarting (a reboot), taken as the new time.
+Each kind keeps its own clock (`SampleClock`): the newest stamp it took. A sample is news only if its stamp moves
+that clock on, so a duplicated datagram, or one a newer sample overtook on the way, is not stored:
+`out_of_order[kind]` counts it and `update` returns None for it (no control cycle runs on it), and a reordering link
+never turns the state back. An autopilot stamp more than `CLOCK_JUMP_S` past the vehicle time (the newest stamp
+taken of any autopilot kind) is taken only once the kind's next sample confirms it: the stream resuming after a gap
+costs one sample, and one frame stamped ahead (corrupted, or forged on an unsigned link) moves neither the kind's
+clock nor the vehicle time, so it can neither hold the genuine stream back nor make it look stale;
+`clock_jumps[kind]` counts such samples. `CLOCK_RESET_SAMPLES` successive samples behind the clock, each newer than
+the one before, are the autopilot's clock restarting (a reboot): the last is taken as the new time. An unsigned
+link stays open to an attacker who sends a whole stream; signing (`uam keygen`) closes it.
 
 Pure: no asyncio, no clock (times come from the frames and the caller).
 """
@@ -185,7 +191,46 @@ def _first_non_finite(names: tuple[str, ...], values: tuple[float, ...]) -> str 
     return None
 
 
-TIME_RESET_S = 5.0  # a sample stamped this far behind the held one: the autopilot's clock restarted (reboot)
+CLOCK_JUMP_S = 0.25  # an autopilot stamp this far past the vehicle time waits for the next sample to confirm it
+CLOCK_RESET_SAMPLES = 3  # successive samples this many, behind a kind's clock and each newer: the clock restarted
+
+
+@dataclasses.dataclass
+class SampleClock:
+    """One kind's clock: the newest stamp taken (s), and what `admit` needs to tell a jump ahead and a restart."""
+
+    newest_s: float | None = None
+    pending_s: float | None = None  # a stamp more than CLOCK_JUMP_S ahead, waiting for the next to confirm it
+    behind_s: float | None = None  # the newest of the run of samples behind newest_s
+    behind_n: int = 0
+
+    def admit(self, t_s: float, ceiling_s: float | None) -> bool | None:
+        """True: `t_s` moves the clock on (news). False: a duplicate or an overtaken sample. None: a stamp past
+        `ceiling_s` (s; None: no ceiling) not (yet) confirmed by the next sample."""
+        n = self.newest_s
+        if n is None or (t_s > n and (ceiling_s is None or t_s <= ceiling_s)):
+            return self._take(t_s)
+        if t_s > n:
+            p = self.pending_s
+            if p is not None and p < t_s <= p + CLOCK_JUMP_S:
+                return self._take(t_s)
+            self.pending_s = t_s
+            return None
+        if t_s == n:
+            return False
+        b = self.behind_s
+        self.behind_n = self.behind_n + 1 if self.behind_n and b is not None and t_s > b else 1
+        self.behind_s = t_s
+        return self._take(t_s) if self.behind_n >= CLOCK_RESET_SAMPLES else False
+
+    def _take(self, t_s: float) -> bool:
+        self.newest_s = t_s
+        self.pending_s = self.behind_s = None
+        self.behind_n = 0
+        return True
+
+
+_VEHICLE_CLOCK_KINDS = (ATTITUDE, ATTITUDE_QUATERNION, LOCAL_POSITION, SERVO_OUTPUT)  # stamped by the autopilot
 
 
 class Telemetry:
@@ -197,6 +242,10 @@ class Telemetry:
         self._rejected: dict[str, Rejection] = {}
         self.rejected_non_finite: collections.Counter[str] = collections.Counter()
         self.out_of_order: collections.Counter[str] = collections.Counter()  # duplicates and overtaken samples
+        self.clock_jumps: collections.Counter[str] = collections.Counter()  # stamps far ahead, not confirmed
+        self._clocks = {kind: SampleClock() for kind in KINDS}
+        self._same_since: dict[str, float] = {}  # kind -> stamp of the first of the samples with the held values
+        self._position_step_peak_m = 0.0  # see take_position_step_peak
         self.statustexts: collections.deque[StatusText] = collections.deque(maxlen=STATUSTEXT_HISTORY)
         self.vehicle_time_s: float | None = None  # newest autopilot time stamp seen, s
         s = self.sources
@@ -229,6 +278,23 @@ class Telemetry:
         if sample.t_vehicle_s is not None and self.vehicle_time_s is not None:
             vehicle = max(self.vehicle_time_s - sample.t_vehicle_s, 0.0)
         return Age(now_mono_s - sample.t_mono_s, vehicle)
+
+    def frozen_s(self, kind: str) -> float:
+        """How long (vehicle time, s) the samples of `kind` have carried the held sample's values bit for bit: 0
+        while they change (a real estimator never repeats), growing while a hung one repeats itself."""
+        sample = self.latest(kind)
+        since = self._same_since.get(kind)
+        if sample is None or since is None or sample.t_vehicle_s is None:
+            return 0.0
+        return sample.t_vehicle_s - since
+
+    def take_position_step_peak(self) -> float:
+        """The largest step (m) of a LOCAL_POSITION_NED sample off where its predecessor's position and the two
+        samples' mean velocity put it, since the last call (which this one resets): ~mm for a real estimator, the
+        jump itself for an estimator reset or a motion-capture glitch. Samples more than CLOCK_JUMP_S apart are
+        not compared."""
+        peak, self._position_step_peak_m = self._position_step_peak_m, 0.0
+        return peak
 
     def is_fresh(self, kind: str, now_mono_s: float, max_age_s: float) -> bool:
         """A sample exists and both its ages (the vehicle-time one when known) are within `max_age_s` (s)."""
@@ -266,16 +332,29 @@ class Telemetry:
         handler2 = self._components.get(component)
         return None if handler2 is None else handler2(msg, frame.t_mono_s)
 
-    def _note_vehicle_time(self, t_s: float) -> None:
-        if self.vehicle_time_s is None or t_s > self.vehicle_time_s:
-            self.vehicle_time_s = t_s
+    def _admit(self, kind: str, t_vehicle_s: float) -> bool:
+        """Whether a sample stamped `t_vehicle_s` is news for `kind` (its clock moves on); counts what is not."""
+        clock = self._clocks[kind]
+        ceiling = None  # the rig's own clock is not the autopilot's: its stamps are not held to the vehicle time
+        if kind in _VEHICLE_CLOCK_KINDS:
+            known = [t for t in (clock.newest_s, self.vehicle_time_s) if t is not None]
+            ceiling = max(known) + CLOCK_JUMP_S if known else None
+        verdict = clock.admit(t_vehicle_s, ceiling)
+        if verdict is None:
+            self.clock_jumps[kind] += 1
+            return False
+        if not verdict:
+            self.out_of_order[kind] += 1
+            return False
+        if kind in _VEHICLE_CLOCK_KINDS:
+            times = [c.newest_s for k, c in self._clocks.items() if k in _VEHICLE_CLOCK_KINDS]
+            self.vehicle_time_s = max(t for t in times if t is not None)
+        return True
 
-    def _store(self, kind: str, value: Any, t_mono_s: float, t_vehicle_s: float | None) -> str | None:
+    def _store(self, kind: str, value: Any, t_mono_s: float, t_vehicle_s: float | None) -> str:
         held = self._latest.get(kind)
-        if held is not None and t_vehicle_s is not None and held.t_vehicle_s is not None:
-            if 0.0 <= held.t_vehicle_s - t_vehicle_s <= TIME_RESET_S:  # a duplicate, or overtaken: no news
-                self.out_of_order[kind] += 1
-                return None
+        if t_vehicle_s is not None and (held is None or held.value != value or kind not in self._same_since):
+            self._same_since[kind] = t_vehicle_s
         self._latest[kind] = Stamped(value, t_mono_s, t_vehicle_s)
         return kind
 
@@ -285,7 +364,8 @@ class Telemetry:
 
     def _attitude(self, m: Any, t: float) -> str | None:
         tv = m.time_boot_ms * 1e-3
-        self._note_vehicle_time(tv)
+        if not self._admit(ATTITUDE, tv):
+            return None
         names = ("roll", "pitch", "yaw", "rollspeed", "pitchspeed", "yawspeed")
         values = (m.roll, m.pitch, m.yaw, m.rollspeed, m.pitchspeed, m.yawspeed)
         bad = _first_non_finite(names, values)
@@ -296,7 +376,8 @@ class Telemetry:
 
     def _attitude_quaternion(self, m: Any, t: float) -> str | None:
         tv = m.time_boot_ms * 1e-3
-        self._note_vehicle_time(tv)
+        if not self._admit(ATTITUDE_QUATERNION, tv):
+            return None
         names = ("q1", "q2", "q3", "q4", "rollspeed", "pitchspeed", "yawspeed")
         values = (m.q1, m.q2, m.q3, m.q4, m.rollspeed, m.pitchspeed, m.yawspeed)
         bad = _first_non_finite(names, values)
@@ -308,7 +389,8 @@ class Telemetry:
 
     def _local_position(self, m: Any, t: float) -> str | None:
         tv = m.time_boot_ms * 1e-3
-        self._note_vehicle_time(tv)
+        if not self._admit(LOCAL_POSITION, tv):
+            return None
         names = ("x", "y", "z", "vx", "vy", "vz")
         values = (m.x, m.y, m.z, m.vx, m.vy, m.vz)
         bad = _first_non_finite(names, values)
@@ -316,13 +398,19 @@ class Telemetry:
             self._reject(LOCAL_POSITION, bad, t, tv)
             return None
         v = tuple(float(x) for x in values)
+        held = self._latest.get(LOCAL_POSITION)
+        if held is not None and held.t_vehicle_s is not None and 0.0 < tv - held.t_vehicle_s <= CLOCK_JUMP_S:
+            dt, (p0, u0) = tv - held.t_vehicle_s, (held.value.pos_ned_m, held.value.vel_ned_m_s)
+            step = math.sqrt(sum((v[i] - p0[i] - 0.5 * (u0[i] + v[3 + i]) * dt) ** 2 for i in range(3)))
+            self._position_step_peak_m = max(self._position_step_peak_m, step)
         return self._store(LOCAL_POSITION, LocalPosition((v[0], v[1], v[2]), (v[3], v[4], v[5])), t, tv)
 
     def _servo_output(self, m: Any, t: float) -> str | None:
         tv = m.time_usec * 1e-6
         if self.vehicle_time_s is not None and self.vehicle_time_s - tv > 0.5 * _SERVO_TIME_WRAP_S:
             tv += round((self.vehicle_time_s - tv) / _SERVO_TIME_WRAP_S) * _SERVO_TIME_WRAP_S  # unwrap uint32 us
-        self._note_vehicle_time(tv)
+        if not self._admit(SERVO_OUTPUT, tv):
+            return None
         pwm = tuple(int(getattr(m, f"servo{i}_raw")) for i in range(1, 17))
         return self._store(SERVO_OUTPUT, ServoOutput(pwm, int(m.port)), t, tv)
 
@@ -341,6 +429,8 @@ class Telemetry:
         if m.get_type() != "NAMED_VALUE_FLOAT" or str(m.name) != "TIPF":
             return None
         tv = m.time_boot_ms * 1e-3
+        if not self._admit(LOAD_CELL, tv):
+            return None
         if not math.isfinite(m.value):
             self._reject(LOAD_CELL, "TIPF", t, tv)
             return None
@@ -350,6 +440,8 @@ class Telemetry:
         if m.get_type() != "DEBUG_FLOAT_ARRAY" or str(m.name) != TRUTH_NAME:
             return None  # e.g. the rig's HEARTBEAT
         tv = m.time_usec * 1e-6
+        if not self._admit(GROUND_TRUTH, tv):
+            return None
         fx, fy, fz, pen, fn, slip = m.data[:6]
         bad = _first_non_finite(TRUTH_FIELDS, (fx, fy, fz, pen, fn, slip))
         if bad is not None:

@@ -74,3 +74,14 @@ class ArmServo:
         self.accel_rad_s2 = (rate - self.rate_rad_s) / dt
         self.rate_rad_s = rate
         self.angle_rad = new
+
+    @property
+    def rate_limit_rad_s(self) -> float:
+        """The servo's rate limit now (rad/s): the preset's, unless a fault slowed it (sitl/faults.py)."""
+        return self._rate_max
+
+    @rate_limit_rad_s.setter
+    def rate_limit_rad_s(self, rate: float) -> None:
+        if not (math.isfinite(rate) and rate > 0.0):
+            raise ValueError(f"servo rate limit = {rate!r}: rad/s > 0")
+        self._rate_max = float(rate)

@@ -65,6 +65,7 @@ class Rotors:
         "_dt",
         "_expo",
         "_pwm",
+        "_scales",
         "_spin_max",
         "_spin_min",
         "_tau",
@@ -88,6 +89,15 @@ class Rotors:
         # its main-loop runs, so most steps reuse them
         self._pwm: tuple[float, ...] | None = None
         self._cmd = (0.0, 0.0, 0.0, 0.0)
+        self._scales: tuple[float, ...] | None = None  # per-motor share of the thrust kept (a fault); None: all
+
+    def set_thrust_scales(self, scales: Sequence[float]) -> None:
+        """Each motor's share of its static thrust from now on (motors 1..4; 1 = healthy): a damaged propeller,
+        a sagging battery (sitl/faults.py). All ones restore the healthy rotors exactly."""
+        if len(scales) != 4 or not all(math.isfinite(x) and 0.0 <= x <= 1.0 for x in scales):
+            raise ValueError(f"thrust scales = {list(scales)!r}: four shares in [0, 1]")
+        self._scales = None if all(x == 1.0 for x in scales) else tuple(float(x) for x in scales)
+        self._pwm = None  # the static thrusts are computed anew on the next update
 
     def static_thrust(self, pwm_us: float) -> float:
         return thrust_for_pwm(pwm_us, self.thrust_max_n, self._spin_min, self._spin_max, self._expo)
@@ -113,6 +123,9 @@ class Rotors:
                     cmds.append(tmax * ((1.0 - expo) * x + expo * x * x))
                 else:
                     cmds.append(0.0)
+            sc = self._scales
+            if sc is not None:
+                cmds = [c * k for c, k in zip(cmds, sc, strict=True)]
             self._pwm, self._cmd = pwms, tuple(cmds)
         c1, c2, c3, c4 = self._cmd
         th = self.thrusts_n

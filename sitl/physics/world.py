@@ -871,6 +871,38 @@ class World:
             self._target.move((p[0] + o[0], p[1] + o[1], p[2] + o[2]))
             self._pack_held()  # for a state() before the first step (each step packs its inputs anew)
 
+    @property
+    def target_normal_ned(self) -> Vec3:
+        """The target plane's unit outward normal now, NED (the scenario's unless turned by `set_target_normal`)."""
+        fp = self._target
+        return self._target_normal_ned if fp is None else (fp.nx, fp.ny, fp.nz)
+
+    def set_target_normal(self, normal_ned: Vec3) -> None:
+        """Turn the target plane about its scenario point to the outward normal `normal_ned` (NED, normalised
+        here); the tip's stick anchor is kept (friction acts in the new plane)."""
+        if self._target is not None:
+            n = as_vec3("set_target_normal", "normal_ned", normal_ned)
+            norm = math.sqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2])
+            if not norm > 0.0:
+                raise ValueError(f"set_target_normal: normal_ned = {normal_ned!r} has no direction")
+            fp = self._target
+            fp.nx, fp.ny, fp.nz = n[0] / norm, n[1] / norm, n[2] / norm
+            self._target_normal_ned = (fp.nx, fp.ny, fp.nz)
+            self._pack_held()
+
+    @property
+    def target_friction(self) -> float:
+        """The tip's Coulomb friction coefficient against the target now (0 without a target)."""
+        return 0.0 if self._target is None else self._target.mu
+
+    @target_friction.setter
+    def target_friction(self, mu: float) -> None:
+        if not (math.isfinite(mu) and mu >= 0.0):
+            raise ValueError(f"target_friction = {mu!r}: a coefficient >= 0")
+        if self._target is not None:
+            self._target.mu = float(mu)
+            self._pack_held()
+
     def set_disturbance(self, force_ned_n: Vec3, torque_frd_n_m: Vec3) -> None:
         """An external disturbance force (NED, N, at the centre of mass) and torque (body FRD, N m), held
         until changed."""
