@@ -51,8 +51,10 @@ from companion.control.planner import smoothstep5
 # abort causes (the supervisor's AbortCause values) after which the force is dropped at once, not released (see
 # Mission._start_abort)
 CONTACT_LOST_CAUSE, POSITION_JUMP_CAUSE = "contact_lost", "position_jump"
-FORCE_LIMIT_CAUSE, TILT_LIMIT_CAUSE = "force_limit", "tilt_limit"
-DROP_FORCE_CAUSES = (CONTACT_LOST_CAUSE, POSITION_JUMP_CAUSE, FORCE_LIMIT_CAUSE, TILT_LIMIT_CAUSE)
+FORCE_LIMIT_CAUSE, TILT_LIMIT_CAUSE, TELEMETRY_STALE_CAUSE = "force_limit", "tilt_limit", "telemetry_stale"
+DROP_FORCE_CAUSES = (
+    CONTACT_LOST_CAUSE, POSITION_JUMP_CAUSE, FORCE_LIMIT_CAUSE, TILT_LIMIT_CAUSE, TELEMETRY_STALE_CAUSE
+)  # fmt: skip
 
 # a wait's wall-time bound is this many times its vehicle-time bound (a lockstep simulation may run slower than
 # real time; the wall bound exists for when vehicle time stops, not to race it)
@@ -189,6 +191,14 @@ class MissionParams:
         "see companion/feasibility.py)",
     )
     land_timeout_s: float = param(30.0, unit="s", min=5.0, max=600.0, doc="not disarmed after landing by then: fail")
+    land_retry_s: float = param(
+        3.0,
+        unit="s",
+        min=0.5,
+        max=60.0,
+        doc="in the land phase, the autopilot still in the attitude mode this long after the land request (vehicle "
+        "or wall time): ask again (a request lost on the link, or refused, would leave the vehicle hovering)",
+    )
     link_timeout_s: float = param(30.0, unit="s", min=1.0, max=600.0, doc="no autopilot heartbeat by then: fail")
     preflight_timeout_s: float = param(
         60.0, unit="s", min=5.0, max=600.0, doc="preflight checks and a position not there by then: fail"
@@ -374,6 +384,7 @@ class Mission:
         self._blind_since_s: float | None = None
         self._link_was_up = False
         self._notices = 0
+        self._land_requests = 0
         self._far_force_noted = False
         self._touched_s: float | None = None  # first force on the surface in the approach (still or not)
         self._lifted = False
@@ -388,6 +399,7 @@ class Mission:
         self._settled_since_s = None
         self._action_sent = False
         self._notices = 0
+        self._land_requests = 0  # land requests re-sent in this phase (`_on_land`)
 
     def _elapsed(self, t_s: float) -> float:
         return 0.0 if self.phase_since_s is None else t_s - self.phase_since_s
@@ -704,6 +716,12 @@ class Mission:
             self.failure = f"not landed and disarmed within {p.land_timeout_s:g} s"
             self._enter(Phase.FAILED, t)
             return self._out(None, self._stow, None, self.failure)
+        if inp.attitude_mode and self._waited(t, p.land_retry_s * (self._land_requests + 1)):
+            # still in the attitude mode: the request was lost (a link outage) or refused; nobody flies the vehicle
+            # meanwhile (no setpoints in this phase: the autopilot's setpoint timeout holds it level)
+            self._land_requests += 1
+            why = "the autopilot is still in the attitude mode: asking for its land mode again"
+            return self._out(None, self._stow, Action.LAND, why)
         return self._out(None, self._stow, None, None)
 
     def _on_takeoff(self, inp: MissionInputs) -> MissionOutput:

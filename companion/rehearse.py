@@ -45,6 +45,7 @@ from companion.review.metrics import (
     percentile,
 )
 from companion.yamlfile import parse_yaml, yaml_error_line
+from sitl.linkfaults import LinkFaultParams
 from sitl.loopback import free_udp_port, stop_process
 from sitl.physics.world import WorldScenario
 
@@ -101,6 +102,7 @@ class RehearsalFlags:
     mass_error: float = _same_as(WorldScenario, "mass_error_fraction", 0.0)
     thrust_error: float = _same_as(WorldScenario, "thrust_error_fraction", 0.0)
     rate_hz: float = _same_as(ControlConfig, "rate_hz", 100.0)
+    link_loss: float = _same_as(LinkFaultParams, "loss", 0.0)
     seed: int = param(1, unit="-", min=0, doc="random seed of the simulation")
     speedup: float = param(1.0, unit="x", min=0.0, min_exclusive=True, max=1000.0, doc="paced: times real time")
     timeout_s: float = param(240.0, unit="s", min=0.0, min_exclusive=True, max=86400.0, doc="wall-time limit")
@@ -145,6 +147,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--flavor", choices=("ardupilot", "px4"), default="ardupilot", help="autopilot (default ardupilot)")
     p.add_argument("--controller", choices=("rbfnn", "ngftsmc"), default="rbfnn", help="position loop (default rbfnn)")
     p.add_argument("--rate-hz", type=float, default=100.0, help="control rate, 50-250 Hz (default 100)")
+    p.add_argument(
+        "--link-loss",
+        type=float,
+        default=0.0,
+        help="share of the MAVLink datagrams lost each way, drawn from the seed (default 0; --in-process only)",
+    )
     p.add_argument("--seed", type=int, default=1, help="random seed of the simulation (default 1)")
     clock = p.add_mutually_exclusive_group()
     clock.add_argument("--lockstep", action="store_true", help="one control period per setpoint (the default)")
@@ -223,6 +231,8 @@ def build_configs(
     if args.flavor == "ardupilot":
         # what an operator sets once on the real vehicle (deploy/README.md)
         sitl["autopilot"]["param_values"] = {"GUID_OPTIONS": 8}
+    if args.link_loss:
+        sitl["link_faults"] = {"loss": args.link_loss}  # on the in-memory transport (check_flags: --in-process)
     companion: dict[str, Any] = {
         "link": {"endpoint": f"udpout:127.0.0.1:{companion_port}"},
         "autopilot": {"flavor": args.flavor, "attitude_rate_hz": args.rate_hz},
@@ -441,7 +451,7 @@ def summarize(log_path: Path, args: argparse.Namespace, exit_code: int | None) -
             servo_cmds.append((r.log_time_ns * 1e-9, int(p["pwm_us"])))
         elif r.topic == MAVLINK_RX and p["type"] == "STATUSTEXT" and p["src_component"] == GROUND_TRUTH_COMPONENT:
             text = str(p["fields"]["text"])
-            if text.startswith("SIM "):
+            if text.startswith("SIM ") and not any(e["text"] == text for e in sim_events):  # a crash is told again
                 sim_events.append({"t_s": round(t_now, 3), "text": text})
         elif r.topic == MAVLINK_RX and p["type"] == "SERVO_OUTPUT_RAW" and servo_cmds:
             t_rx = r.log_time_ns * 1e-9
@@ -731,6 +741,8 @@ def run(args: argparse.Namespace, watch: FlightWatch | None = None) -> dict[str,
         if no_mavsdk is not None:
             raise RehearsalError(no_mavsdk)
     check_flags(args)
+    if args.link_loss and not args.in_process:
+        raise RehearsalError("--link-loss needs --in-process: over sockets the operating system carries the bytes")
     if args.in_process:
         companion_port: int = IN_PROCESS_PORT
     else:

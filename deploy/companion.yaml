@@ -94,6 +94,8 @@ safety:
   position_error_max_m: 0.5
   telemetry_stale_s: 0.3
   telemetry_stale_wall_s: 0.3
+  telemetry_frozen_s: 0.25        # attitude or position repeated bit for bit this long in the air: a hung estimator
+  position_jump_max_m: 0.1        # one position sample this far off its predecessor's velocity: an estimator reset
   contact_loss_s: 0.2
   contact_loss_force_n: 2.0
   setpoint_gap_max_s: 0.25        # wall time without a setpoint while flying; keep below GUID_TIMEOUT / COM_OF_LOSS_T

@@ -52,6 +52,9 @@ class InProcessSitl:
             world, flavour, (MEMORY_SPEC,), cfg.clock, key, cfg.signing.require, {0: transport}, cfg.faults
         )
         self.server.links[0].conn.on_input = self._on_input
+        if self.faults is not None:
+            self.faults.on_setpoints_lost = self._on_setpoints_lost
+            self.faults.on_attitude_lost = self._on_attitude_lost
         self._loop: asyncio.AbstractEventLoop | None = None
         self._timer: asyncio.TimerHandle | None = None
         self._guard_deadline = 0.0
@@ -59,6 +62,8 @@ class InProcessSitl:
         self._wall0 = 0.0
         self.failed: asyncio.Future[str] | None = None
         self.guard_periods = 0  # control periods advanced without a setpoint
+        self.stalls = 0  # of those, the ones after waiting the whole guard for a setpoint (see _on_guard)
+        self._unanswerable = False  # the period's ATTITUDE was lost on the way: no setpoint will answer it
 
     def start(self) -> None:
         loop = self._loop = asyncio.get_running_loop()
@@ -82,11 +87,13 @@ class InProcessSitl:
         if self._loop is not None:
             wall_s = self._loop.time() - self._wall0
             log.info(
-                "stopped at sim time %.3f s after %.3f s wall (%.3f s of it stepping; %d periods on the guard)",
+                "stopped at sim time %.3f s after %.3f s wall (%.3f s of it stepping; %d periods on the guard, %d of "
+                "them stalls)",
                 server.sim_time_s,
                 wall_s,
                 server.step_wall_s,
                 self.guard_periods,
+                self.stalls,
             )
             for ep in server.links:
                 st = ep.stats
@@ -103,6 +110,21 @@ class InProcessSitl:
         if self.failed is not None and not self.failed.done():
             self.failed.set_result(f"{type(exc).__name__}: {exc}")
 
+    def _on_setpoints_lost(self, n: int) -> None:
+        """Setpoints the link faults kept from the SITL: lockstep still pays a period for each (the companion sent
+        it; time must not stall for the guard on every lost one), then handles what arrived."""
+        self.server.add_setpoints_paid_unseen(n)
+        self._on_input()
+
+    def _on_attitude_lost(self) -> None:
+        """An ATTITUDE the link faults kept from the companion: it will not answer this period with a setpoint, so
+        the guard moves time on at once (it does not wait its 0.2 s for a setpoint that cannot come)."""
+        self._unanswerable = True
+        if self._loop is not None:
+            if self._timer is not None:
+                self._timer.cancel()
+            self._timer = self._loop.call_soon(self._on_guard)
+
     def _on_input(self) -> None:
         """A datagram arrived: handle it; each setpoint among what arrived buys one control period."""
         if self.failed is None or self.failed.done():
@@ -118,13 +140,20 @@ class InProcessSitl:
         if paid:
             assert self._loop is not None
             self._last_setpoint = self._loop.time()
-            self._guard_deadline = self._last_setpoint + self.cfg.clock.lockstep_guard_s
+            period = self.cfg.clock.control_period_s if self._in_outage() else self.cfg.clock.lockstep_guard_s
+            self._guard_deadline = self._last_setpoint if self._unanswerable else self._last_setpoint + period
 
     def _on_guard(self) -> None:
         """SitlServer.run's lockstep guard: time moves without setpoints (paced once nobody is flying it)."""
         loop, clock = self._loop, self.cfg.clock
         assert loop is not None
-        if loop.time() >= self._guard_deadline:
+        if loop.time() >= self._guard_deadline or self._unanswerable:
+            # a stall: the whole guard waited out for a setpoint within a second of the last one (at the start, at
+            # the hand-over to land, or a setpoint lost that nothing paid for)
+            stalled = not self._unanswerable and not self._in_outage()
+            stalled = stalled and loop.time() - self._last_setpoint < LOCKSTEP_IDLE_S
+            self.stalls += stalled
+            self._unanswerable = False
             try:
                 self.server.advance(clock.control_period_s)
                 self.guard_periods += 1
@@ -132,8 +161,16 @@ class InProcessSitl:
                 self._fail(exc)
                 return
             now = loop.time()
-            if now - self._last_setpoint >= LOCKSTEP_IDLE_S:
+            if self._in_outage():
+                self._guard_deadline = now + clock.control_period_s
+            elif now - self._last_setpoint >= LOCKSTEP_IDLE_S:
                 self._guard_deadline = max(self._guard_deadline + clock.control_period_s / clock.speedup, now)
             else:
                 self._guard_deadline = now + clock.lockstep_guard_s
         self._timer = loop.call_at(self._guard_deadline, self._on_guard)
+
+    def _in_outage(self) -> bool:
+        """A link outage (the link faults') is on: nothing the companion sends arrives and it hears nothing, so its
+        setpoints cannot move time; the clock then runs at real time (a period per period), as the outage would
+        pass for a vehicle in the air."""
+        return self.faults is not None and self.faults.params.in_outage(self.server.sim_time_s)

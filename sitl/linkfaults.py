@@ -6,18 +6,21 @@ each fault hits real MAVLink bytes on their way, in both directions (telemetry t
 commands to the SITL), drawn from the SITL's seed: the same faults on every run of a seed. Over UDP the operating
 system's own loopback carries the bytes; `uam sitl` refuses link faults there rather than pretend to apply them.
 
-What each fault should do to a flight (tests/test_link_faults.py shows the first; the second is written, not yet
-shown by a test):
+What each fault does to a flight, each shown by a test in tests/test_link_faults.py:
 - garbage and mutated frames, duplication and reordering on the way to the companion, at the rates of a poor radio
   link: the companion drops what does not parse or verify (each datagram parsed on its own; pymavlink's CRC;
   signing where a key is set), takes a duplicate or an overtaken sample as no news, keeps its loop on rate and
   keeps holding (a mutated frame that happens to pass the CRC is a forged frame: the link-trust rules of issue 10
   answer it, signing above all).
+- loss and corruption both ways (5 % and 1 %): the companion keeps holding.
 - an outage (nothing in either direction for `outage_s` from `outage_start_s` of simulation time): the autopilot
-  loses the setpoint stream and takes the vehicle (its own failsafe), the companion sees its telemetry go stale and
-  aborts; the flight ends safely in bounded wall time with the log complete.
-Loss and corruption toward the SITL stall a lockstep flight (the SITL waits its 0.2 s wall-time guard for each
-setpoint lost), so they are not yet usable in lockstep; latency and jitter are not implemented.
+  flies the last setpoint for its GUID_TIMEOUT, then levels and holds altitude; the companion aborts when the link
+  is back (the stream was stale for the outage's length): back off, return, land, the log complete.
+Lockstep (sitl/inprocess.py) is told what the faults kept from each side: a SET_ATTITUDE_TARGET lost on the way to
+the SITL is paid a control period all the same, an ATTITUDE lost on the way to the companion moves time on at once
+(no 0.2 s guard waited for an answer that cannot come), and during an outage the clock runs at real time. A garbage
+datagram toward the SITL, which parses its link as one byte stream as ArduPilot does, may still swallow the next
+setpoint (a stall of the guard). Latency and jitter are not implemented.
 """
 
 from __future__ import annotations
@@ -79,13 +82,30 @@ class FaultCounts:
     outage: int = 0
 
 
+SET_ATTITUDE_TARGET_ID, ATTITUDE_ID = 82, 30
+
+
+def count_messages(data: bytes, msgid: int) -> int:
+    """How many MAVLink 2 frames of message `msgid` a datagram carries (walking the frames' lengths; a datagram
+    that is not whole frames counts what it holds up to where it stops being one)."""
+    n = i = 0
+    while i + 10 <= len(data) and data[i] == 0xFD:
+        length, incompat = data[i + 1], data[i + 2]
+        if data[i + 7] | data[i + 8] << 8 | data[i + 9] << 16 == msgid:
+            n += 1
+        i += 10 + length + 2 + (13 if incompat & 1 else 0)
+    return n
+
+
 class _Direction:
-    """The faults of one direction: `emit(data, deliver)` hands on what survives, in the order it arrives."""
+    """The faults of one direction: `emit(data, deliver)` hands on what survives, in the order it arrives;
+    `on_lost(data)` is told of each datagram lost whole (the loss, the outage) or corrupted."""
 
     def __init__(self, params: LinkFaultParams, rng: random.Random, clock: Callable[[], float]) -> None:
         self.p, self.rng, self.clock = params, rng, clock
         self.counts = FaultCounts()
         self._held: bytes | None = None  # a datagram held back behind the next one (reordering)
+        self.on_lost: Callable[[bytes], None] | None = None
 
     def _flip(self, data: bytes, n: int) -> bytes:
         b = bytearray(data)
@@ -93,6 +113,10 @@ class _Direction:
             i = self.rng.randrange(len(b))
             b[i] ^= 1 << self.rng.randrange(8)
         return bytes(b)
+
+    def _lost(self, data: bytes) -> None:
+        if self.on_lost is not None:
+            self.on_lost(data)
 
     def _extra(self, rate: float) -> int:
         """How many injections `rate` (a mean per datagram, up to 2) makes now."""
@@ -103,7 +127,10 @@ class _Direction:
         p, rng, c = self.p, self.rng, self.counts
         if p.in_outage(self.clock()):
             c.outage += 1
-            self._held = None
+            held, self._held = self._held, None
+            self._lost(data)
+            if held is not None:
+                self._lost(held)
             return
         for _ in range(self._extra(p.garbage)):
             c.garbage += 1
@@ -114,9 +141,11 @@ class _Direction:
             deliver(self._flip(data, 1) if data else data)
         if rng.random() < p.loss:
             c.lost += 1
+            self._lost(data)
             return
         if data and rng.random() < p.corrupt:
             c.corrupted += 1
+            self._lost(data)  # a flipped bit fails the frame's CRC (or its signature)
             data = self._flip(data, rng.randrange(1, 4))
         if self._held is None and rng.random() < p.reorder:
             c.reordered += 1
@@ -143,6 +172,27 @@ class FaultyTransport:
         d = params.direction
         self.down = _Direction(params if d != "to_sitl" else none, random.Random(rng.random()), clock)  # to companion
         self.up = _Direction(params if d != "to_companion" else none, random.Random(rng.random()), clock)  # to SITL
+
+        # lockstep's two hooks (sitl/inprocess.py): SET_ATTITUDE_TARGETs kept from the SITL (a period is paid for
+        # each all the same), ATTITUDEs kept from the companion (it cannot answer what it never got: time moves on)
+        self.setpoints_lost = self.attitudes_lost = 0
+        self.on_setpoints_lost: Callable[[int], None] | None = None
+        self.on_attitude_lost: Callable[[], None] | None = None
+        self.up.on_lost = self._up_lost
+        self.down.on_lost = self._down_lost
+
+    def _up_lost(self, data: bytes) -> None:
+        n = count_messages(data, SET_ATTITUDE_TARGET_ID)
+        if n:
+            self.setpoints_lost += n
+            if self.on_setpoints_lost is not None:
+                self.on_setpoints_lost(n)
+
+    def _down_lost(self, data: bytes) -> None:
+        if count_messages(data, ATTITUDE_ID):
+            self.attitudes_lost += 1
+            if self.on_attitude_lost is not None:
+                self.on_attitude_lost()
 
     @property
     def name(self) -> str:

@@ -42,6 +42,7 @@ from sitl.faults import Fault, FaultInjector
 
 log = logging.getLogger(__name__)
 SIM_CRASH_PREFIX = "SIM crash"  # the truth rig's STATUSTEXT when the world crashes: "SIM crash 33.61 s: <reason>"
+CRASH_TELL_PERIOD_S = 1.0  # sim time between the repeats of that STATUSTEXT
 
 MAX_MESSAGES_PER_POLL = 200
 LOCKSTEP_IDLE_S = 1.0  # lockstep: wall time without any setpoint after which the clock runs paced
@@ -202,7 +203,8 @@ class SitlServer:
         self.router = MavlinkRouter(flavour.system_id)
         cfg = getattr(flavour, "config", None)
         self.faults = FaultInjector(faults, world) if faults else None
-        self._crash_told = False
+        self._crash_told_s = -math.inf  # sim time the crash was last told (told again each CRASH_TELL_PERIOD_S)
+        self._crash_at_s = math.nan
         self._rig_component = cfg.ground_truth_component if cfg is not None else 25
         self._own_components = {1} | (
             {cfg.ground_truth_component, cfg.load_cell_component} if cfg is not None else set()
@@ -247,7 +249,7 @@ class SitlServer:
             self.flush()
         servo = out.servo_angle_cmd_rad
         world.step(out.motor_pwm_us, servo if inj is None or not inj.servo_active else inj.servo_command(servo))
-        if not self._crash_told and getattr(world, "crashed", False):
+        if now >= self._crash_told_s + CRASH_TELL_PERIOD_S and getattr(world, "crashed", False):
             self._tell_crash(now)
         self.physics_steps += 1
         self.sim_time_s = self.physics_steps * world.physics_step_s
@@ -279,12 +281,15 @@ class SitlServer:
             inj.log_lines.clear()
 
     def _tell_crash(self, now: float) -> None:
-        """The world crashed: said once, in the SITL's log and from the truth rig (a STATUSTEXT the companion logs),
-        so a rehearsal's summary and a campaign's row say so whichever process ran the simulation."""
-        self._crash_told = True
+        """The world crashed: said in the SITL's log once, and from the truth rig (a STATUSTEXT the companion logs)
+        once a CRASH_TELL_PERIOD_S while it lies there (a link outage may lose one), so a rehearsal's summary and a
+        campaign's row say so whichever process ran the simulation."""
         reason = getattr(self.world, "crash_reason", None) or "unknown"
-        log.error("the vehicle crashed at sim time %.3f s: %s", now, reason)
-        text = f"{SIM_CRASH_PREFIX} {now:.2f} s: {reason}"[:50]
+        if self._crash_told_s == -math.inf:
+            log.error("the vehicle crashed at sim time %.3f s: %s", now, reason)
+            self._crash_at_s = now
+        self._crash_told_s = now
+        text = f"{SIM_CRASH_PREFIX} {self._crash_at_s:.2f} s: {reason}"[:50]
         msg = mavlink.MAVLink_statustext_message(mavlink.MAV_SEVERITY_CRITICAL, text.encode())
         self._send([Outgoing(msg, self._rig_component)])
         self.flush()
@@ -371,6 +376,11 @@ class SitlServer:
                     reasons or "-",
                     st.rejected_signing,
                 )
+
+    def add_setpoints_paid_unseen(self, n: int) -> None:
+        """Lockstep: `n` setpoints the companion sent that never arrived (a faulty link dropped them) are paid for
+        as if they had: the simulation's time follows the companion's cycles, not the link's losses."""
+        self._setpoints_pending += n
 
     def pay_setpoint(self) -> bool:
         """Lockstep: one received setpoint buys one control period (then what arrived meanwhile is read); False

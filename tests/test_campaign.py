@@ -73,6 +73,13 @@ def test_each_runs_command_is_the_rehearsal_the_campaign_flies() -> None:
         assert args.load_cell is v["load_cell"] and args.no_fan is (not v["fan"])
         assert args.flavor == v["flavor"] and args.rate_hz == v["rate_hz"] and args.ramp_s == DEFAULT_SWEEP["ramp_s"]
         assert args.in_process
+        assert args.link_loss == v["link_loss"] == 0.0  # the default sweep flies a clean link
+    # a lossy link is a dimension as the others are: each run's command carries its draw
+    lossy = scenario_from_mapping({"sweep": {"link_loss": {"uniform": [0.0, 0.1]}}}, runs=5, seed=2)
+    for i in range(5):
+        spec = lossy.run(i)
+        args = rehearse_args(shlex.split(spec.command("/tmp/run"))[2:])
+        assert 0.0 <= spec.values["link_loss"] <= 0.1 and args.link_loss == pytest.approx(spec.values["link_loss"])
 
 
 @pytest.mark.parametrize(
@@ -80,6 +87,7 @@ def test_each_runs_command_is_the_rehearsal_the_campaign_flies() -> None:
     [
         ({"sweep": {"slope_deg": {"uniform": [0, 120]}}}, "sweep.slope_deg: --slope-deg = 120.0 is out of range"),
         ({"sweep": {"rate_hz": {"choice": [100, 1000]}}}, "sweep.rate_hz: --rate-hz = 1000.0 is out of range"),
+        ({"sweep": {"link_loss": 0.7}}, "sweep.link_loss: --link-loss = 0.7 is out of range"),
         ({"sweep": {"force_n": {"uniform": [10, 2]}}}, "sweep.force_n.uniform: lo 10 above hi 2"),
         ({"sweep": {"force_n": {"uniform": [2]}}}, "sweep.force_n.uniform: [lo, hi] of a numeric dimension"),
         ({"sweep": {"flavor": {"uniform": [0, 1]}}}, "sweep.flavor.uniform: [lo, hi] of a numeric dimension"),

@@ -18,7 +18,8 @@ Written outcomes:
 |                                              | (it did before: the force was released over 1.5 s into nothing)      |
 | the target retreats 0.3 m in the hold        | abort (contact_lost): test_rehearse.py                               |
 | garbage, mutated, duplicated, reordered      | keep holding: test_link_faults.py                                    |
-| frames on the link                           |                                                                      |
+| frames on the link; 5 % lost both ways       |                                                                      |
+| a 2 s link outage in the hold                | abort when the link is back: test_link_faults.py                     |
 Each flight's log holds the fault (the SITL's truth rig says "SIM fault <kind> on/off"), the reaction (the safety
 event, the phases) and control cycles with no gap beyond the fault's own."""
 
@@ -213,7 +214,9 @@ def assert_abort_sequence(code: int, s: dict[str, Any], cause: str, in_phase: st
     assert s["aborts"] and s["aborts"][0]["cause"] == cause, s["aborts"]
     phases = [p["phase"] for p in s["phase_log"]]
     assert phases[phases.index(in_phase) + 1] == "abort", phases
-    assert phases[-3:] == ["return", "land", "done"], phases  # backed off, flown home and landed: a safe end
+    # backed off, flown home and landed; or, blind longer than blind_handover_s of wall time (a frozen stream on a
+    # busy host), handed to the autopilot's land mode where it is: a safe end either way
+    assert phases[-3:] in (["return", "land", "done"], ["abort", "land", "done"]), phases
     assert s["passed"] is False and code == 1
 
 

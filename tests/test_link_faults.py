@@ -16,7 +16,7 @@ from companion.control.thrust_model import HoverCalibrationParams, HoverCalibrat
 from companion.mavlink.link import Frame
 from companion.mavlink.telemetry import ATTITUDE, CLOCK_RESET_SAMPLES, Telemetry
 from sitl.config import config_from_mapping
-from sitl.linkfaults import FaultyTransport, LinkFaultParams
+from sitl.linkfaults import ATTITUDE_ID, SET_ATTITUDE_TARGET_ID, FaultyTransport, LinkFaultParams, count_messages
 
 
 class Recorder:
@@ -89,6 +89,42 @@ def test_a_direction_and_an_outage_are_honoured() -> None:
     assert down == [] and up == [] and ft.down.counts.outage == 50
     _, down, _ = run_faults(outage, n=50, t_s=12.5)
     assert len(down) == 50
+
+
+def test_the_faults_tell_lockstep_what_they_kept_from_each_side() -> None:
+    """Each SET_ATTITUDE_TARGET kept from the SITL is counted (lockstep pays its period all the same), each datagram
+    with an ATTITUDE kept from the companion is told (lockstep moves time on rather than wait for an answer)."""
+    m = mavlink.MAVLink(None, 255, 190)
+    setpoint = mavlink.MAVLink_set_attitude_target_message(0, 1, 1, 7, (1.0, 0.0, 0.0, 0.0), 0, 0, 0, 0.5).pack(m)
+    attitude = mavlink.MAVLink_attitude_message(1000, 0.1, 0, 0, 0, 0, 0).pack(m)
+    heartbeat = mavlink.MAVLink_heartbeat_message(2, 3, 0, 0, 0, 3).pack(m)
+    assert count_messages(setpoint + heartbeat + setpoint, SET_ATTITUDE_TARGET_ID) == 2
+    assert count_messages(heartbeat + attitude, ATTITUDE_ID) == 1 and count_messages(b"\x01\x02", ATTITUDE_ID) == 0
+    inner = Recorder()
+    ft = FaultyTransport(inner, LinkFaultParams(outage_start_s=1.0, outage_s=1.0), 1, lambda: 1.5)
+    told: list[int] = []
+    ft.on_setpoints_lost = told.append
+    ft.on_attitude_lost = lambda: told.append(-1)
+    ft.start(lambda d, _src: None)
+    inner.feed(setpoint + setpoint)
+    inner.feed(heartbeat)
+    ft.send(attitude)
+    ft.send(heartbeat)
+    assert told == [2, -1] and ft.setpoints_lost == 2 and ft.attitudes_lost == 1 and inner.sent == []
+
+
+def test_telemetry_back_after_a_gap_is_as_old_as_the_gap() -> None:
+    """In lockstep nothing ages while nothing arrives: the first sample after an outage carries the gap it closed,
+    so the supervisor sees the stream was stale for that long."""
+    tel = Telemetry()
+    for k in range(3):
+        tel.update(attitude_frame(1000 + 10 * k, 0.1))
+    assert tel.age_s(ATTITUDE, 0.0).vehicle_s == pytest.approx(0.01)  # a sample closes its period's gap
+    tel.update(attitude_frame(3020, 0.1))  # 2 s later: waits for the next to confirm it (CLOCK_JUMP_S)
+    tel.update(attitude_frame(3030, 0.1))
+    assert tel.age_s(ATTITUDE, 0.0).vehicle_s == pytest.approx(2.01)
+    tel.update(attitude_frame(3040, 0.1))
+    assert tel.age_s(ATTITUDE, 0.0).vehicle_s == pytest.approx(0.01)
 
 
 @pytest.mark.parametrize(
@@ -198,3 +234,42 @@ def test_a_flight_whose_telemetry_is_fuzzed_keeps_its_loop_on_rate_and_holds(
     line = next(x for x in sitl_log.splitlines() if "link faults:" in x)
     counts = dict(kv.rsplit(" ", 1) for kv in line.split("to the companion: ")[1].split(";")[0].split(", "))
     assert int(counts["garbage"]) > 5000 and int(counts["mutated"]) > 5000 and int(counts["reordered"]) > 10, line
+
+
+def _stalls(run: Path) -> int:
+    line = next(x for x in (run / "sitl.log").read_text().splitlines() if "periods on the guard" in x)
+    return int(line.split(" of them stalls")[0].rsplit(", ", 1)[1])
+
+
+def test_a_lossy_link_both_ways_is_held_through_in_lockstep_without_stalls(
+    tmp_path: Path, rehearse_helpers: Any
+) -> None:
+    """5 % of the datagrams lost and 1 % corrupted, each way: the companion keeps holding (written outcome). In
+    lockstep a setpoint the link lost is paid for all the same and an ATTITUDE it lost does not wait out the 0.2 s
+    guard for an answer, so the flight runs as a clean one does: before, each lost datagram stalled it (68 s of
+    wall time against 13 s), and the wall-time bounds of a slower host fired."""
+    h = rehearse_helpers
+    code, s = h.rehearse(tmp_path, "--in-process", "--sitl-extra", "{link_faults: {loss: 0.05, corrupt: 0.01}}")
+    h.assert_flight_met_limits(code, s)
+    line = next(x for x in (tmp_path / "run" / "sitl.log").read_text().splitlines() if "link faults:" in x)
+    assert line.count("lost") == 2, line
+    assert _stalls(tmp_path / "run") <= 40  # a clean flight: 8 (the start, the hand-over to land); seen here: 15
+
+
+def test_a_link_outage_in_the_hold_ends_in_the_abort_sequence_when_the_link_is_back(
+    tmp_path: Path, rehearse_helpers: Any
+) -> None:
+    """Nothing either way for 2 s of the hold, with the deployment's GUID_TIMEOUT (0.5 s, deploy/ardupilot.param):
+    the autopilot flies the last setpoint, then levels and holds its altitude (the contact is let go); the companion
+    hears nothing, and when the link is back it takes the stream as stale for the 2 s it was gone and aborts: the
+    force dropped, back off, return, land (written outcome). In lockstep time runs at real time during the outage.
+    With ArduPilot's default GUID_TIMEOUT of 3 s the vehicle, flying the last setpoint open loop against the
+    surface, struck it 1.7 s into the outage: the deployment's value matters (not a test: the SITL's outcome)."""
+    h = rehearse_helpers
+    sitl = "{link_faults: {outage_start_s: 35.3, outage_s: 2.0}, autopilot: {param_values: {GUID_TIMEOUT: 0.5}}}"
+    code, s = h.rehearse(tmp_path, "--in-process", "--sitl-extra", sitl)
+    assert s["aborts"] and s["aborts"][0]["cause"] == "telemetry_stale", s["aborts"]
+    assert "2.0" in s["aborts"][0]["message"] and 37.25 <= s["aborts"][0]["t_s"] <= 37.45, s["aborts"]
+    phases = [p["phase"] for p in s["phase_log"]]
+    assert phases[phases.index("hold") + 1] == "abort" and phases[-3:] == ["return", "land", "done"], phases
+    assert s["crash"] is None and s["log_truncated"] is False and code == 1

@@ -117,7 +117,9 @@ def test_default_rehearsal_holds_10_n_within_half_a_newton(tmp_path: Path) -> No
     ids=["floor", "slope60", "wall", "px4", "thrust+15%", "thrust-15%", "no-angle-boost"],
 )
 def test_rehearsal_variants_hold_within_half_a_newton(tmp_path: Path, args: tuple[str, ...]) -> None:
-    code, s = rehearse(tmp_path, *args)
+    # in-process (the same MAVLink bytes on an in-memory transport, lockstep): the UDP path is the default
+    # rehearsal's and the paced rate test's; this saves the processes' start and the sockets (~4 s of CPU a flight)
+    code, s = rehearse(tmp_path, "--in-process", *args)
     assert_flight_met_limits(code, s)
 
 
@@ -129,7 +131,7 @@ def test_rehearsal_variants_hold_within_half_a_newton(tmp_path: Path, args: tupl
     ids=["50Hz-ardupilot-lockstep", "250Hz-px4-lockstep"],
 )
 def test_every_supported_control_rate_flies_the_default_mission(tmp_path: Path, rate: str, flavor: str) -> None:
-    code, s = rehearse(tmp_path, "--rate-hz", rate, "--flavor", flavor, "--lockstep")
+    code, s = rehearse(tmp_path, "--rate-hz", rate, "--flavor", flavor, "--in-process")
     hz = float(rate)
     # lockstep: the SITL waits for each setpoint, so the loop runs on each ATTITUDE sample whatever the host's
     # speed (223-239 Hz measured at 250 Hz): the 5 s hold holds at least 70 % of rate * 5 s samples
@@ -215,7 +217,7 @@ def test_rehearsal_mass_error_with_load_cell_holds_within_half_a_newton(tmp_path
     # thrust-and-attitude estimate measures the scale (m_true / m_configured): fed forward, and the contact centre
     # swung to the lean of the force commanded, the hold meets the same limits as on defaults (seeds 1-4: 0.22-0.49
     # N, issue 4 notes).
-    code, s = rehearse(tmp_path, "--mass-error", mass_error, "--load-cell")
+    code, s = rehearse(tmp_path, "--in-process", "--mass-error", mass_error, "--load-cell")
     assert_flight_met_limits(code, s)
     assert abs(s["phases"]["hold"]["force_error_mean_n"]) <= 0.3, s["phases"]["hold"]  # without the cell: ~2 N
     assert not any("configured mass" in w for w in s["warnings"])  # the load cell answers that warning
@@ -223,7 +225,7 @@ def test_rehearsal_mass_error_with_load_cell_holds_within_half_a_newton(tmp_path
 
 def test_mass_error_without_load_cell_shows_up_as_a_force_error_and_a_warning(tmp_path: Path) -> None:
     # SPEC section 5: hover calibrates only the thrust-to-weight ratio, so a 20 % heavier vehicle pushes 20 % harder
-    code, s = rehearse(tmp_path, "--mass-error", "0.2")
+    code, s = rehearse(tmp_path, "--in-process", "--mass-error", "0.2")
     hold = s["phases"]["hold"]
     assert 1.5 < hold["force_error_mean_n"] < 2.5, hold  # about +20 % of 10 N
     assert any("configured mass" in w and "+20%" in w for w in s["warnings"]), s["warnings"]
@@ -232,7 +234,8 @@ def test_mass_error_without_load_cell_shows_up_as_a_force_error_and_a_warning(tm
 
 def test_target_retreat_in_hold_is_a_contact_loss_abort(tmp_path: Path) -> None:
     # the hold starts at about 34.3 s of simulated time on defaults; the target gives way ~1 s into it
-    code, s = rehearse(tmp_path, "--sitl-extra", "{scenario: {target_retreat_start_s: 35.3, target_retreat_m: 0.3}}")
+    sitl = "{scenario: {target_retreat_start_s: 35.3, target_retreat_m: 0.3}}"
+    code, s = rehearse(tmp_path, "--in-process", "--sitl-extra", sitl)
     assert s["passed"] is False and code == 1
     causes = [a["cause"] for a in s["aborts"]]
     assert causes == ["contact_lost"], s["aborts"]
@@ -296,6 +299,8 @@ def refused(capsys: pytest.CaptureFixture[str], *args: str) -> str:
         (("--companion-extra", "{log: {dir: 5}}"), r"the companion would refuse its config: log: log\.dir = 5"),
         (("--companion-extra", "[1"), r"--companion-extra is not valid YAML: expected"),
         (("--sitl-extra", "{seed: -3}"), r"the SITL would refuse its config: seed = -3"),
+        (("--link-loss", "0.1"), r"--link-loss needs --in-process: over sockets the operating system carries"),
+        (("--in-process", "--link-loss", "0.6"), r"--link-loss = 0\.6 is out of range; allowed: \[0, 0\.5\]"),
     ],
 )
 def test_rehearsal_flags_are_refused_up_front(

@@ -48,6 +48,7 @@ DIMENSIONS: dict[str, tuple[Any, str]] = {
     "mass_error": ("float", "--mass-error"),
     "thrust_error": ("float", "--thrust-error"),
     "rate_hz": ("float", "--rate-hz"),
+    "link_loss": ("float", "--link-loss"),
     "load_cell": ("bool", "--load-cell"),
     "fan": ("bool", "--no-fan"),
     "flavor": (("ardupilot", "px4"), "--flavor"),

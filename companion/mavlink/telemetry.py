@@ -135,12 +135,14 @@ class Stamped(Generic[T]):
     value: T
     t_mono_s: float  # companion monotonic receive time, s
     t_vehicle_s: float | None  # sender's stamp (time since its boot), s; None when the message has none
+    gap_s: float = 0.0  # vehicle time since the kind's previous sample taken (an outage's length, closed by this one)
 
 
 @dataclasses.dataclass(frozen=True, slots=True)
 class Age:
     wall_s: float  # now - receive time
-    vehicle_s: float | None  # newest vehicle time - sample stamp; None when either is unknown
+    vehicle_s: float | None  # newest vehicle time - sample stamp, or the gap the sample closed if longer; None when
+    # either is unknown
 
 
 @dataclasses.dataclass(frozen=True, slots=True)
@@ -276,7 +278,9 @@ class Telemetry:
             return None
         vehicle = None
         if sample.t_vehicle_s is not None and self.vehicle_time_s is not None:
-            vehicle = max(self.vehicle_time_s - sample.t_vehicle_s, 0.0)
+            # the gap the sample closed counts: a stream back after an outage was stale for that long, seen or not
+            # (in a lockstep simulation nothing ages while nothing arrives)
+            vehicle = max(self.vehicle_time_s - sample.t_vehicle_s, sample.gap_s, 0.0)
         return Age(now_mono_s - sample.t_mono_s, vehicle)
 
     def frozen_s(self, kind: str) -> float:
@@ -355,7 +359,10 @@ class Telemetry:
         held = self._latest.get(kind)
         if t_vehicle_s is not None and (held is None or held.value != value or kind not in self._same_since):
             self._same_since[kind] = t_vehicle_s
-        self._latest[kind] = Stamped(value, t_mono_s, t_vehicle_s)
+        gap = 0.0
+        if held is not None and held.t_vehicle_s is not None and t_vehicle_s is not None:
+            gap = max(0.0, t_vehicle_s - held.t_vehicle_s)
+        self._latest[kind] = Stamped(value, t_mono_s, t_vehicle_s, gap)
         return kind
 
     def _reject(self, kind: str, field: str, t_mono_s: float, t_vehicle_s: float | None) -> None:
