@@ -64,6 +64,8 @@ class InProcessSitl:
         self.guard_periods = 0  # control periods advanced without a setpoint
         self.stalls = 0  # of those, the ones after waiting the whole guard for a setpoint (see _on_guard)
         self._unanswerable = False  # the period's ATTITUDE was lost on the way: no setpoint will answer it
+        # telemetry delayed (latency, jitter): a period whose ATTITUDE is still on the way cannot be answered either
+        self._delays = cfg.link_faults.delays and cfg.link_faults.direction != "to_sitl"
 
     def start(self) -> None:
         loop = self._loop = asyncio.get_running_loop()
@@ -120,10 +122,18 @@ class InProcessSitl:
         """An ATTITUDE the link faults kept from the companion: it will not answer this period with a setpoint, so
         the guard moves time on at once (it does not wait its 0.2 s for a setpoint that cannot come)."""
         self._unanswerable = True
+        self._schedule_guard_now()
+
+    def _schedule_guard_now(self) -> None:
         if self._loop is not None:
             if self._timer is not None:
                 self._timer.cancel()
             self._timer = self._loop.call_soon(self._on_guard)
+
+    def _release_delayed(self) -> None:
+        """The delayed telemetry whose time has come, handed on after each period (sitl/linkfaults.py)."""
+        if self.faults is not None and self._delays:
+            self.faults.release_due()
 
     def _on_input(self) -> None:
         """A datagram arrived: handle it; each setpoint among what arrived buys one control period."""
@@ -132,11 +142,19 @@ class InProcessSitl:
         try:
             self.server.poll(0.0)
             paid = False
-            while self.server.pay_setpoint():
-                paid = True
+            mark = 0  # ATTITUDEs handed to the companion before the last period paid
+            while True:
+                before = self.faults.attitudes_delivered if self.faults is not None else 0
+                if not self.server.pay_setpoint():
+                    break
+                paid, mark = True, before
+                self._release_delayed()
         except Exception as exc:  # the simulation's failure ends the rehearsal with its reason
             self._fail(exc)
             return
+        if paid and self._delays and self.faults is not None and self.faults.attitudes_delivered == mark:
+            self._unanswerable = True  # the last period paid handed the companion no ATTITUDE (a delay): move on
+            self._schedule_guard_now()
         if paid:
             assert self._loop is not None
             self._last_setpoint = self._loop.time()
@@ -154,14 +172,20 @@ class InProcessSitl:
             stalled = stalled and loop.time() - self._last_setpoint < LOCKSTEP_IDLE_S
             self.stalls += stalled
             self._unanswerable = False
+            mark = self.faults.attitudes_delivered if self.faults is not None else 0
             try:
                 self.server.advance(clock.control_period_s)
                 self.guard_periods += 1
+                self._release_delayed()
             except Exception as exc:
                 self._fail(exc)
                 return
             now = loop.time()
-            if self._in_outage():
+            flying = now - self._last_setpoint < LOCKSTEP_IDLE_S
+            if self._delays and flying and self.faults is not None and self.faults.attitudes_delivered == mark:
+                self._unanswerable = True  # this period too handed the companion no ATTITUDE: on at once
+                self._guard_deadline = now
+            elif self._in_outage():
                 self._guard_deadline = now + clock.control_period_s
             elif now - self._last_setpoint >= LOCKSTEP_IDLE_S:
                 self._guard_deadline = max(self._guard_deadline + clock.control_period_s / clock.speedup, now)

@@ -1,5 +1,5 @@
 """Link faults between the SITL and the companion: lost, duplicated, reordered and corrupted datagrams, garbage
-and mutated frames, and outages (issue 15's fault injection, the link's part).
+and mutated frames, telemetry latency, jitter and spikes, and outages (issue 15's fault injection, the link's part).
 
 `FaultyTransport` wraps the SITL's end of the in-memory transport (`uam rehearse --in-process`, `uam campaign`), so
 each fault hits real MAVLink bytes on their way, in both directions (telemetry to the companion, setpoints and
@@ -13,6 +13,10 @@ What each fault does to a flight, each shown by a test in tests/test_link_faults
   keeps holding (a mutated frame that happens to pass the CRC is a forged frame: the link-trust rules of issue 10
   answer it, signing above all).
 - loss and corruption both ways (5 % and 1 %): the companion keeps holding.
+- telemetry latency (30 ms with 20 ms of jitter throughout, 0.1 s more for 1 s of the hold): the companion keeps
+  holding. A 0.3 s spike is not held (1.2 N of force error, no abort): the link has no time reference (TIMESYNC
+  would give one), so the companion cannot tell a late sample from a current one. Latency applies to the telemetry
+  only; setpoints toward the SITL are not delayed.
 - an outage (nothing in either direction for `outage_s` from `outage_start_s` of simulation time): the autopilot
   flies the last setpoint for its GUID_TIMEOUT, then levels and holds altitude; the companion aborts when the link
   is back (the stream was stale for the outage's length): back off, return, land, the log complete.
@@ -20,12 +24,14 @@ Lockstep (sitl/inprocess.py) is told what the faults kept from each side: a SET_
 the SITL is paid a control period all the same, an ATTITUDE lost on the way to the companion moves time on at once
 (no 0.2 s guard waited for an answer that cannot come), and during an outage the clock runs at real time. A garbage
 datagram toward the SITL, which parses its link as one byte stream as ArduPilot does, may still swallow the next
-setpoint (a stall of the guard). Latency and jitter are not implemented.
+setpoint (a stall of the guard). A period whose ATTITUDE is still on its way (latency) moves time on at once too.
 """
 
 from __future__ import annotations
 
+import collections
 import dataclasses
+import math
 import random
 from collections.abc import Callable
 
@@ -37,7 +43,7 @@ DIRECTIONS = ("both", "to_companion", "to_sitl")
 
 @dataclasses.dataclass(frozen=True, slots=True)
 class LinkFaultParams:
-    """Per-datagram fault probabilities (each direction draws its own) and one optional outage."""
+    """Per-datagram fault probabilities (each direction draws its own), telemetry delays and one optional outage."""
 
     loss: float = param(0.0, unit="-", min=0.0, max=0.5, doc="share of datagrams lost")
     duplicate: float = param(0.0, unit="-", min=0.0, max=0.5, doc="share of datagrams delivered twice")
@@ -50,9 +56,20 @@ class LinkFaultParams:
     direction: str = "both"  # both | to_companion (telemetry) | to_sitl (setpoints, commands)
     outage_start_s: float | None = None  # simulation time of the outage's start (None: no outage)
     outage_s: float = param(0.0, unit="s", min=0.0, max=600.0, doc="how long nothing gets through")
+    # to the companion only: each datagram delayed latency_s plus a random share of jitter_s (simulation time; the
+    # order kept, as a serial radio keeps it), from latency_start_s (None: the start) for latency_window_s (None: to
+    # the end): a steady latency, or a spike
+    latency_s: float = param(0.0, unit="s", min=0.0, max=2.0, doc="telemetry delay")
+    jitter_s: float = param(0.0, unit="s", min=0.0, max=1.0, doc="telemetry delay's random part, up to this")
+    latency_start_s: float | None = None
+    latency_window_s: float | None = None
 
     def __post_init__(self) -> None:
         validate(self)
+        for name in ("latency_start_s", "latency_window_s"):
+            v = getattr(self, name)
+            if v is not None and (isinstance(v, bool) or not isinstance(v, int | float) or not v >= 0.0):
+                raise ValueError(f"LinkFaultParams.{name} = {v!r}: a time >= 0 s, or null")
         if self.direction not in DIRECTIONS:
             raise ValueError(f"LinkFaultParams.direction = {self.direction!r}; allowed: {', '.join(DIRECTIONS)}")
         start = self.outage_start_s
@@ -62,8 +79,17 @@ class LinkFaultParams:
     @property
     def active(self) -> bool:
         return any((self.loss, self.duplicate, self.reorder, self.corrupt, self.garbage, self.mutate)) or (
-            self.outage_start_s is not None and self.outage_s > 0.0
+            (self.outage_start_s is not None and self.outage_s > 0.0) or self.delays
         )
+
+    @property
+    def delays(self) -> bool:
+        return self.latency_s > 0.0 or self.jitter_s > 0.0
+
+    def in_latency(self, t_s: float) -> bool:
+        start = 0.0 if self.latency_start_s is None else self.latency_start_s
+        end = math.inf if self.latency_window_s is None else start + self.latency_window_s
+        return self.delays and start <= t_s < end
 
     def in_outage(self, t_s: float) -> bool:
         start = self.outage_start_s
@@ -80,6 +106,7 @@ class FaultCounts:
     garbage: int = 0
     mutated: int = 0
     outage: int = 0
+    delayed: int = 0
 
 
 SET_ATTITUDE_TARGET_ID, ATTITUDE_ID = 82, 30
@@ -166,7 +193,7 @@ class FaultyTransport:
     the simulation time (s) the outage is timed on; `seed` draws every fault."""
 
     def __init__(self, inner: Transport, params: LinkFaultParams, seed: int, clock: Callable[[], float]) -> None:
-        self.inner, self.params = inner, params
+        self.inner, self.params, self.clock = inner, params, clock
         rng = random.Random(f"uam-link-faults-{seed}")
         none = LinkFaultParams()
         d = params.direction
@@ -176,6 +203,10 @@ class FaultyTransport:
         # lockstep's two hooks (sitl/inprocess.py): SET_ATTITUDE_TARGETs kept from the SITL (a period is paid for
         # each all the same), ATTITUDEs kept from the companion (it cannot answer what it never got: time moves on)
         self.setpoints_lost = self.attitudes_lost = 0
+        self.attitudes_delivered = 0  # ATTITUDEs handed on to the companion (lockstep: was a period answerable?)
+        self._delayed: collections.deque[tuple[float, bytes]] = collections.deque()  # (due time, datagram)
+        self._last_due = -math.inf
+        self._jitter_rng = random.Random(rng.random())
         self.on_setpoints_lost: Callable[[int], None] | None = None
         self.on_attitude_lost: Callable[[], None] | None = None
         self.up.on_lost = self._up_lost
@@ -204,12 +235,31 @@ class FaultyTransport:
 
         self.inner.start(faulty)
 
+    def _to_companion(self, d: bytes) -> bool:
+        self.attitudes_delivered += count_messages(d, ATTITUDE_ID)
+        return self.inner.send(d)
+
+    def release_due(self) -> bool:
+        """Hand on the delayed datagrams whose time has come (in order); False if a send failed."""
+        ok, q, now = True, self._delayed, self.clock()
+        while q and q[0][0] <= now:
+            ok = self._to_companion(q.popleft()[1]) and ok
+        return ok
+
     def send(self, data: bytes) -> bool:
-        ok = True
+        ok = self.release_due()
+        p, now = self.params, self.clock()
+        delay = p.in_latency(now) if p.direction != "to_sitl" else False
 
         def deliver(d: bytes) -> None:
             nonlocal ok
-            ok = self.inner.send(d) and ok
+            if delay or self._delayed:  # behind what is still on the way, whatever the delay now: the order kept
+                extra = p.latency_s + self._jitter_rng.random() * p.jitter_s if delay else 0.0
+                self._last_due = max(now + extra, self._last_due)
+                self.down.counts.delayed += delay
+                self._delayed.append((self._last_due, d))
+            else:
+                ok = self._to_companion(d) and ok
 
         self.down.emit(data, deliver)
         return ok

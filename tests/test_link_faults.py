@@ -113,18 +113,19 @@ def test_the_faults_tell_lockstep_what_they_kept_from_each_side() -> None:
     assert told == [2, -1] and ft.setpoints_lost == 2 and ft.attitudes_lost == 1 and inner.sent == []
 
 
-def test_telemetry_back_after_a_gap_is_as_old_as_the_gap() -> None:
-    """In lockstep nothing ages while nothing arrives: the first sample after an outage carries the gap it closed,
-    so the supervisor sees the stream was stale for that long."""
+def test_telemetry_back_after_a_gap_says_how_long_it_was_gone() -> None:
+    """In lockstep nothing ages while nothing arrives: the first sample after an outage carries the gap it closed
+    (the supervisor takes it as the stream's age: stale for that long), while its own age is that of a current one."""
     tel = Telemetry()
     for k in range(3):
         tel.update(attitude_frame(1000 + 10 * k, 0.1))
-    assert tel.age_s(ATTITUDE, 0.0).vehicle_s == pytest.approx(0.01)  # a sample closes its period's gap
+    assert tel.age_s(ATTITUDE, 0.0).gap_s == pytest.approx(0.01)  # a sample closes its period's gap
     tel.update(attitude_frame(3020, 0.1))  # 2 s later: waits for the next to confirm it (CLOCK_JUMP_S)
     tel.update(attitude_frame(3030, 0.1))
-    assert tel.age_s(ATTITUDE, 0.0).vehicle_s == pytest.approx(2.01)
+    age = tel.age_s(ATTITUDE, 0.0)
+    assert age.gap_s == pytest.approx(2.01) and age.vehicle_s == pytest.approx(0.0)
     tel.update(attitude_frame(3040, 0.1))
-    assert tel.age_s(ATTITUDE, 0.0).vehicle_s == pytest.approx(0.01)
+    assert tel.age_s(ATTITUDE, 0.0).gap_s == pytest.approx(0.01)
 
 
 @pytest.mark.parametrize(
@@ -273,3 +274,51 @@ def test_a_link_outage_in_the_hold_ends_in_the_abort_sequence_when_the_link_is_b
     phases = [p["phase"] for p in s["phase_log"]]
     assert phases[phases.index("hold") + 1] == "abort" and phases[-3:] == ["return", "land", "done"], phases
     assert s["crash"] is None and s["log_truncated"] is False and code == 1
+
+
+def test_telemetry_delays_keep_the_order_and_release_each_datagram_when_due() -> None:
+    now = [0.0]
+    inner = Recorder()
+    p = LinkFaultParams(latency_s=0.03, jitter_s=0.02, latency_start_s=1.0, latency_window_s=1.0)
+    ft = FaultyTransport(inner, p, 5, lambda: now[0])
+    ft.start(lambda d, _src: None)
+    sent = frames(300)
+    for k, f in enumerate(sent):
+        now[0] = 0.9 + 0.005 * k
+        ft.send(f)
+    now[0] = 10.0
+    ft.release_due()
+    assert inner.sent == sent  # every datagram, in order
+    assert ft.down.counts.delayed == 200  # those sent in the window (1.0 <= t < 2.0)
+    assert ft.attitudes_delivered == 300  # frames() are ATTITUDE-shaped (msgid 30)
+    # held until due: at 1.02 s nothing sent since 1.0 s is out (30 ms at least)
+    inner2 = Recorder()
+    ft2 = FaultyTransport(inner2, LinkFaultParams(latency_s=0.03), 5, lambda: now[0])
+    now[0] = 1.0
+    ft2.send(sent[0])
+    now[0] = 1.02
+    ft2.release_due()
+    assert inner2.sent == []
+    now[0] = 1.03
+    ft2.release_due()
+    assert inner2.sent == [sent[0]]
+
+
+def test_telemetry_latency_and_a_latency_spike_are_held_through(tmp_path: Path, rehearse_helpers: Any) -> None:
+    """Every datagram to the companion 30-50 ms late (30 ms and up to 20 ms of jitter, the order kept), and 0.1 s
+    more for 1 s of the hold: the companion keeps holding (written outcome; seen 0.20 N at most). In lockstep a
+    period whose ATTITUDE is still on the way cannot be answered, so time moves on rather than wait the guard. (A
+    0.3 s spike in the hold is not held: 1.2 N of force error, no abort; the companion cannot see latency on the
+    link, which has no time reference: open, issue 15's notes.)"""
+    h = rehearse_helpers
+    faults = "{link_faults: {latency_s: 0.03, jitter_s: 0.02}}"
+    code, s = h.rehearse(tmp_path / "steady", "--in-process", "--sitl-extra", faults)
+    # the jitter hands the companion 0 or 2 ATTITUDEs in some periods, and it answers one a period: ~75 % of the
+    # clean flight's hold samples (372 seen), a lockstep artifact (on the vehicle the loop runs on every sample)
+    h.assert_flight_met_limits(code, s, min_hold_samples=300)
+    assert _stalls(tmp_path / "steady" / "run") <= 40
+    spike = "{link_faults: {latency_s: 0.1, latency_start_s: 35.3, latency_window_s: 1.0}}"
+    code, s = h.rehearse(tmp_path / "spike", "--in-process", "--sitl-extra", spike)
+    h.assert_flight_met_limits(code, s)
+    line = next(x for x in (tmp_path / "spike" / "run" / "sitl.log").read_text().splitlines() if "link faults:" in x)
+    assert "delayed 10" in line, line  # the second's datagrams, 100 Hz

@@ -145,7 +145,7 @@ class CycleResult:
 def _age(age: Any, which: str) -> float:
     if age is None:
         return math.inf
-    v = age.wall_s if which == "wall" else age.vehicle_s
+    v = age.wall_s if which == "wall" else age.gap_s if which == "gap" else age.vehicle_s
     return math.inf if v is None else float(v)
 
 
@@ -602,9 +602,12 @@ class ControlCycle:
                 load_cell_force_n=load_cell,
                 tilt_rad=tilt,
                 position_error_m=pos_err,
-                attitude_age_vehicle_s=_age(att_age, "vehicle"),
+                # the gap a sample closed counts as its age for the supervisor: a stream back after an outage was
+                # stale for that long, seen or not (in a lockstep simulation nothing ages while nothing arrives);
+                # the sample itself is current, so the mission may fly on it (`stale` above)
+                attitude_age_vehicle_s=max(_age(att_age, "vehicle"), _age(att_age, "gap")),
                 attitude_age_wall_s=_age(att_age, "wall"),
-                position_age_vehicle_s=_age(pos_age, "vehicle"),
+                position_age_vehicle_s=max(_age(pos_age, "vehicle"), _age(pos_age, "gap")),
                 position_age_wall_s=_age(pos_age, "wall"),
                 non_finite=non_finite,
                 operator_abort=snap.operator_abort,

@@ -141,8 +141,8 @@ class Stamped(Generic[T]):
 @dataclasses.dataclass(frozen=True, slots=True)
 class Age:
     wall_s: float  # now - receive time
-    vehicle_s: float | None  # newest vehicle time - sample stamp, or the gap the sample closed if longer; None when
-    # either is unknown
+    vehicle_s: float | None  # newest vehicle time - sample stamp; None when either is unknown
+    gap_s: float = 0.0  # the vehicle time between the sample and its predecessor (the outage it closed)
 
 
 @dataclasses.dataclass(frozen=True, slots=True)
@@ -278,10 +278,8 @@ class Telemetry:
             return None
         vehicle = None
         if sample.t_vehicle_s is not None and self.vehicle_time_s is not None:
-            # the gap the sample closed counts: a stream back after an outage was stale for that long, seen or not
-            # (in a lockstep simulation nothing ages while nothing arrives)
-            vehicle = max(self.vehicle_time_s - sample.t_vehicle_s, sample.gap_s, 0.0)
-        return Age(now_mono_s - sample.t_mono_s, vehicle)
+            vehicle = max(self.vehicle_time_s - sample.t_vehicle_s, 0.0)
+        return Age(now_mono_s - sample.t_mono_s, vehicle, sample.gap_s)
 
     def frozen_s(self, kind: str) -> float:
         """How long (vehicle time, s) the samples of `kind` have carried the held sample's values bit for bit: 0
