@@ -81,11 +81,14 @@ def stop_process(proc: subprocess.Popen[Any], timeout_s: float = 10.0) -> None:
 
 
 def read_log(proc: subprocess.Popen[str]) -> str:
-    """What a process started by `sitl_process` printed so far."""
-    log = proc.log  # type: ignore[attr-defined]
-    log.flush()
-    log.seek(0)
-    return str(log.read())
+    """What a process started by `sitl_process` printed so far, read with pread (a seek would move the offset the
+    child writes at: a line it wrote meanwhile would land over the start)."""
+    fd = proc.log.fileno()  # type: ignore[attr-defined]
+    chunks, offset = [], 0
+    while chunk := os.pread(fd, 1 << 16, offset):
+        chunks.append(chunk)
+        offset += len(chunk)
+    return b"".join(chunks).decode(errors="replace")
 
 
 class Client:

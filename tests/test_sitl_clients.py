@@ -21,7 +21,6 @@ import re
 import signal
 import subprocess
 import sys
-import tempfile
 import time
 from collections.abc import AsyncGenerator, Callable, Iterator
 from pathlib import Path
@@ -202,7 +201,11 @@ class MavProxy:
     """`mavproxy.py` as a headless subprocess: commands go to its stdin, its output to a file we poll."""
 
     def __init__(self, master: str, home: Path) -> None:
-        self._out = tempfile.TemporaryFile(mode="w+")
+        # the child writes in append mode and the test reads through its own handle: a shared file offset (one
+        # TemporaryFile for both, seek(0) to read) let a line the child wrote while the test read land at offset 0,
+        # over the start, where a search from the command's offset never found it (seen: "ARMED" lost so)
+        self._path = home / "mavproxy.out"
+        self._out = open(self._path, "a")
         # HOME, cwd and --state-basedir in a temporary directory: logs and state go there, not into the repo;
         # only the modules needed here, so the run does not depend on parameter downloads and timers
         cmd = [
@@ -218,9 +221,7 @@ class MavProxy:
         )
 
     def output(self) -> str:
-        self._out.flush()
-        self._out.seek(0)
-        return self._out.read()
+        return self._path.read_text(errors="replace")
 
     def wait_for(self, text: str, timeout_s: float, after: int = 0) -> int:
         """Wall-time bounded wait until `text` (a regular expression) appears in the output past offset `after`;
