@@ -509,8 +509,9 @@ def summarize(log_path: Path, args: argparse.Namespace, exit_code: int | None) -
         "overruns": overruns,
         "compute_p50_ms": None if not compute else round(1e3 * percentile(compute, 50), 3),
         "compute_p99_ms": None if not compute else round(1e3 * percentile(compute, 99), 3),
-        "latency_p50_ms": None if not latency else round(1e3 * percentile(latency, 50), 3),
-        "latency_p99_ms": None if not latency else round(1e3 * percentile(latency, 99), 3),
+        # in-process the loop's clock is the simulation's, which waits for the companion: no latency to measure
+        "latency_p50_ms": None if not latency or args.in_process else round(1e3 * percentile(latency, 50), 3),
+        "latency_p99_ms": None if not latency or args.in_process else round(1e3 * percentile(latency, 99), 3),
         "flight_time_s": round(span, 2),
         "exit_code": exit_code,
     }
@@ -640,7 +641,7 @@ def _fly_in_process(
     with _log_to(out / "sitl.log", "sitl"), _log_to(out / "companion.log", "companion"):
         sitl = InProcessSitl(sitl_cfg, pair.b)
         try:
-            return asyncio.run(_in_process_flight(args, config, text, out, log_path, sitl, pair.a, watch))
+            return sitl.run(_in_process_flight(args, config, text, out, log_path, sitl, pair.a, watch))
         finally:
             sitl.close()
 
@@ -659,17 +660,16 @@ async def _in_process_flight(
     from companion.fly import EXIT_START
     from companion.servo import BackendUnavailableError
 
-    loop = asyncio.get_running_loop()
     app = CompanionApp(config, text, str(out / "companion.yaml"), log_path, transport=transport)
     sitl.start()
     failed = sitl.failed
     assert failed is not None  # made by start()
     flight = asyncio.ensure_future(app.run())
-    deadline = loop.time() + args.timeout_s
+    deadline = time.monotonic() + args.timeout_s  # wall time: the loop's clock is the simulation's
     seen = 0
     try:
         while True:
-            ended = flight.done() or failed.done() or loop.time() >= deadline
+            ended = flight.done() or failed.done() or time.monotonic() >= deadline
             if watch is not None:
                 lines, seen = _new_lines(out / "companion.log", seen)
                 watch(lines)

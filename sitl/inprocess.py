@@ -1,23 +1,35 @@
-"""The SITL driven from an asyncio event loop, in the companion's process (`uam rehearse --in-process`).
+"""The SITL driven from the companion's own asyncio event loop, in its process (`uam rehearse --in-process`), on a
+simulated clock: time moves only when the companion has nothing left to do.
 
-The companion is asyncio, the SITL's own loop (`SitlServer.run`) is synchronous and waits in select(). In lockstep
-the simulation advances only when a setpoint arrives (or when the guard timer fires), so it needs no loop of its own:
-each datagram the companion sends on the in-memory pair wakes `InProcessSitl`, which handles what arrived
-(`SitlServer.poll`) and pays each pending setpoint with one control period (`SitlServer.pay_setpoint`); the frames
-that period emitted reach the companion through the pair (`loop.call_soon`), so the companion's receive path runs as
-it does for a socket. The guard is an asyncio timer with `SitlServer.run`'s rule: `lockstep_guard_s` of wall time
-without a setpoint advances one period, and after `LOCKSTEP_IDLE_S` without one the clock runs paced at `speedup`.
+`InProcessSitl.run(main)` runs `main` on a `LockstepLoop`: an asyncio event loop whose `time()` is the simulation's
+clock. The companion and the SITL share it. Each datagram the companion sends on the in-memory pair wakes
+`InProcessSitl`, which handles what arrived (`SitlServer.poll`); whenever the loop would wait (no callback ready, no
+socket or thread with news), the SITL advances one control period instead, and the frames that period emitted reach
+the companion through the pair (`loop.call_soon`), so its receive path runs as it does for a socket. So every
+`asyncio.sleep`, timeout and timer of the companion runs on simulation time, and a flight depends only on its
+configs and seed: the same run twice is the same run, to the bit, whatever the host's load (over UDP, `uam sitl`'s
+lockstep guard is wall time). Lost, delayed or withheld datagrams, in either direction, need nothing special: the
+companion waits, so time moves on.
+
+While nobody flies the vehicle (disarmed, and no setpoint for `LOCKSTEP_IDLE_S` of simulation time) the clock is
+paced at `clock.speedup` times wall time, as `SitlServer.run` paces it, so a companion waiting on a thread (the
+log's close) or done is not raced past. Paced clocks are refused (lockstep only), and `clock.duration_s` does not
+apply: the flight ends when the companion is done.
 
 Not a thread: with the GIL's 5 ms switch interval a SITL thread and the companion would hand the interpreter to each
-other in 5 ms slices, and lockstep would stall on every setpoint. Paced clocks are refused (lockstep only), and
-`clock.duration_s` does not apply: the flight ends when the companion is done.
+other in 5 ms slices, and lockstep would stall on every setpoint.
 """
 
 from __future__ import annotations
 
 import asyncio
 import logging
+import math
+import selectors
+import time
+from collections.abc import Callable, Coroutine
 from pathlib import Path
+from typing import Any, TypeVar
 
 from companion.mavlink.signing import SigningKey, load_signing_key
 from companion.mavlink.transport import Transport
@@ -29,11 +41,57 @@ from sitl.server import LOCKSTEP_IDLE_S, SitlServer
 
 log = logging.getLogger(__name__)
 
+T = TypeVar("T")
+
+
+class _LockstepSelector(selectors.DefaultSelector):
+    """The loop's selector: the operating system is asked what is ready without waiting; when the loop would wait
+    (nothing ready, the next timer in the future or none), `idle` moves the simulation instead. With no `idle` (the
+    SITL not started, failed or closed) the wait is real, and `on_real_wait` is told how long it was."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.idle: Callable[[Callable[[float], list[Any]]], list[Any]] | None = None
+        self.on_real_wait: Callable[[float], None] = lambda _s: None
+
+    def select(self, timeout: float | None = None) -> list[Any]:
+        events = super().select(0)
+        if events or (timeout is not None and timeout <= 0.0):
+            return events
+        if self.idle is not None:
+            return self.idle(lambda wait_s: super(_LockstepSelector, self).select(wait_s))
+        t0 = time.monotonic()
+        events = super().select(timeout)
+        self.on_real_wait(time.monotonic() - t0)
+        return events
+
+
+LOOP_EPOCH_S = 1000.0  # the loop's time at simulation time 0
+
+
+class LockstepLoop(asyncio.SelectorEventLoop):
+    """An event loop whose clock is the simulation's (`sim_clock`, seconds) plus `LOOP_EPOCH_S`, the same on every
+    run: a timer's rounding, and so the period it fires in, must not depend on when the run started. A wait with
+    nothing to simulate (no SITL attached) adds its real length."""
+
+    def __init__(self, sim_clock: Callable[[], float]) -> None:
+        self._sim_clock = sim_clock
+        self._base_s = LOOP_EPOCH_S
+        self.lockstep_selector = _LockstepSelector()
+        self.lockstep_selector.on_real_wait = self._real_wait
+        super().__init__(self.lockstep_selector)
+
+    def time(self) -> float:
+        return self._base_s + self._sim_clock()
+
+    def _real_wait(self, waited_s: float) -> None:
+        self._base_s += waited_s
+
 
 class InProcessSitl:
     """The SITL a config describes, behind one link carried by `transport` (its config's endpoints are not
-    opened). `start()` in a running event loop, `close()` at the end; `failed` is done (with the reason) if the
-    simulation raised."""
+    opened). `run(main)` runs a coroutine with it on a `LockstepLoop`; `start()` within it, `close()` at the end;
+    `failed` is done (with the reason) if the simulation raised."""
 
     def __init__(self, cfg: SitlConfig, transport: Transport) -> None:
         if not cfg.clock.lockstep:
@@ -51,28 +109,30 @@ class InProcessSitl:
         self.server = SitlServer(
             world, flavour, (MEMORY_SPEC,), cfg.clock, key, cfg.signing.require, {0: transport}, cfg.faults
         )
+        # on the simulation's clock a wall-time budget would leave a setpoint unread past a period as the host's
+        # load has it: everything that arrived is read before time moves
+        self.server.receive_budget_s = math.inf
         self.server.links[0].conn.on_input = self._on_input
-        if self.faults is not None:
-            self.faults.on_setpoints_lost = self._on_setpoints_lost
-            self.faults.on_attitude_lost = self._on_attitude_lost
-        self._loop: asyncio.AbstractEventLoop | None = None
-        self._timer: asyncio.TimerHandle | None = None
-        self._guard_deadline = 0.0
-        self._last_setpoint = 0.0
+        self._loop: LockstepLoop | None = None
         self._wall0 = 0.0
+        self._last_setpoint_sim_s = 0.0
         self.failed: asyncio.Future[str] | None = None
-        self.guard_periods = 0  # control periods advanced without a setpoint
-        self.stalls = 0  # of those, the ones after waiting the whole guard for a setpoint (see _on_guard)
-        self._unanswerable = False  # the period's ATTITUDE was lost on the way: no setpoint will answer it
-        # telemetry delayed (latency, jitter): a period whose ATTITUDE is still on the way cannot be answered either
-        self._delays = cfg.link_faults.delays and cfg.link_faults.direction != "to_sitl"
+        self.idle_periods = 0  # control periods advanced while the companion waited
+        self.paced_periods = 0  # of those, the ones paced at the speedup (nobody flying)
+
+    def run(self, main: Coroutine[Any, Any, T]) -> T:
+        """`main` to its end on a `LockstepLoop` on this SITL's clock (asyncio.run's lifecycle otherwise)."""
+        with asyncio.Runner(loop_factory=lambda: LockstepLoop(lambda: self.server.sim_time_s)) as runner:
+            return runner.run(main)
 
     def start(self) -> None:
-        loop = self._loop = asyncio.get_running_loop()
+        loop = asyncio.get_running_loop()
+        if not isinstance(loop, LockstepLoop):
+            raise RuntimeError("the in-process SITL runs on its own event loop: InProcessSitl.run(main)")
+        self._loop = loop
         self.failed = loop.create_future()
-        self._wall0 = self._last_setpoint = loop.time()
-        self._guard_deadline = self._wall0 + self.cfg.clock.lockstep_guard_s
-        self._timer = loop.call_at(self._guard_deadline, self._on_guard)
+        self._wall0 = time.monotonic()
+        loop.lockstep_selector.idle = self._on_idle
         log.info(
             "uam sitl (in-process): %s flavour, vehicle %s, lockstep, seed %d, over %s",
             self.cfg.flavor,
@@ -82,20 +142,17 @@ class InProcessSitl:
         )
 
     def close(self) -> None:
-        if self._timer is not None:
-            self._timer.cancel()
-            self._timer = None
+        self._detach()
         server = self.server
         if self._loop is not None:
-            wall_s = self._loop.time() - self._wall0
             log.info(
-                "stopped at sim time %.3f s after %.3f s wall (%.3f s of it stepping; %d periods on the guard, %d of "
-                "them stalls)",
+                "stopped at sim time %.3f s after %.3f s wall (%.3f s of it stepping; %d periods while the companion "
+                "waited, %d of them paced)",
                 server.sim_time_s,
-                wall_s,
+                time.monotonic() - self._wall0,
                 server.step_wall_s,
-                self.guard_periods,
-                self.stalls,
+                self.idle_periods,
+                self.paced_periods,
             )
             for ep in server.links:
                 st = ep.stats
@@ -104,97 +161,47 @@ class InProcessSitl:
                 log.info("link faults: %s", self.faults.summary())
         server.close()
 
+    def _detach(self) -> None:
+        if self._loop is not None:
+            self._loop.lockstep_selector.idle = None
+
     def _fail(self, exc: BaseException) -> None:
         log.exception("the in-process SITL failed")
-        if self._timer is not None:
-            self._timer.cancel()
-            self._timer = None
+        self._detach()
         if self.failed is not None and not self.failed.done():
             self.failed.set_result(f"{type(exc).__name__}: {exc}")
 
-    def _on_setpoints_lost(self, n: int) -> None:
-        """Setpoints the link faults kept from the SITL: lockstep still pays a period for each (the companion sent
-        it; time must not stall for the guard on every lost one), then handles what arrived."""
-        self.server.add_setpoints_paid_unseen(n)
-        self._on_input()
-
-    def _on_attitude_lost(self) -> None:
-        """An ATTITUDE the link faults kept from the companion: it will not answer this period with a setpoint, so
-        the guard moves time on at once (it does not wait its 0.2 s for a setpoint that cannot come)."""
-        self._unanswerable = True
-        self._schedule_guard_now()
-
-    def _schedule_guard_now(self) -> None:
-        if self._loop is not None:
-            if self._timer is not None:
-                self._timer.cancel()
-            self._timer = self._loop.call_soon(self._on_guard)
-
-    def _release_delayed(self) -> None:
-        """The delayed telemetry whose time has come, handed on after each period (sitl/linkfaults.py)."""
-        if self.faults is not None and self._delays:
-            self.faults.release_due()
-
     def _on_input(self) -> None:
-        """A datagram arrived: handle it; each setpoint among what arrived buys one control period."""
+        """A datagram arrived: handle it (the setpoints among it are the flight controller's; time moves when the
+        companion waits, not per setpoint)."""
         if self.failed is None or self.failed.done():
             return
         try:
             self.server.poll(0.0)
-            paid = False
-            mark = 0  # ATTITUDEs handed to the companion before the last period paid
-            while True:
-                before = self.faults.attitudes_delivered if self.faults is not None else 0
-                if not self.server.pay_setpoint():
-                    break
-                paid, mark = True, before
-                self._release_delayed()
+            while any(ep.backlog for ep in self.server.links):  # more than a poll's worth arrived
+                self.server.poll(0.0)
         except Exception as exc:  # the simulation's failure ends the rehearsal with its reason
             self._fail(exc)
             return
-        if paid and self._delays and self.faults is not None and self.faults.attitudes_delivered == mark:
-            self._unanswerable = True  # the last period paid handed the companion no ATTITUDE (a delay): move on
-            self._schedule_guard_now()
-        if paid:
-            assert self._loop is not None
-            self._last_setpoint = self._loop.time()
-            period = self.cfg.clock.control_period_s if self._in_outage() else self.cfg.clock.lockstep_guard_s
-            self._guard_deadline = self._last_setpoint if self._unanswerable else self._last_setpoint + period
+        if self.server.take_setpoints():
+            self._last_setpoint_sim_s = self.server.sim_time_s
 
-    def _on_guard(self) -> None:
-        """SitlServer.run's lockstep guard: time moves without setpoints (paced once nobody is flying it)."""
-        loop, clock = self._loop, self.cfg.clock
-        assert loop is not None
-        if loop.time() >= self._guard_deadline or self._unanswerable:
-            # a stall: the whole guard waited out for a setpoint within a second of the last one (at the start, at
-            # the hand-over to land, or a setpoint lost that nothing paid for)
-            stalled = not self._unanswerable and not self._in_outage()
-            stalled = stalled and loop.time() - self._last_setpoint < LOCKSTEP_IDLE_S
-            self.stalls += stalled
-            self._unanswerable = False
-            mark = self.faults.attitudes_delivered if self.faults is not None else 0
-            try:
-                self.server.advance(clock.control_period_s)
-                self.guard_periods += 1
-                self._release_delayed()
-            except Exception as exc:
-                self._fail(exc)
-                return
-            now = loop.time()
-            flying = now - self._last_setpoint < LOCKSTEP_IDLE_S
-            if self._delays and flying and self.faults is not None and self.faults.attitudes_delivered == mark:
-                self._unanswerable = True  # this period too handed the companion no ATTITUDE: on at once
-                self._guard_deadline = now
-            elif self._in_outage():
-                self._guard_deadline = now + clock.control_period_s
-            elif now - self._last_setpoint >= LOCKSTEP_IDLE_S:
-                self._guard_deadline = max(self._guard_deadline + clock.control_period_s / clock.speedup, now)
-            else:
-                self._guard_deadline = now + clock.lockstep_guard_s
-        self._timer = loop.call_at(self._guard_deadline, self._on_guard)
-
-    def _in_outage(self) -> bool:
-        """A link outage (the link faults') is on: nothing the companion sends arrives and it hears nothing, so its
-        setpoints cannot move time; the clock then runs at real time (a period per period), as the outage would
-        pass for a vehicle in the air."""
-        return self.faults is not None and self.faults.params.in_outage(self.server.sim_time_s)
+    def _on_idle(self, wait: Callable[[float], list[Any]]) -> list[Any]:
+        """The loop would wait: one control period of simulation. Paced (a real `wait` first, whose events are
+        handled before time moves) while nobody flies the vehicle."""
+        clock, server = self.cfg.clock, self.server
+        flying = server.flavour.armed or server.sim_time_s - self._last_setpoint_sim_s < LOCKSTEP_IDLE_S
+        if not flying:
+            events = wait(clock.control_period_s / clock.speedup)
+            if events:
+                return events
+            self.paced_periods += 1
+        try:
+            server.advance(clock.control_period_s)
+            if self.faults is not None:
+                self.faults.release_due()
+        except Exception as exc:
+            self._fail(exc)
+            return []
+        self.idle_periods += 1
+        return []

@@ -20,11 +20,9 @@ What each fault does to a flight, each shown by a test in tests/test_link_faults
 - an outage (nothing in either direction for `outage_s` from `outage_start_s` of simulation time): the autopilot
   flies the last setpoint for its GUID_TIMEOUT, then levels and holds altitude; the companion aborts when the link
   is back (the stream was stale for the outage's length): back off, return, land, the log complete.
-Lockstep (sitl/inprocess.py) is told what the faults kept from each side: a SET_ATTITUDE_TARGET lost on the way to
-the SITL is paid a control period all the same, an ATTITUDE lost on the way to the companion moves time on at once
-(no 0.2 s guard waited for an answer that cannot come), and during an outage the clock runs at real time. A garbage
-datagram toward the SITL, which parses its link as one byte stream as ArduPilot does, may still swallow the next
-setpoint (a stall of the guard). A period whose ATTITUDE is still on its way (latency) moves time on at once too.
+In lockstep (sitl/inprocess.py) time moves whenever the companion waits, so a setpoint lost on the way to the SITL,
+an ATTITUDE lost or still on its way to the companion, and an outage all let the simulation run on as the vehicle
+would, with no special case.
 """
 
 from __future__ import annotations
@@ -109,30 +107,13 @@ class FaultCounts:
     delayed: int = 0
 
 
-SET_ATTITUDE_TARGET_ID, ATTITUDE_ID = 82, 30
-
-
-def count_messages(data: bytes, msgid: int) -> int:
-    """How many MAVLink 2 frames of message `msgid` a datagram carries (walking the frames' lengths; a datagram
-    that is not whole frames counts what it holds up to where it stops being one)."""
-    n = i = 0
-    while i + 10 <= len(data) and data[i] == 0xFD:
-        length, incompat = data[i + 1], data[i + 2]
-        if data[i + 7] | data[i + 8] << 8 | data[i + 9] << 16 == msgid:
-            n += 1
-        i += 10 + length + 2 + (13 if incompat & 1 else 0)
-    return n
-
-
 class _Direction:
-    """The faults of one direction: `emit(data, deliver)` hands on what survives, in the order it arrives;
-    `on_lost(data)` is told of each datagram lost whole (the loss, the outage) or corrupted."""
+    """The faults of one direction: `emit(data, deliver)` hands on what survives, in the order it arrives."""
 
     def __init__(self, params: LinkFaultParams, rng: random.Random, clock: Callable[[], float]) -> None:
         self.p, self.rng, self.clock = params, rng, clock
         self.counts = FaultCounts()
         self._held: bytes | None = None  # a datagram held back behind the next one (reordering)
-        self.on_lost: Callable[[bytes], None] | None = None
 
     def _flip(self, data: bytes, n: int) -> bytes:
         b = bytearray(data)
@@ -140,10 +121,6 @@ class _Direction:
             i = self.rng.randrange(len(b))
             b[i] ^= 1 << self.rng.randrange(8)
         return bytes(b)
-
-    def _lost(self, data: bytes) -> None:
-        if self.on_lost is not None:
-            self.on_lost(data)
 
     def _extra(self, rate: float) -> int:
         """How many injections `rate` (a mean per datagram, up to 2) makes now."""
@@ -154,10 +131,7 @@ class _Direction:
         p, rng, c = self.p, self.rng, self.counts
         if p.in_outage(self.clock()):
             c.outage += 1
-            held, self._held = self._held, None
-            self._lost(data)
-            if held is not None:
-                self._lost(held)
+            self._held = None
             return
         for _ in range(self._extra(p.garbage)):
             c.garbage += 1
@@ -168,11 +142,9 @@ class _Direction:
             deliver(self._flip(data, 1) if data else data)
         if rng.random() < p.loss:
             c.lost += 1
-            self._lost(data)
             return
         if data and rng.random() < p.corrupt:
-            c.corrupted += 1
-            self._lost(data)  # a flipped bit fails the frame's CRC (or its signature)
+            c.corrupted += 1  # a flipped bit fails the frame's CRC (or its signature)
             data = self._flip(data, rng.randrange(1, 4))
         if self._held is None and rng.random() < p.reorder:
             c.reordered += 1
@@ -200,30 +172,9 @@ class FaultyTransport:
         self.down = _Direction(params if d != "to_sitl" else none, random.Random(rng.random()), clock)  # to companion
         self.up = _Direction(params if d != "to_companion" else none, random.Random(rng.random()), clock)  # to SITL
 
-        # lockstep's two hooks (sitl/inprocess.py): SET_ATTITUDE_TARGETs kept from the SITL (a period is paid for
-        # each all the same), ATTITUDEs kept from the companion (it cannot answer what it never got: time moves on)
-        self.setpoints_lost = self.attitudes_lost = 0
-        self.attitudes_delivered = 0  # ATTITUDEs handed on to the companion (lockstep: was a period answerable?)
         self._delayed: collections.deque[tuple[float, bytes]] = collections.deque()  # (due time, datagram)
         self._last_due = -math.inf
         self._jitter_rng = random.Random(rng.random())
-        self.on_setpoints_lost: Callable[[int], None] | None = None
-        self.on_attitude_lost: Callable[[], None] | None = None
-        self.up.on_lost = self._up_lost
-        self.down.on_lost = self._down_lost
-
-    def _up_lost(self, data: bytes) -> None:
-        n = count_messages(data, SET_ATTITUDE_TARGET_ID)
-        if n:
-            self.setpoints_lost += n
-            if self.on_setpoints_lost is not None:
-                self.on_setpoints_lost(n)
-
-    def _down_lost(self, data: bytes) -> None:
-        if count_messages(data, ATTITUDE_ID):
-            self.attitudes_lost += 1
-            if self.on_attitude_lost is not None:
-                self.on_attitude_lost()
 
     @property
     def name(self) -> str:
@@ -235,15 +186,11 @@ class FaultyTransport:
 
         self.inner.start(faulty)
 
-    def _to_companion(self, d: bytes) -> bool:
-        self.attitudes_delivered += count_messages(d, ATTITUDE_ID)
-        return self.inner.send(d)
-
     def release_due(self) -> bool:
         """Hand on the delayed datagrams whose time has come (in order); False if a send failed."""
         ok, q, now = True, self._delayed, self.clock()
         while q and q[0][0] <= now:
-            ok = self._to_companion(q.popleft()[1]) and ok
+            ok = self.inner.send(q.popleft()[1]) and ok
         return ok
 
     def send(self, data: bytes) -> bool:
@@ -259,7 +206,7 @@ class FaultyTransport:
                 self.down.counts.delayed += delay
                 self._delayed.append((self._last_due, d))
             else:
-                ok = self._to_companion(d) and ok
+                ok = self.inner.send(d) and ok
 
         self.down.emit(data, deliver)
         return ok

@@ -37,7 +37,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from companion.mavlink.transport import Transport
 from sitl.autopilot.flavour import Outgoing
-from sitl.endpoints import Endpoint, EndpointSpec, LinkStats
+from sitl.endpoints import RECEIVE_BUDGET_S, Endpoint, EndpointSpec, LinkStats
 from sitl.faults import Fault, FaultInjector
 
 log = logging.getLogger(__name__)
@@ -200,6 +200,7 @@ class SitlServer:
         self._logged_bad = [0] * len(self._links)
         self._last = None  # last TickOutput
         self._setpoints_pending = 0
+        self.receive_budget_s = RECEIVE_BUDGET_S  # wall time a poll may parse for (ArduPilot's receive budget)
         self.router = MavlinkRouter(flavour.system_id)
         cfg = getattr(flavour, "config", None)
         self.faults = FaultInjector(faults, world) if faults else None
@@ -329,7 +330,7 @@ class SitlServer:
         route = self.router.route if len(links) > 1 else None  # one link: nothing to forward to
         forwarded = False
         for ep in links:
-            for msg in ep.poll(MAX_MESSAGES_PER_POLL):
+            for msg in ep.poll(MAX_MESSAGES_PER_POLL, self.receive_budget_s):
                 src_sys, src_comp = msg.get_srcSystem(), msg.get_srcComponent()
                 if src_sys == sysid and src_comp in own:
                     continue  # our own traffic echoed back (a routing loop); a companion is 1/191 and is served
@@ -377,10 +378,11 @@ class SitlServer:
                     st.rejected_signing,
                 )
 
-    def add_setpoints_paid_unseen(self, n: int) -> None:
-        """Lockstep: `n` setpoints the companion sent that never arrived (a faulty link dropped them) are paid for
-        as if they had: the simulation's time follows the companion's cycles, not the link's losses."""
-        self._setpoints_pending += n
+    def take_setpoints(self) -> int:
+        """The setpoints received since the last call (sitl/inprocess.py: time moves when the companion waits, so
+        it only notes that someone is flying)."""
+        n, self._setpoints_pending = self._setpoints_pending, 0
+        return n
 
     def pay_setpoint(self) -> bool:
         """Lockstep: one received setpoint buys one control period (then what arrived meanwhile is read); False

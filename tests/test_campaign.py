@@ -265,10 +265,9 @@ def test_a_campaign_flies_writes_resumes_and_a_local_dask_cluster_flies_the_same
     on_dask = read_rows(tmp_path / "dask")[0]
     for k in ("run_id", "seed", "slope_deg", "flavor", "hold_s", "outcome"):
         assert on_dask[k] == first[k], k
-    # lockstep in-process runs agree to the tolerance of tests/test_inprocess.py (the steps before the setpoints
-    # flow run on a wall-time guard, so the fan's phase at contact differs by scheduling)
-    assert abs(on_dask["hold_error_max_n"] - first["hold_error_max_n"]) <= 0.1, (on_dask, first)
-    assert abs(on_dask["hold_error_rms_n"] - first["hold_error_rms_n"]) <= 0.02, (on_dask, first)
+    # in-process runs are on the simulation's clock (sitl/inprocess.py): the same run, to the bit, wherever it flies
+    for k in ("hold_error_max_n", "hold_error_rms_n", "hold_error_mean_n", "hold_samples", "flight_time_s"):
+        assert on_dask[k] == first[k], (k, on_dask, first)
 
 
 def _children(pid: int) -> set[int]:

@@ -5,6 +5,7 @@ with the SITL and the companion in one process and holds the force as the UDP re
 from __future__ import annotations
 
 import asyncio
+import time
 from pathlib import Path
 from typing import Any
 
@@ -64,36 +65,64 @@ def test_the_link_and_a_sitl_endpoint_speak_mavlink_over_the_pair() -> None:
     assert all((m.get_srcSystem(), m.get_srcComponent()) == (1, 191) for m in got)
 
 
-def test_the_in_process_sitl_steps_per_setpoint_and_on_its_guard_without_one() -> None:
-    """Lockstep as `SitlServer.run`: one control period per SET_ATTITUDE_TARGET; without setpoints one period per
-    0.2 s guard for the first second, then paced at the configured speedup."""
-    clock = ClockConfig(lockstep=True, speedup=4.0, control_period_s=0.01, lockstep_guard_s=0.2)
+def test_the_in_process_sitl_runs_the_loops_clock_moving_only_while_the_companion_waits() -> None:
+    """The loop's clock is the simulation's: setpoints sent back to back with no wait move no time (each is handled
+    as it arrives); a 1.5 s sleep is 1.5 s of simulation, one period per wake-up, at once while the vehicle is
+    flown (a setpoint within the last second) and paced at the speedup after; the SITL refuses a loop of another
+    kind; a SITL that failed leaves the clock on wall time."""
+    clock = ClockConfig(lockstep=True, speedup=4.0, control_period_s=0.01)
     pair = InMemoryPair("companion", "sitl")
     sitl = InProcessSitl(SitlConfig(clock=clock), pair.b)
 
-    async def main() -> tuple[float, float]:
+    async def main() -> dict[str, float]:
+        loop = asyncio.get_running_loop()
         sitl.start()
         async with MavlinkLink(LinkConfig("udpout:127.0.0.1:14550"), pair.a) as link:
-            t0 = sitl.server.sim_time_s
+            t0, lt0 = sitl.server.sim_time_s, loop.time()
             for _ in range(50):
                 link.send(link.mav.set_attitude_target_encode(0, 1, 1, 0b00000111, (1.0, 0.0, 0.0, 0.0), 0, 0, 0, 0.5))
-                await asyncio.sleep(0.002)
+                await asyncio.sleep(0)
             by_setpoints = sitl.server.sim_time_s - t0
-            t1 = sitl.server.sim_time_s
-            await asyncio.sleep(1.5)  # 1 s on the guard (5 periods), then 0.5 s paced at 4x (2 s)
-            return by_setpoints, sitl.server.sim_time_s - t1
+            t1, wall1 = sitl.server.sim_time_s, time.monotonic()
+            await asyncio.sleep(1.5)
+            out = {
+                "by_setpoints": by_setpoints,
+                "slept_sim": sitl.server.sim_time_s - t1,
+                "loop_vs_sim": (loop.time() - lt0) - (sitl.server.sim_time_s - t0),
+                "slept_wall": time.monotonic() - wall1,
+                "paced": sitl.paced_periods,
+            }
+            sitl.server.advance = _broken  # type: ignore[method-assign]  # the SITL fails, the loop's clock goes on
+            t2 = loop.time()
+            await asyncio.sleep(0.05)
+            out["after_failure"] = loop.time() - t2
+            return out
 
     try:
-        by_setpoints, on_guard = asyncio.run(asyncio.wait_for(main(), 30.0))
+        got = sitl.run(asyncio.wait_for(main(), 30.0))
     finally:
         sitl.close()
-    assert by_setpoints == pytest.approx(0.5, abs=0.011)  # 50 setpoints (a guard period may fall in between)
-    assert 1.0 < on_guard < 2.3, on_guard
-    assert sitl.failed is not None and not sitl.failed.done()
+    assert got["by_setpoints"] == 0.0 and got["loop_vs_sim"] == pytest.approx(0.0, abs=1e-9), got
+    assert got["slept_sim"] == pytest.approx(1.5, abs=0.011), got
+    # the first second at once, the last half paced at 4x: 50 periods of 2.5 ms
+    assert 40 <= got["paced"] <= 51 and got["slept_wall"] >= 0.1, got
+    assert sitl.failed is not None and sitl.failed.done() and "the world broke" in sitl.failed.result()
+    assert got["after_failure"] >= 0.05, got
+    with pytest.raises(RuntimeError, match=r"InProcessSitl\.run"):
+        asyncio.run(_start(InProcessSitl(SitlConfig(clock=clock), InMemoryPair("c", "s").b)))
 
 
-# hold figures, default mission, seed 1 (force error max / rms / mean, samples): in-process 0.1406 / 0.0481 / -0.0050 N,
-# 500, the same in three runs; UDP 0.1362 / 0.0467 / -0.0021, 0.1406 / 0.0481 / -0.0049 and 0.1069 / 0.0486 / +0.0179
+def _broken(_duration_s: float) -> None:
+    raise RuntimeError("the world broke")
+
+
+async def _start(sitl: InProcessSitl) -> None:
+    sitl.start()
+
+
+# hold figures, default mission, seed 1 (force error max / rms / mean, samples): in-process 0.1349 / 0.0478 / -0.0148 N,
+# 500, to the bit in every run (the loop runs on the simulation's clock: three runs beside two busy loops, their logs
+# compared record by record); UDP 0.1362 / 0.0467 / -0.0021, 0.1406 / 0.0481 / -0.0049 and 0.1069 / 0.0486 / +0.0179
 # N, 500, in three runs. Not bit-identical over UDP: the steps before setpoints flow (link-up, preflight, arming) run
 # on the SITL's wall-time guard, paced at 4x real time, so the simulation time at which the companion takes the
 # vehicle, and with it the phase of the fan's gusts, depends on scheduling. The tolerances are about three times the

@@ -16,7 +16,7 @@ from companion.control.thrust_model import HoverCalibrationParams, HoverCalibrat
 from companion.mavlink.link import Frame
 from companion.mavlink.telemetry import ATTITUDE, CLOCK_RESET_SAMPLES, Telemetry
 from sitl.config import config_from_mapping
-from sitl.linkfaults import ATTITUDE_ID, SET_ATTITUDE_TARGET_ID, FaultyTransport, LinkFaultParams, count_messages
+from sitl.linkfaults import FaultyTransport, LinkFaultParams
 
 
 class Recorder:
@@ -89,28 +89,6 @@ def test_a_direction_and_an_outage_are_honoured() -> None:
     assert down == [] and up == [] and ft.down.counts.outage == 50
     _, down, _ = run_faults(outage, n=50, t_s=12.5)
     assert len(down) == 50
-
-
-def test_the_faults_tell_lockstep_what_they_kept_from_each_side() -> None:
-    """Each SET_ATTITUDE_TARGET kept from the SITL is counted (lockstep pays its period all the same), each datagram
-    with an ATTITUDE kept from the companion is told (lockstep moves time on rather than wait for an answer)."""
-    m = mavlink.MAVLink(None, 255, 190)
-    setpoint = mavlink.MAVLink_set_attitude_target_message(0, 1, 1, 7, (1.0, 0.0, 0.0, 0.0), 0, 0, 0, 0.5).pack(m)
-    attitude = mavlink.MAVLink_attitude_message(1000, 0.1, 0, 0, 0, 0, 0).pack(m)
-    heartbeat = mavlink.MAVLink_heartbeat_message(2, 3, 0, 0, 0, 3).pack(m)
-    assert count_messages(setpoint + heartbeat + setpoint, SET_ATTITUDE_TARGET_ID) == 2
-    assert count_messages(heartbeat + attitude, ATTITUDE_ID) == 1 and count_messages(b"\x01\x02", ATTITUDE_ID) == 0
-    inner = Recorder()
-    ft = FaultyTransport(inner, LinkFaultParams(outage_start_s=1.0, outage_s=1.0), 1, lambda: 1.5)
-    told: list[int] = []
-    ft.on_setpoints_lost = told.append
-    ft.on_attitude_lost = lambda: told.append(-1)
-    ft.start(lambda d, _src: None)
-    inner.feed(setpoint + setpoint)
-    inner.feed(heartbeat)
-    ft.send(attitude)
-    ft.send(heartbeat)
-    assert told == [2, -1] and ft.setpoints_lost == 2 and ft.attitudes_lost == 1 and inner.sent == []
 
 
 def test_telemetry_back_after_a_gap_says_how_long_it_was_gone() -> None:
@@ -220,12 +198,10 @@ def test_a_flight_whose_telemetry_is_fuzzed_keeps_its_loop_on_rate_and_holds(
     tmp_path: Path, rehearse_helpers: Any
 ) -> None:
     """Every datagram to the companion comes with a random one (half open like a MAVLink 2 frame) and a copy with one
-    bit flipped; 5 % are duplicated and 0.5 % overtaken by the next (in lockstep a held-back ATTITUDE that ends a
-    period stalls the flight until the SITL's 0.2 s guard, so more would only cost time). The companion drops what
-    does not parse (each datagram parsed on its own), takes duplicates and overtaken samples as no news, and flies
-    the mission: written outcome "recover and keep holding". (The faults go one way: the SITL, like ArduPilot,
-    parses its link as one byte stream, where a garbage datagram can swallow the next setpoint; lockstep then waits
-    for it.)"""
+    bit flipped; 5 % are duplicated and 0.5 % overtaken by the next. The companion drops what does not parse (each
+    datagram parsed on its own), takes duplicates and overtaken samples as no news, and flies the mission: written
+    outcome "recover and keep holding". (The faults go one way: the SITL, like ArduPilot, parses its link as one
+    byte stream, where a garbage datagram can swallow the next setpoint.)"""
     h = rehearse_helpers
     faults = "{link_faults: {garbage: 1.0, mutate: 1.0, duplicate: 0.05, reorder: 0.005, direction: to_companion}}"
     code, s = h.rehearse(tmp_path, "--in-process", "--sitl-extra", faults)
@@ -237,24 +213,15 @@ def test_a_flight_whose_telemetry_is_fuzzed_keeps_its_loop_on_rate_and_holds(
     assert int(counts["garbage"]) > 5000 and int(counts["mutated"]) > 5000 and int(counts["reordered"]) > 10, line
 
 
-def _stalls(run: Path) -> int:
-    line = next(x for x in (run / "sitl.log").read_text().splitlines() if "periods on the guard" in x)
-    return int(line.split(" of them stalls")[0].rsplit(", ", 1)[1])
-
-
-def test_a_lossy_link_both_ways_is_held_through_in_lockstep_without_stalls(
-    tmp_path: Path, rehearse_helpers: Any
-) -> None:
+def test_a_lossy_link_both_ways_is_held_through(tmp_path: Path, rehearse_helpers: Any) -> None:
     """5 % of the datagrams lost and 1 % corrupted, each way: the companion keeps holding (written outcome). In
-    lockstep a setpoint the link lost is paid for all the same and an ATTITUDE it lost does not wait out the 0.2 s
-    guard for an answer, so the flight runs as a clean one does: before, each lost datagram stalled it (68 s of
-    wall time against 13 s), and the wall-time bounds of a slower host fired."""
+    lockstep time moves when the companion waits (sitl/inprocess.py), so a lost setpoint or ATTITUDE costs the
+    flight a period, as on the vehicle, and no wall time."""
     h = rehearse_helpers
     code, s = h.rehearse(tmp_path, "--in-process", "--sitl-extra", "{link_faults: {loss: 0.05, corrupt: 0.01}}")
     h.assert_flight_met_limits(code, s)
     line = next(x for x in (tmp_path / "run" / "sitl.log").read_text().splitlines() if "link faults:" in x)
     assert line.count("lost") == 2, line
-    assert _stalls(tmp_path / "run") <= 40  # a clean flight: 8 (the start, the hand-over to land); seen here: 15
 
 
 def test_a_link_outage_in_the_hold_ends_in_the_abort_sequence_when_the_link_is_back(
@@ -263,7 +230,7 @@ def test_a_link_outage_in_the_hold_ends_in_the_abort_sequence_when_the_link_is_b
     """Nothing either way for 2 s of the hold, with the deployment's GUID_TIMEOUT (0.5 s, deploy/ardupilot.param):
     the autopilot flies the last setpoint, then levels and holds its altitude (the contact is let go); the companion
     hears nothing, and when the link is back it takes the stream as stale for the 2 s it was gone and aborts: the
-    force dropped, back off, return, land (written outcome). In lockstep time runs at real time during the outage.
+    force dropped, back off, return, land (written outcome). In lockstep time moves on while the companion waits.
     With ArduPilot's default GUID_TIMEOUT of 3 s the vehicle, flying the last setpoint open loop against the
     surface, struck it 1.7 s into the outage: the deployment's value matters (not a test: the SITL's outcome)."""
     h = rehearse_helpers
@@ -290,7 +257,6 @@ def test_telemetry_delays_keep_the_order_and_release_each_datagram_when_due() ->
     ft.release_due()
     assert inner.sent == sent  # every datagram, in order
     assert ft.down.counts.delayed == 200  # those sent in the window (1.0 <= t < 2.0)
-    assert ft.attitudes_delivered == 300  # frames() are ATTITUDE-shaped (msgid 30)
     # held until due: at 1.02 s nothing sent since 1.0 s is out (30 ms at least)
     inner2 = Recorder()
     ft2 = FaultyTransport(inner2, LinkFaultParams(latency_s=0.03), 5, lambda: now[0])
@@ -306,17 +272,15 @@ def test_telemetry_delays_keep_the_order_and_release_each_datagram_when_due() ->
 
 def test_telemetry_latency_and_a_latency_spike_are_held_through(tmp_path: Path, rehearse_helpers: Any) -> None:
     """Every datagram to the companion 30-50 ms late (30 ms and up to 20 ms of jitter, the order kept), and 0.1 s
-    more for 1 s of the hold: the companion keeps holding (written outcome; seen 0.20 N at most). In lockstep a
-    period whose ATTITUDE is still on the way cannot be answered, so time moves on rather than wait the guard. (A
-    0.3 s spike in the hold is not held: 1.2 N of force error, no abort; the companion cannot see latency on the
-    link, which has no time reference: open, issue 15's notes.)"""
+    more for 1 s of the hold: the companion keeps holding (written outcome; seen 0.20 N at most). (A 0.3 s spike
+    in the hold is not held: 1.2 N of force error, no abort; the companion cannot see latency on the link, which has
+    no time reference: open, issue 15's notes.)"""
     h = rehearse_helpers
     faults = "{link_faults: {latency_s: 0.03, jitter_s: 0.02}}"
     code, s = h.rehearse(tmp_path / "steady", "--in-process", "--sitl-extra", faults)
     # the jitter hands the companion 0 or 2 ATTITUDEs in some periods, and it answers one a period: ~75 % of the
     # clean flight's hold samples (372 seen), a lockstep artifact (on the vehicle the loop runs on every sample)
     h.assert_flight_met_limits(code, s, min_hold_samples=300)
-    assert _stalls(tmp_path / "steady" / "run") <= 40
     spike = "{link_faults: {latency_s: 0.1, latency_start_s: 35.3, latency_window_s: 1.0}}"
     code, s = h.rehearse(tmp_path / "spike", "--in-process", "--sitl-extra", spike)
     h.assert_flight_met_limits(code, s)

@@ -196,28 +196,32 @@ def test_an_approach_faster_than_a_touch_can_be_held_is_refused_before_anything_
 
 
 @pytest.mark.parametrize(
-    "mass_error",
+    ("mass_error", "seed"),
     [
-        "0.2",
+        ("0.2", "1"),
+        ("-0.2", "1"),
         pytest.param(
             "-0.2",
+            "3",
             marks=pytest.mark.xfail(
-                strict=False,
-                reason="OPEN DEFECT (issue 10 notes, 2026-12-17): a 20 % lighter vehicle with the load cell misses "
-                "the 0.5 N hold limit in about half the runs: a 60 ms dip of the true force to 9.28 N late in the "
-                "hold (0.72 N max error; 0.22 N in the other runs), with and without the fan, at this session's "
-                "start (8628e25) too; the runs differ only in the wall-time-paced steps before the setpoints flow. "
-                "It still runs and reports",
+                strict=True,
+                reason="OPEN DEFECT (issue 15 notes): a 20 % lighter vehicle with the load cell, seed 3, misses the "
+                "0.5 N hold limit: a 60 ms dip of the true force to 9.28 N at 38.35 s, late in the hold (0.72 N max "
+                "error), the throttle at 0.08 (the lighter vehicle leans on the surface near the motors' floor) as "
+                "a gust pushes it; seeds 1, 2, 4, 5: 0.37, 0.20, 0.24, 0.45 N. In-process runs are bit-identical "
+                "now, so this is the seed's flight, not scheduling",
             ),
         ),
     ],
 )
-def test_rehearsal_mass_error_with_load_cell_holds_within_half_a_newton(tmp_path: Path, mass_error: str) -> None:
+def test_rehearsal_mass_error_with_load_cell_holds_within_half_a_newton(
+    tmp_path: Path, mass_error: str, seed: str
+) -> None:
     # Without the load cell a 20 % mass error is a 2 N force error (next test). With it, its ratio to the
     # thrust-and-attitude estimate measures the scale (m_true / m_configured): fed forward, and the contact centre
     # swung to the lean of the force commanded, the hold meets the same limits as on defaults (seeds 1-4: 0.22-0.49
     # N, issue 4 notes).
-    code, s = rehearse(tmp_path, "--in-process", "--mass-error", mass_error, "--load-cell")
+    code, s = rehearse(tmp_path, "--in-process", "--mass-error", mass_error, "--load-cell", "--seed", seed)
     assert_flight_met_limits(code, s)
     assert abs(s["phases"]["hold"]["force_error_mean_n"]) <= 0.3, s["phases"]["hold"]  # without the cell: ~2 N
     assert not any("configured mass" in w for w in s["warnings"])  # the load cell answers that warning
