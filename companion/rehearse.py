@@ -103,6 +103,10 @@ class RehearsalFlags:
     thrust_error: float = _same_as(WorldScenario, "thrust_error_fraction", 0.0)
     rate_hz: float = _same_as(ControlConfig, "rate_hz", 100.0)
     link_loss: float = _same_as(LinkFaultParams, "loss", 0.0)
+    latency_ms: float = param(0.0, unit="ms", min=0.0, max=500.0, doc="one-way delay of every datagram, each way")
+    jitter_ms: float = param(0.0, unit="ms", min=0.0, max=200.0, doc="the delay's random part, up to this")
+    inertia_error: float = _same_as(WorldScenario, "inertia_error_fraction", 0.0)
+    sensor_noise: float = _same_as(WorldScenario, "sensor_noise_scale", 1.0)
     seed: int = param(1, unit="-", min=0, doc="random seed of the simulation")
     speedup: float = param(1.0, unit="x", min=0.0, min_exclusive=True, max=1000.0, doc="paced: times real time")
     timeout_s: float = param(240.0, unit="s", min=0.0, min_exclusive=True, max=86400.0, doc="wall-time limit")
@@ -153,6 +157,19 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         default=0.0,
         help="share of the MAVLink datagrams lost each way, drawn from the seed (default 0; --in-process only)",
     )
+    p.add_argument(
+        "--latency-ms",
+        type=float,
+        default=0.0,
+        help="every MAVLink datagram this late, each way, in simulation time (default 0; --in-process only)",
+    )
+    p.add_argument(
+        "--jitter-ms", type=float, default=0.0, help="plus a random delay up to this, order kept (--in-process only)"
+    )
+    p.add_argument(
+        "--inertia-error", type=float, default=0.0, help="real body inertia = modelled * (1 + this), e.g. 0.2"
+    )
+    p.add_argument("--sensor-noise", type=float, default=1.0, help="every sensor's noise times this (default 1)")
     p.add_argument("--seed", type=int, default=1, help="random seed of the simulation (default 1)")
     clock = p.add_mutually_exclusive_group()
     clock.add_argument("--lockstep", action="store_true", help="one control period per setpoint (the default)")
@@ -225,14 +242,21 @@ def build_configs(
             "load_cell_fitted": bool(args.load_cell),
             "mass_error_fraction": args.mass_error,
             "thrust_error_fraction": args.thrust_error,
+            "inertia_error_fraction": args.inertia_error,
+            "sensor_noise_scale": args.sensor_noise,
         },
         "autopilot": {"arming_settle_s": 0.0, "arm_servo": servo_map},
     }
     if args.flavor == "ardupilot":
         # what an operator sets once on the real vehicle (deploy/README.md)
         sitl["autopilot"]["param_values"] = {"GUID_OPTIONS": 8}
+    faults: dict[str, float] = {}  # on the in-memory transport (run(): --in-process)
     if args.link_loss:
-        sitl["link_faults"] = {"loss": args.link_loss}  # on the in-memory transport (check_flags: --in-process)
+        faults["loss"] = args.link_loss
+    if args.latency_ms or args.jitter_ms:
+        faults.update(latency_s=args.latency_ms / 1e3, jitter_s=args.jitter_ms / 1e3)
+    if faults:
+        sitl["link_faults"] = faults
     companion: dict[str, Any] = {
         "link": {"endpoint": f"udpout:127.0.0.1:{companion_port}"},
         "autopilot": {"flavor": args.flavor, "attitude_rate_hz": args.rate_hz},
@@ -741,8 +765,10 @@ def run(args: argparse.Namespace, watch: FlightWatch | None = None) -> dict[str,
         if no_mavsdk is not None:
             raise RehearsalError(no_mavsdk)
     check_flags(args)
-    if args.link_loss and not args.in_process:
-        raise RehearsalError("--link-loss needs --in-process: over sockets the operating system carries the bytes")
+    link = (("--link-loss", args.link_loss), ("--latency-ms", args.latency_ms), ("--jitter-ms", args.jitter_ms))
+    for flag, value in link:
+        if value and not args.in_process:
+            raise RehearsalError(f"{flag} needs --in-process: over sockets the operating system carries the bytes")
     if args.in_process:
         companion_port: int = IN_PROCESS_PORT
     else:

@@ -11,10 +11,11 @@ configs and seed: the same run twice is the same run, to the bit, whatever the h
 lockstep guard is wall time). Lost, delayed or withheld datagrams, in either direction, need nothing special: the
 companion waits, so time moves on.
 
-While nobody flies the vehicle (disarmed, and no setpoint for `LOCKSTEP_IDLE_S` of simulation time) the clock is
-paced at `clock.speedup` times wall time, as `SitlServer.run` paces it, so a companion waiting on a thread (the
-log's close) or done is not raced past. Paced clocks are refused (lockstep only), and `clock.duration_s` does not
-apply: the flight ends when the companion is done.
+Once the flight is over (the vehicle armed once and now disarmed, no setpoint for `LOCKSTEP_IDLE_S` of simulation
+time) the clock is paced at `clock.speedup` times wall time, as `SitlServer.run` paces it, so a companion closing
+its log on a thread is not raced past; before the first arming it runs as fast as the companion answers. Paced
+clocks are refused (lockstep only), and `clock.duration_s` does not apply: the flight ends when the companion is
+done.
 
 Not a thread: with the GIL's 5 ms switch interval a SITL thread and the companion would hand the interpreter to each
 other in 5 ms slices, and lockstep would stall on every setpoint.
@@ -116,6 +117,7 @@ class InProcessSitl:
         self._loop: LockstepLoop | None = None
         self._wall0 = 0.0
         self._last_setpoint_sim_s = 0.0
+        self._flown = False  # armed at least once
         self.failed: asyncio.Future[str] | None = None
         self.idle_periods = 0  # control periods advanced while the companion waited
         self.paced_periods = 0  # of those, the ones paced at the speedup (nobody flying)
@@ -188,10 +190,12 @@ class InProcessSitl:
 
     def _on_idle(self, wait: Callable[[float], list[Any]]) -> list[Any]:
         """The loop would wait: one control period of simulation. Paced (a real `wait` first, whose events are
-        handled before time moves) while nobody flies the vehicle."""
+        handled before time moves) once the flight is over (armed once, now disarmed, no setpoint for a second)."""
         clock, server = self.cfg.clock, self.server
-        flying = server.flavour.armed or server.sim_time_s - self._last_setpoint_sim_s < LOCKSTEP_IDLE_S
-        if not flying:
+        armed = server.flavour.armed
+        self._flown = self._flown or armed
+        over = self._flown and not armed and server.sim_time_s - self._last_setpoint_sim_s >= LOCKSTEP_IDLE_S
+        if over:
             events = wait(clock.control_period_s / clock.speedup)
             if events:
                 return events

@@ -13,10 +13,11 @@ What each fault does to a flight, each shown by a test in tests/test_link_faults
   keeps holding (a mutated frame that happens to pass the CRC is a forged frame: the link-trust rules of issue 10
   answer it, signing above all).
 - loss and corruption both ways (5 % and 1 %): the companion keeps holding.
-- telemetry latency (30 ms with 20 ms of jitter throughout, 0.1 s more for 1 s of the hold): the companion keeps
-  holding. A 0.3 s spike is not held (1.2 N of force error, no abort): the link has no time reference (TIMESYNC
-  would give one), so the companion cannot tell a late sample from a current one. Latency applies to the telemetry
-  only; setpoints toward the SITL are not delayed.
+- latency (telemetry 30 ms with 20 ms of jitter throughout and 0.1 s more for 1 s of the hold; setpoints 20 ms
+  with 5 ms of jitter): the companion keeps holding. Not held: a 0.3 s telemetry spike (1.2 N of force error, no
+  abort: the link has no time reference, TIMESYNC would give one, so the companion cannot tell a late sample from a
+  current one), and setpoints 30-50 ms late (the hover wanders past the standoff's arrival check: the mission
+  aborts, returns and lands).
 - an outage (nothing in either direction for `outage_s` from `outage_start_s` of simulation time): the autopilot
   flies the last setpoint for its GUID_TIMEOUT, then levels and holds altitude; the companion aborts when the link
   is back (the stream was stale for the outage's length): back off, return, land, the log complete.
@@ -32,6 +33,7 @@ import dataclasses
 import math
 import random
 from collections.abc import Callable
+from typing import Any
 
 from companion.control.params import param, validate
 from companion.mavlink.transport import Address, Receiver, Transport
@@ -54,11 +56,11 @@ class LinkFaultParams:
     direction: str = "both"  # both | to_companion (telemetry) | to_sitl (setpoints, commands)
     outage_start_s: float | None = None  # simulation time of the outage's start (None: no outage)
     outage_s: float = param(0.0, unit="s", min=0.0, max=600.0, doc="how long nothing gets through")
-    # to the companion only: each datagram delayed latency_s plus a random share of jitter_s (simulation time; the
-    # order kept, as a serial radio keeps it), from latency_start_s (None: the start) for latency_window_s (None: to
-    # the end): a steady latency, or a spike
-    latency_s: float = param(0.0, unit="s", min=0.0, max=2.0, doc="telemetry delay")
-    jitter_s: float = param(0.0, unit="s", min=0.0, max=1.0, doc="telemetry delay's random part, up to this")
+    # in `direction`: each datagram delayed latency_s plus a random share of jitter_s (simulation time; the order
+    # kept, as a serial radio keeps it), from latency_start_s (None: the start) for latency_window_s (None: to the
+    # end): a steady latency, or a spike
+    latency_s: float = param(0.0, unit="s", min=0.0, max=2.0, doc="one-way delay")
+    jitter_s: float = param(0.0, unit="s", min=0.0, max=1.0, doc="one-way delay's random part, up to this")
     latency_start_s: float | None = None
     latency_window_s: float | None = None
 
@@ -160,9 +162,37 @@ class _Direction:
             deliver(held)
 
 
+class _DelayLine:
+    """One direction's latency: what `put` is handed while the latency is on waits `latency_s` plus a random share of
+    `jitter_s`, and whatever comes after it waits behind it (the order kept, as a serial radio keeps it); `release`
+    hands on what is due. Items are opaque to it (a datagram, or a datagram and its source)."""
+
+    def __init__(self, params: LinkFaultParams, rng: random.Random, counts: FaultCounts) -> None:
+        self.p, self.rng, self.counts = params, rng, counts
+        self._queue: collections.deque[tuple[float, Any]] = collections.deque()  # (due time, item)
+        self._last_due = -math.inf
+
+    def put(self, now: float, item: Any, out: Callable[[Any], bool]) -> bool:
+        p = self.p
+        delay = p.in_latency(now)
+        if not (delay or self._queue):
+            return out(item)
+        extra = p.latency_s + self.rng.random() * p.jitter_s if delay else 0.0
+        self._last_due = max(now + extra, self._last_due)
+        self.counts.delayed += delay
+        self._queue.append((self._last_due, item))
+        return True
+
+    def release(self, now: float, out: Callable[[Any], bool]) -> bool:
+        ok, q = True, self._queue
+        while q and q[0][0] <= now:
+            ok = out(q.popleft()[1]) and ok
+        return ok
+
+
 class FaultyTransport:
     """`inner` (the SITL's end of a link) with `params`' faults on what it sends and what it receives. `clock` is
-    the simulation time (s) the outage is timed on; `seed` draws every fault."""
+    the simulation time (s) the outage and the latency are timed on; `seed` draws every fault."""
 
     def __init__(self, inner: Transport, params: LinkFaultParams, seed: int, clock: Callable[[], float]) -> None:
         self.inner, self.params, self.clock = inner, params, clock
@@ -171,42 +201,42 @@ class FaultyTransport:
         d = params.direction
         self.down = _Direction(params if d != "to_sitl" else none, random.Random(rng.random()), clock)  # to companion
         self.up = _Direction(params if d != "to_companion" else none, random.Random(rng.random()), clock)  # to SITL
-
-        self._delayed: collections.deque[tuple[float, bytes]] = collections.deque()  # (due time, datagram)
-        self._last_due = -math.inf
-        self._jitter_rng = random.Random(rng.random())
+        self._down_line = _DelayLine(self.down.p, random.Random(rng.random()), self.down.counts)
+        self._up_line = _DelayLine(self.up.p, random.Random(rng.random()), self.up.counts)
+        self._receive: Receiver | None = None
 
     @property
     def name(self) -> str:
         return f"{self.inner.name} (with link faults)"
 
     def start(self, receive: Receiver) -> None:
+        self._receive = receive
+
         def faulty(data: bytes, source: Address) -> None:
-            self.up.emit(data, lambda d: receive(d, source))
+            self.up.emit(data, lambda d: self._up_line.put(self.clock(), (d, source), self._to_sitl))
 
         self.inner.start(faulty)
 
+    def _to_sitl(self, item: tuple[bytes, Address]) -> bool:
+        if self._receive is not None:
+            self._receive(*item)
+        return True
+
     def release_due(self) -> bool:
-        """Hand on the delayed datagrams whose time has come (in order); False if a send failed."""
-        ok, q, now = True, self._delayed, self.clock()
-        while q and q[0][0] <= now:
-            ok = self.inner.send(q.popleft()[1]) and ok
+        """Hand on the delayed datagrams whose time has come, each direction in its order (called between the
+        simulation's periods: a setpoint released here is read at once); False if a send failed."""
+        now = self.clock()
+        ok = self._down_line.release(now, self.inner.send)
+        self._up_line.release(now, self._to_sitl)
         return ok
 
     def send(self, data: bytes) -> bool:
-        ok = self.release_due()
-        p, now = self.params, self.clock()
-        delay = p.in_latency(now) if p.direction != "to_sitl" else False
+        now = self.clock()
+        ok = self._down_line.release(now, self.inner.send)
 
         def deliver(d: bytes) -> None:
             nonlocal ok
-            if delay or self._delayed:  # behind what is still on the way, whatever the delay now: the order kept
-                extra = p.latency_s + self._jitter_rng.random() * p.jitter_s if delay else 0.0
-                self._last_due = max(now + extra, self._last_due)
-                self.down.counts.delayed += delay
-                self._delayed.append((self._last_due, d))
-            else:
-                ok = self.inner.send(d) and ok
+            ok = self._down_line.put(now, d, self.inner.send) and ok
 
         self.down.emit(data, deliver)
         return ok

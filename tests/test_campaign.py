@@ -18,7 +18,7 @@ import pytest
 from companion.campaign.results import CampaignError, prepare, read_rows, summarize, table
 from companion.campaign.runner import cause_of
 from companion.campaign.scenario import DEFAULT_SWEEP, Scenario, ScenarioError, scenario_from_mapping
-from companion.rehearse import add_arguments
+from companion.rehearse import add_arguments, build_configs
 
 # a campaign the tests can fly: defaults (30 deg, 10 N, the fan) but the hold shortened; two slopes and both flavours
 SMALL = {
@@ -74,12 +74,30 @@ def test_each_runs_command_is_the_rehearsal_the_campaign_flies() -> None:
         assert args.flavor == v["flavor"] and args.rate_hz == v["rate_hz"] and args.ramp_s == DEFAULT_SWEEP["ramp_s"]
         assert args.in_process
         assert args.link_loss == v["link_loss"] == 0.0  # the default sweep flies a clean link
-    # a lossy link is a dimension as the others are: each run's command carries its draw
-    lossy = scenario_from_mapping({"sweep": {"link_loss": {"uniform": [0.0, 0.1]}}}, runs=5, seed=2)
+    assert (args.latency_ms, args.jitter_ms, args.inertia_error, args.sensor_noise) == (0.0, 0.0, 0.0, 1.0)
+    # a lossy or late link, an inertia error, noisier sensors are dimensions as the others are: each run's command
+    # carries its draw
+    sweep = {
+        "link_loss": {"uniform": [0.0, 0.1]},
+        "latency_ms": {"uniform": [0.0, 30.0]},
+        "jitter_ms": {"choice": [0.0, 10.0]},
+        "inertia_error": {"uniform": [-0.2, 0.2]},
+        "sensor_noise": {"uniform": [0.5, 3.0]},
+    }
+    lossy = scenario_from_mapping({"sweep": sweep}, runs=5, seed=2)
     for i in range(5):
         spec = lossy.run(i)
         args = rehearse_args(shlex.split(spec.command("/tmp/run"))[2:])
-        assert 0.0 <= spec.values["link_loss"] <= 0.1 and args.link_loss == pytest.approx(spec.values["link_loss"])
+        v = spec.values
+        assert 0.0 <= v["link_loss"] <= 0.1 and args.link_loss == pytest.approx(v["link_loss"])
+        assert 0.0 <= v["latency_ms"] <= 30.0 and args.latency_ms == pytest.approx(v["latency_ms"])
+        assert args.jitter_ms in (0.0, 10.0) and args.inertia_error == pytest.approx(v["inertia_error"])
+        assert 0.5 <= args.sensor_noise <= 3.0
+        sitl_cfg, _ = build_configs(args, 14550, None)
+        faults = sitl_cfg["link_faults"]
+        assert faults["latency_s"] == pytest.approx(v["latency_ms"] / 1e3) and faults["loss"] == args.link_loss
+        assert sitl_cfg["scenario"]["inertia_error_fraction"] == args.inertia_error
+        assert sitl_cfg["scenario"]["sensor_noise_scale"] == args.sensor_noise
 
 
 @pytest.mark.parametrize(
@@ -88,6 +106,8 @@ def test_each_runs_command_is_the_rehearsal_the_campaign_flies() -> None:
         ({"sweep": {"slope_deg": {"uniform": [0, 120]}}}, "sweep.slope_deg: --slope-deg = 120.0 is out of range"),
         ({"sweep": {"rate_hz": {"choice": [100, 1000]}}}, "sweep.rate_hz: --rate-hz = 1000.0 is out of range"),
         ({"sweep": {"link_loss": 0.7}}, "sweep.link_loss: --link-loss = 0.7 is out of range"),
+        ({"sweep": {"latency_ms": 900}}, "sweep.latency_ms: --latency-ms = 900.0 is out of range"),
+        ({"sweep": {"inertia_error": -0.9}}, "sweep.inertia_error: --inertia-error = -0.9 is out of range"),
         ({"sweep": {"force_n": {"uniform": [10, 2]}}}, "sweep.force_n.uniform: lo 10 above hi 2"),
         ({"sweep": {"force_n": {"uniform": [2]}}}, "sweep.force_n.uniform: [lo, hi] of a numeric dimension"),
         ({"sweep": {"flavor": {"uniform": [0, 1]}}}, "sweep.flavor.uniform: [lo, hi] of a numeric dimension"),

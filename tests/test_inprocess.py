@@ -68,8 +68,8 @@ def test_the_link_and_a_sitl_endpoint_speak_mavlink_over_the_pair() -> None:
 def test_the_in_process_sitl_runs_the_loops_clock_moving_only_while_the_companion_waits() -> None:
     """The loop's clock is the simulation's: setpoints sent back to back with no wait move no time (each is handled
     as it arrives); a 1.5 s sleep is 1.5 s of simulation, one period per wake-up, at once while the vehicle is
-    flown (a setpoint within the last second) and paced at the speedup after; the SITL refuses a loop of another
-    kind; a SITL that failed leaves the clock on wall time."""
+    flown (a setpoint within the last second) and paced at the speedup once the flight is over; the SITL refuses a
+    loop of another kind; a SITL that failed leaves the clock on wall time."""
     clock = ClockConfig(lockstep=True, speedup=4.0, control_period_s=0.01)
     pair = InMemoryPair("companion", "sitl")
     sitl = InProcessSitl(SitlConfig(clock=clock), pair.b)
@@ -83,6 +83,9 @@ def test_the_in_process_sitl_runs_the_loops_clock_moving_only_while_the_companio
                 link.send(link.mav.set_attitude_target_encode(0, 1, 1, 0b00000111, (1.0, 0.0, 0.0, 0.0), 0, 0, 0, 0.5))
                 await asyncio.sleep(0)
             by_setpoints = sitl.server.sim_time_s - t0
+            sitl.server.flavour.armed = True  # a flight (one period), then over: disarmed, no setpoints
+            await asyncio.sleep(0.005)
+            sitl.server.flavour.armed = False
             t1, wall1 = sitl.server.sim_time_s, time.monotonic()
             await asyncio.sleep(1.5)
             out = {
@@ -104,7 +107,7 @@ def test_the_in_process_sitl_runs_the_loops_clock_moving_only_while_the_companio
         sitl.close()
     assert got["by_setpoints"] == 0.0 and got["loop_vs_sim"] == pytest.approx(0.0, abs=1e-9), got
     assert got["slept_sim"] == pytest.approx(1.5, abs=0.011), got
-    # the first second at once, the last half paced at 4x: 50 periods of 2.5 ms
+    # the first second after the last setpoint at once, the rest paced at 4x: about 50 periods of 2.5 ms
     assert 40 <= got["paced"] <= 51 and got["slept_wall"] >= 0.1, got
     assert sitl.failed is not None and sitl.failed.done() and "the world broke" in sitl.failed.result()
     assert got["after_failure"] >= 0.05, got

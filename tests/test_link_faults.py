@@ -270,18 +270,49 @@ def test_telemetry_delays_keep_the_order_and_release_each_datagram_when_due() ->
     assert inner2.sent == [sent[0]]
 
 
-def test_telemetry_latency_and_a_latency_spike_are_held_through(tmp_path: Path, rehearse_helpers: Any) -> None:
-    """Every datagram to the companion 30-50 ms late (30 ms and up to 20 ms of jitter, the order kept), and 0.1 s
-    more for 1 s of the hold: the companion keeps holding (written outcome; seen 0.20 N at most). (A 0.3 s spike
-    in the hold is not held: 1.2 N of force error, no abort; the companion cannot see latency on the link, which has
-    no time reference: open, issue 15's notes.)"""
+def test_setpoint_delays_reach_the_sitl_in_order_when_released_between_periods() -> None:
+    """Toward the SITL the delay holds what the companion sent until `release_due` (called between the simulation's
+    periods) finds it due; telemetry is not delayed when only that direction is."""
+    now = [0.0]
+    inner = Recorder()
+    got: list[bytes] = []
+    ft = FaultyTransport(inner, LinkFaultParams(latency_s=0.02, jitter_s=0.01, direction="to_sitl"), 7, lambda: now[0])
+    ft.start(lambda d, _src: got.append(d))
+    sent = frames(50)
+    for k, f in enumerate(sent):
+        now[0] = 0.01 * k
+        inner.feed(f)
+        ft.release_due()
+        ft.send(f)  # telemetry: straight through
+    assert inner.sent == sent and ft.down.counts.delayed == 0
+    assert len(got) < 50 and got == sent[: len(got)]  # the newest still on the way, what arrived in order
+    now[0] = 0.49 + 0.02
+    ft.release_due()
+    assert len(got) < 50  # the last one sent at 0.49 s waits 20-30 ms
+    now[0] = 0.49 + 0.03
+    ft.release_due()
+    assert got == sent and ft.up.counts.delayed == 50
+
+
+def test_link_latency_and_a_latency_spike_are_held_through(tmp_path: Path, rehearse_helpers: Any) -> None:
+    """Every datagram to the companion 30-50 ms late (30 ms and up to 20 ms of jitter, the order kept), every one
+    from it (the setpoints) 20-25 ms late, and a telemetry spike of 0.1 s more for 1 s of the hold: the companion
+    keeps holding (written outcome; seen 0.20 N at most). (Not held, open in issue 15's notes: a 0.3 s telemetry
+    spike in the hold, 1.2 N of force error and no abort, as the link has no time reference; and setpoints 30-50
+    ms late, with which the hover wanders past the standoff's arrival check and the mission aborts safely.)"""
     h = rehearse_helpers
-    faults = "{link_faults: {latency_s: 0.03, jitter_s: 0.02}}"
+    faults = "{link_faults: {latency_s: 0.03, jitter_s: 0.02, direction: to_companion}}"
     code, s = h.rehearse(tmp_path / "steady", "--in-process", "--sitl-extra", faults)
     # the jitter hands the companion 0 or 2 ATTITUDEs in some periods, and it answers one a period: ~75 % of the
     # clean flight's hold samples (372 seen), a lockstep artifact (on the vehicle the loop runs on every sample)
     h.assert_flight_met_limits(code, s, min_hold_samples=300)
-    spike = "{link_faults: {latency_s: 0.1, latency_start_s: 35.3, latency_window_s: 1.0}}"
+    setpoints = "{link_faults: {latency_s: 0.02, jitter_s: 0.005, direction: to_sitl}}"
+    code, s = h.rehearse(tmp_path / "setpoints", "--in-process", "--sitl-extra", setpoints)
+    h.assert_flight_met_limits(code, s)
+    log = (tmp_path / "setpoints" / "run" / "sitl.log").read_text()
+    line = next(x for x in log.splitlines() if "link faults:" in x)
+    assert "from it: passed" in line and "delayed" in line.split("from it:")[1], line
+    spike = "{link_faults: {latency_s: 0.1, latency_start_s: 35.3, latency_window_s: 1.0, direction: to_companion}}"
     code, s = h.rehearse(tmp_path / "spike", "--in-process", "--sitl-extra", spike)
     h.assert_flight_met_limits(code, s)
     line = next(x for x in (tmp_path / "spike" / "run" / "sitl.log").read_text().splitlines() if "link faults:" in x)

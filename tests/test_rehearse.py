@@ -305,6 +305,10 @@ def refused(capsys: pytest.CaptureFixture[str], *args: str) -> str:
         (("--sitl-extra", "{seed: -3}"), r"the SITL would refuse its config: seed = -3"),
         (("--link-loss", "0.1"), r"--link-loss needs --in-process: over sockets the operating system carries"),
         (("--in-process", "--link-loss", "0.6"), r"--link-loss = 0\.6 is out of range; allowed: \[0, 0\.5\]"),
+        (("--jitter-ms", "5"), r"--jitter-ms needs --in-process: over sockets the operating system carries"),
+        (("--in-process", "--latency-ms", "-1"), r"--latency-ms = -1\.0 is out of range"),
+        (("--inertia-error", "2"), r"--inertia-error = 2\.0 is out of range"),
+        (("--sensor-noise", "nan"), r"--sensor-noise = nan is not finite"),
     ],
 )
 def test_rehearsal_flags_are_refused_up_front(

@@ -80,6 +80,12 @@ class WorldScenario:
     mass_error_fraction: float = param(
         0.0, unit="-", min=-0.5, max=1.0, doc="real mass = preset * (1 + this) (inertia unchanged)"
     )
+    inertia_error_fraction: float = param(
+        0.0, unit="-", min=-0.5, max=1.0, doc="real body inertia = preset * (1 + this), each axis (mass unchanged)"
+    )
+    sensor_noise_scale: float = param(
+        1.0, unit="-", min=0.0, max=10.0, doc="each sensor's noise (attitude, gyro, position, velocity, load) * this"
+    )
     # The target retreats along its normal from this sim time on (a panel that gives way, a rehearsal of contact
     # loss); None = it stays put
     target_retreat_start_s: float | None = None
@@ -169,8 +175,18 @@ class World:
         self.crash_reason: str | None = None
         self._state: WorldState | None = None  # state() of the current step, built on first request
         s = self._s
+        n, sp = scenario.sensor_noise_scale, preset.sensors
         self.sensors = Sensors(
-            preset.sensors,
+            sp
+            if n == 1.0
+            else dataclasses.replace(
+                sp,
+                attitude_noise_rad=sp.attitude_noise_rad * n,
+                gyro_noise_rad_s=sp.gyro_noise_rad_s * n,
+                position_noise_m=sp.position_noise_m * n,
+                velocity_noise_m_s=sp.velocity_noise_m_s * n,
+                load_cell_noise_n=sp.load_cell_noise_n * n,
+            ),
             scenario.load_cell_fitted,
             rngs[3],
             rngs[4],
@@ -187,7 +203,8 @@ class World:
         the arm and its servo."""
         body, arm, aero = preset.body, preset.arm, preset.aero
         self.mass_kg = body.mass_kg * (1.0 + scenario.mass_error_fraction)
-        self._inertia = (body.ixx_kg_m2, body.iyy_kg_m2, body.izz_kg_m2)
+        k = 1.0 + scenario.inertia_error_fraction
+        self._inertia = (body.ixx_kg_m2 * k, body.iyy_kg_m2 * k, body.izz_kg_m2 * k)
         self._g = body.gravity_m_s2
         self._lock = scenario.lock_attitude
         ixx, iyy, izz = self._inertia

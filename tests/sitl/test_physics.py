@@ -185,6 +185,27 @@ def test_thrust_and_mass_error_factors():
     assert st.vel_ned_m_s[2] == pytest.approx(a * 0.1, rel=1e-3)
 
 
+def test_inertia_error_slows_the_rotation_and_sensor_noise_scales_every_channel():
+    # the same yaw torque on a body with twice the inertia turns it half as fast (the rate is still linear here)
+    hi, lo = _pwm(X680, 4.6), _pwm(X680, 4.2)
+    rates = []
+    for err in (0.0, 1.0):
+        w, _ = _hover_world(inertia_error_fraction=err)
+        for _ in range(100):
+            w.step((hi, hi, lo, lo), 0.0)
+        rates.append(w.state().omega_frd_rad_s[2])
+    assert rates[1] == pytest.approx(rates[0] / 2.0, rel=1e-3)
+    # position samples: the truth exactly without noise; three times as far from it with noise x3 (same draws)
+    errors = []
+    for scale in (0.0, 1.0, 3.0):
+        w, pwm = _hover_world(sensor_noise_scale=scale)
+        for _ in range(50):
+            w.step((pwm,) * 4, 0.0)
+        sample = w.sensors.position()
+        errors.append(sample.pos_ned_m[0] - w.state().pos_ned_m[0])
+    assert errors[0] == 0.0 and errors[1] != 0.0 and errors[2] == pytest.approx(3.0 * errors[1], rel=1e-9, abs=1e-12)
+
+
 def test_yaw_torque_from_ccw_rotors():
     # speeding up the CCW pair (motors 1, 2) yaws the body clockwise seen from above: +yaw rate in FRD
     w, _ = _hover_world()
