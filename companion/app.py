@@ -569,6 +569,7 @@ class CompanionApp:
             cycle_index=self.stats.cycles,
             telemetry_frozen_s=max(tel.frozen_s(k) for k in (tm.ATTITUDE, tm.ATTITUDE_QUATERNION, tm.LOCAL_POSITION)),
             position_step_m=tel.take_position_step_peak(),
+            telemetry_late_s=tel.late_s,
         )
 
     def _cycle(self, fresh: bool) -> bool:

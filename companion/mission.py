@@ -52,8 +52,10 @@ from companion.control.planner import smoothstep5
 # Mission._start_abort)
 CONTACT_LOST_CAUSE, POSITION_JUMP_CAUSE = "contact_lost", "position_jump"
 FORCE_LIMIT_CAUSE, TILT_LIMIT_CAUSE, TELEMETRY_STALE_CAUSE = "force_limit", "tilt_limit", "telemetry_stale"
+TELEMETRY_LATE_CAUSE = "telemetry_late"
 DROP_FORCE_CAUSES = (
-    CONTACT_LOST_CAUSE, POSITION_JUMP_CAUSE, FORCE_LIMIT_CAUSE, TILT_LIMIT_CAUSE, TELEMETRY_STALE_CAUSE
+    CONTACT_LOST_CAUSE, POSITION_JUMP_CAUSE, FORCE_LIMIT_CAUSE, TILT_LIMIT_CAUSE, TELEMETRY_STALE_CAUSE,
+    TELEMETRY_LATE_CAUSE,
 )  # fmt: skip
 
 # a wait's wall-time bound is this many times its vehicle-time bound (a lockstep simulation may run slower than

@@ -273,6 +273,9 @@ def build_configs(
         "safety": {
             "telemetry_stale_wall_s": 5.0 if lockstep else 0.3,
             "setpoint_gap_max_s": 5.0 if lockstep else 0.25,
+            # lateness compares the wall clock with the vehicle's: a lockstep SITL over sockets pauses the one and
+            # not the other; in-process both are the simulation's clock, exactly
+            "telemetry_late_max_s": 5.0 if lockstep and not args.in_process else 0.15,
         },
     }
     for name, extra in (("--sitl-extra", args.sitl_extra), ("--companion-extra", args.companion_extra)):

@@ -11,7 +11,8 @@ Which checks apply when:
   weight and contact force in quasi-static contact (SPEC section 3); in free flight (a climb, a gust) it
   reads the vehicle's acceleration as force and would abort for nothing;
 - airborne only: telemetry stale (before take-off the companion waits for the link instead), telemetry frozen,
-  a position jump, setpoint gap;
+  telemetry late (each ATTITUDE later than the on-time ones by `telemetry_late_max_s` for `telemetry_late_for_s`:
+  a link whose latency jumped, flown on a state that old), a position jump, setpoint gap;
 - hold only: contact lost.
 When several fire in one cycle the first in `_PRIORITY` is reported: causes that make other measurements
 untrustworthy come first.
@@ -48,6 +49,7 @@ class AbortCause(enum.Enum):
     POSITION_ERROR = "position_error"
     TELEMETRY_STALE = "telemetry_stale"
     TELEMETRY_FROZEN = "telemetry_frozen"  # values unchanged while the stamps go on: a hung estimator
+    TELEMETRY_LATE = "telemetry_late"  # the samples arrive later than they used to: the link's latency jumped
     POSITION_JUMP = "position_jump"  # a position sample far off where its predecessor's velocity carried it
     NON_FINITE_TELEMETRY = "non_finite_telemetry"
     CONTACT_LOST = "contact_lost"
@@ -78,6 +80,22 @@ class SafetyLimits:
         max=10.0,
         doc="attitude or position values repeated bit for bit this long (vehicle time) while flying: a hung "
         "estimator (a real one never repeats: the reference capture has no two equal consecutive samples)",
+    )
+    telemetry_late_max_s: float = param(
+        0.15,
+        unit="s",
+        min=0.01,
+        max=10.0,
+        doc="an ATTITUDE this much later than the on-time ones of the last 10 s (receive time minus stamp) is late "
+        "(a lockstep simulation over sockets pauses the vehicle's clock, not the wall's: set it longer there)",
+    )
+    telemetry_late_for_s: float = param(
+        0.2,
+        unit="s",
+        min=0.0,
+        max=10.0,
+        doc="late samples this long (the control cycle's time) while flying: an abort (a host that paused the "
+        "companion a moment hands it a backlog, late only at its start)",
     )
     position_jump_max_m: float = param(
         0.1,
@@ -141,6 +159,10 @@ class SafetyInputs:
     link_lost: bool = False  # the transport failed (serial port gone, socket error): added beyond the brief
     telemetry_frozen_s: float = 0.0  # how long (vehicle time) attitude or position values have repeated, s
     position_jump_m: float = 0.0  # the largest position step off its velocity since the last cycle, m
+    telemetry_late_s: float = 0.0  # how much later than the on-time ones the newest ATTITUDE arrived, s
+    # the companion's monotonic clock (s; None: t_s), which lateness is timed on: a backlog handed over at once spans
+    # vehicle time, not the companion's
+    wall_s: float | None = None
 
 
 @dataclasses.dataclass(frozen=True, slots=True)
@@ -156,6 +178,7 @@ _PRIORITY: tuple[AbortCause, ...] = (
     AbortCause.NON_FINITE_TELEMETRY,
     AbortCause.TELEMETRY_STALE,
     AbortCause.TELEMETRY_FROZEN,
+    AbortCause.TELEMETRY_LATE,
     AbortCause.POSITION_JUMP,
     AbortCause.SETPOINT_GAP,
     AbortCause.FORCE_LIMIT,
@@ -169,7 +192,10 @@ _AGE_FIELDS = ("attitude_age_vehicle_s", "attitude_age_wall_s", "position_age_ve
 
 def _nan_fields(inputs: SafetyInputs) -> list[str]:
     names = []
-    names_checked = ("t_s", "force_estimate_n", "load_cell_force_n", "tilt_rad", "position_error_m", "setpoint_gap_s")
+    names_checked = (
+        "t_s", "force_estimate_n", "load_cell_force_n", "tilt_rad", "position_error_m", "setpoint_gap_s",
+        "telemetry_late_s",
+    )  # fmt: skip
     for name in (*names_checked, *_AGE_FIELDS):
         v = getattr(inputs, name)
         if v is not None and math.isnan(v):
@@ -184,12 +210,13 @@ class SafetySupervisor:
     `tripped_now` is True only on the step that produced it (the caller logs one event).
     """
 
-    __slots__ = ("_below_since_s", "_verdict", "limits", "tripped_now")
+    __slots__ = ("_below_since_s", "_late_since_s", "_verdict", "limits", "tripped_now")
 
     def __init__(self, limits: SafetyLimits) -> None:
         self.limits = limits
         self._verdict: SafetyVerdict | None = None
         self._below_since_s: float | None = None
+        self._late_since_s: float | None = None
         self.tripped_now = False
 
     @property
@@ -199,7 +226,7 @@ class SafetySupervisor:
     def reset(self) -> None:
         """Clear the latch and the debounce state (a new mission)."""
         self._verdict = None
-        self._below_since_s = None
+        self._below_since_s = self._late_since_s = None
         self.tripped_now = False
 
     def step(self, inputs: SafetyInputs) -> SafetyVerdict | None:
@@ -264,6 +291,7 @@ class SafetySupervisor:
                     f"telemetry frozen: attitude or position values repeated for {i.telemetry_frozen_s:.3f} s of "
                     f"vehicle time (limit {lim.telemetry_frozen_s:g} s)"
                 )
+            self._update_late(i, found)
             if i.position_jump_m >= lim.position_jump_max_m:
                 found[AbortCause.POSITION_JUMP] = (
                     f"position jumped {i.position_jump_m:.3f} m off its velocity in one sample "
@@ -275,6 +303,21 @@ class SafetySupervisor:
                     "below the autopilot's setpoint timeout)"
                 )
         return found
+
+    def _update_late(self, i: SafetyInputs, found: dict[AbortCause, str]) -> None:
+        lim = self.limits
+        now = i.t_s if i.wall_s is None else i.wall_s
+        if i.telemetry_late_s < lim.telemetry_late_max_s:
+            self._late_since_s = None
+            return
+        if self._late_since_s is None:
+            self._late_since_s = now
+        if now - self._late_since_s >= lim.telemetry_late_for_s - _TIME_EPS_S:
+            found[AbortCause.TELEMETRY_LATE] = (
+                f"telemetry late: ATTITUDE {i.telemetry_late_s:.3f} s later than the on-time samples for "
+                f"{now - self._late_since_s:.3f} s (limits {lim.telemetry_late_max_s:g} s, "
+                f"{lim.telemetry_late_for_s:g} s)"
+            )
 
     def _update_contact(self, i: SafetyInputs, force: float | None, found: dict[AbortCause, str]) -> None:
         lim = self.limits

@@ -95,6 +95,8 @@ safety:
   telemetry_stale_s: 0.3
   telemetry_stale_wall_s: 0.3
   telemetry_frozen_s: 0.25        # attitude or position repeated bit for bit this long in the air: a hung estimator
+  telemetry_late_max_s: 0.15      # an ATTITUDE this much later than the on-time ones of the last 10 s: a late link
+  telemetry_late_for_s: 0.2       # ... for this long in the air: an abort (the force dropped)
   position_jump_max_m: 0.1        # one position sample this far off its predecessor's velocity: an estimator reset
   contact_loss_s: 0.2
   contact_loss_force_n: 2.0

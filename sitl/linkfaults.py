@@ -14,10 +14,10 @@ What each fault does to a flight, each shown by a test in tests/test_link_faults
   answer it, signing above all).
 - loss and corruption both ways (5 % and 1 %): the companion keeps holding.
 - latency (telemetry 30 ms with 20 ms of jitter throughout and 0.1 s more for 1 s of the hold; setpoints 20 ms
-  with 5 ms of jitter): the companion keeps holding. Not held: a 0.3 s telemetry spike (1.2 N of force error, no
-  abort: the link has no time reference, TIMESYNC would give one, so the companion cannot tell a late sample from a
-  current one), and setpoints 30-50 ms late (the hover wanders past the standoff's arrival check: the mission
-  aborts, returns and lands).
+  with 5 ms of jitter): the companion keeps holding. A 0.3 s telemetry spike in the hold (held on, 1.2 N of force
+  error) is the abort sequence: each ATTITUDE's lateness against the on-time ones (companion/mavlink/telemetry.py,
+  `Lateness`) trips the supervisor's `telemetry_late`. Setpoints 30-50 ms late are not held (the hover wanders past
+  the standoff's arrival check): the mission aborts, returns and lands.
 - an outage (nothing in either direction for `outage_s` from `outage_start_s` of simulation time): the autopilot
   flies the last setpoint for its GUID_TIMEOUT, then levels and holds altitude; the companion aborts when the link
   is back (the stream was stale for the outage's length): back off, return, land, the log complete.

@@ -139,10 +139,38 @@ def test_uam_sitl_refuses_link_faults_it_could_not_apply(tmp_path: Path) -> None
 # ---- the companion takes a duplicate or an overtaken sample as no news -----------------------------------------
 
 
-def attitude_frame(t_ms: int, roll: float) -> Frame:
-    """An ATTITUDE from the flight controller (1/1), packed and decoded by pymavlink as the link delivers it."""
+def attitude_frame(t_ms: int, roll: float, received_s: float | None = None) -> Frame:
+    """An ATTITUDE from the flight controller (1/1), packed and decoded by pymavlink as the link delivers it,
+    received at `received_s` (default: its stamp)."""
     raw = mavlink.MAVLink_attitude_message(t_ms, roll, 0.0, 0.0, 0.0, 0.0, 0.0).pack(mavlink.MAVLink(None, 1, 1))
-    return Frame(mavlink.MAVLink(None, 0, 0).parse_buffer(raw)[0], raw, t_ms * 1e-3, "rx")
+    t = t_ms * 1e-3 if received_s is None else received_s
+    return Frame(mavlink.MAVLink(None, 0, 0).parse_buffer(raw)[0], raw, t, "rx")
+
+
+def test_lateness_is_how_much_later_than_the_on_time_samples_one_arrives() -> None:
+    """A steady latency and a clock offset cancel out; a latency spike shows as its size and ends with it; a host
+    that paused the companion hands it a backlog late only at its start; a reboot starts the window again."""
+    tel = Telemetry()
+    offset = 123.4  # the companion's clock against the autopilot's
+    for k in range(500):  # 10 s at 50 Hz, 30-50 ms late (30 ms and up to 20 ms of jitter)
+        tel.update(attitude_frame(1000 + 20 * k, 0.1, 1.0 + 0.02 * k + offset + 0.03 + 0.02 * ((k * 7) % 10) / 10))
+        assert tel.late_s <= 0.02 + 1e-9
+    lates = []
+    for k in range(500, 550):  # 0.3 s more for 1 s
+        tel.update(attitude_frame(1000 + 20 * k, 0.1, 1.0 + 0.02 * k + offset + 0.33))
+        lates.append(tel.late_s)
+    assert min(lates) >= 0.28 and max(lates) <= 0.31
+    tel.update(attitude_frame(1000 + 20 * 550, 0.1, 1.0 + 0.02 * 550 + offset + 0.03))
+    assert tel.late_s <= 0.02 + 1e-9  # over: on time again
+    # the companion paused 0.4 s: ten samples handed over at once, the newest on time
+    t_resume = 1.0 + 0.02 * 570 + offset + 0.03
+    for k in range(551, 571):
+        tel.update(attitude_frame(1000 + 20 * k, 0.1, t_resume))
+    assert tel.late_s <= 0.02 + 1e-9
+    # a reboot: the autopilot's clock starts again near 0, the offsets jump by its old time: not late
+    for k in range(CLOCK_RESET_SAMPLES + 5):
+        tel.update(attitude_frame(100 + 20 * k, 0.1, t_resume + 0.02 * (k + 1)))
+    assert tel.late_s <= 0.02 + 1e-9
 
 
 def test_telemetry_keeps_the_newest_sample_whatever_order_frames_arrive_in() -> None:
@@ -236,8 +264,14 @@ def test_a_link_outage_in_the_hold_ends_in_the_abort_sequence_when_the_link_is_b
     h = rehearse_helpers
     sitl = "{link_faults: {outage_start_s: 35.3, outage_s: 2.0}, autopilot: {param_values: {GUID_TIMEOUT: 0.5}}}"
     code, s = h.rehearse(tmp_path, "--in-process", "--sitl-extra", sitl)
-    assert s["aborts"] and s["aborts"][0]["cause"] == "telemetry_stale", s["aborts"]
-    assert "2.0" in s["aborts"][0]["message"] and 37.25 <= s["aborts"][0]["t_s"] <= 37.45, s["aborts"]
+    _assert_the_hold_aborted(code, s, "telemetry_stale", "2.0", (37.25, 37.45))
+
+
+def _assert_the_hold_aborted(code: int, s: dict[str, Any], cause: str, says: str, when_s: tuple[float, float]) -> None:
+    """The hold ended in the abort sequence for `cause` (its message saying `says`, between `when_s`): backed off,
+    returned, landed; no crash, the log complete, exit 1."""
+    assert s["aborts"] and s["aborts"][0]["cause"] == cause, s["aborts"]
+    assert says in s["aborts"][0]["message"] and when_s[0] <= s["aborts"][0]["t_s"] <= when_s[1], s["aborts"]
     phases = [p["phase"] for p in s["phase_log"]]
     assert phases[phases.index("hold") + 1] == "abort" and phases[-3:] == ["return", "land", "done"], phases
     assert s["crash"] is None and s["log_truncated"] is False and code == 1
@@ -297,9 +331,8 @@ def test_setpoint_delays_reach_the_sitl_in_order_when_released_between_periods()
 def test_link_latency_and_a_latency_spike_are_held_through(tmp_path: Path, rehearse_helpers: Any) -> None:
     """Every datagram to the companion 30-50 ms late (30 ms and up to 20 ms of jitter, the order kept), every one
     from it (the setpoints) 20-25 ms late, and a telemetry spike of 0.1 s more for 1 s of the hold: the companion
-    keeps holding (written outcome; seen 0.20 N at most). (Not held, open in issue 15's notes: a 0.3 s telemetry
-    spike in the hold, 1.2 N of force error and no abort, as the link has no time reference; and setpoints 30-50
-    ms late, with which the hover wanders past the standoff's arrival check and the mission aborts safely.)"""
+    keeps holding (written outcome; seen 0.20 N at most). (Setpoints 30-50 ms late are not held: the hover wanders
+    past the standoff's arrival check and the mission aborts safely, open in issue 15's notes.)"""
     h = rehearse_helpers
     faults = "{link_faults: {latency_s: 0.03, jitter_s: 0.02, direction: to_companion}}"
     code, s = h.rehearse(tmp_path / "steady", "--in-process", "--sitl-extra", faults)
@@ -317,3 +350,15 @@ def test_link_latency_and_a_latency_spike_are_held_through(tmp_path: Path, rehea
     h.assert_flight_met_limits(code, s)
     line = next(x for x in (tmp_path / "spike" / "run" / "sitl.log").read_text().splitlines() if "link faults:" in x)
     assert "delayed 10" in line, line  # the second's datagrams, 100 Hz
+
+
+def test_a_latency_spike_too_long_to_hold_ends_in_the_abort_sequence(tmp_path: Path, rehearse_helpers: Any) -> None:
+    """The telemetry 0.3 s late for 1 s of the hold: held on, it cost 1.2 N of force error with no abort (a state
+    that old, pressing). The companion measures each ATTITUDE's lateness against the on-time ones (receive time
+    minus stamp, telemetry.Lateness) and aborts once it has been 0.15 s late for 0.2 s: the force dropped, back
+    off, return, land (written outcome), no crash, the log complete."""
+    h = rehearse_helpers
+    spike = "{link_faults: {latency_s: 0.3, latency_start_s: 35.3, latency_window_s: 1.0, direction: to_companion}}"
+    code, s = h.rehearse(tmp_path, "--in-process", "--sitl-extra", spike)
+    _assert_the_hold_aborted(code, s, "telemetry_late", "later than the on-time samples", (35.4, 35.7))
+    assert s["phases"]["hold"]["force_error_max_n"] <= 0.5, s["phases"]["hold"]  # up to the abort

@@ -223,6 +223,29 @@ def test_contact_loss_by_travel_past_the_surface():
     assert step(in_contact_phase=False, in_hold=False, normal_travel_m=0.5) is None
 
 
+def test_late_telemetry_aborts_once_it_has_lasted_in_the_air_only():
+    sup = SafetySupervisor(SafetyLimits())
+    assert sup.step(ok(t_s=1.0, telemetry_late_s=0.149)) is None
+    assert sup.step(ok(t_s=1.01, telemetry_late_s=0.3)) is None  # late from here
+    assert sup.step(ok(t_s=1.2, telemetry_late_s=0.3)) is None  # 0.19 s
+    v = sup.step(ok(t_s=1.21, telemetry_late_s=0.3))
+    assert v is not None and v.cause == AbortCause.TELEMETRY_LATE and "0.300 s later" in v.message
+    sup = SafetySupervisor(SafetyLimits())
+    for k in range(30):  # late, then on time, then late again: each run counted from its own start
+        t = 1.0 + 0.01 * k
+        assert sup.step(ok(t_s=t, telemetry_late_s=0.0 if k == 15 else 0.3)) is None
+    ground = dict(airborne=False, in_contact_phase=False, in_hold=False)
+    sup = SafetySupervisor(SafetyLimits())
+    assert all(sup.step(ok(t_s=1.0 + 0.01 * k, telemetry_late_s=1.0, **ground)) is None for k in range(50))
+    v = step(telemetry_late_s=math.nan)
+    assert v is not None and v.cause == AbortCause.NON_FINITE_TELEMETRY
+    # timed on the companion's clock where given: a backlog of late samples handed over in 5 ms spans 0.4 s of
+    # vehicle time, and is no abort
+    sup = SafetySupervisor(SafetyLimits())
+    for k in range(20):
+        assert sup.step(ok(t_s=1.0 + 0.02 * k, wall_s=50.0 + 0.00025 * k, telemetry_late_s=0.4 - 0.02 * k)) is None
+
+
 def test_frozen_telemetry_and_a_position_jump_abort_in_the_air_only():
     v = step(telemetry_frozen_s=0.25)
     assert v is not None and v.cause == AbortCause.TELEMETRY_FROZEN and "repeated for 0.250 s" in v.message

@@ -98,6 +98,7 @@ class Snapshot:
     setpoint_gap_s: float  # wall time since the last setpoint sent (0 while not streaming)
     cycle_index: int  # cycles run before this one (the scene's decimation)
     telemetry_frozen_s: float = 0.0  # how long attitude or position values have repeated bit for bit (vehicle s)
+    telemetry_late_s: float = 0.0  # how much later than the on-time ones the newest ATTITUDE arrived (s)
     position_step_m: float = 0.0  # the largest position step off its velocity since the last cycle, m
 
 
@@ -615,6 +616,8 @@ class ControlCycle:
                 normal_travel_m=self._normal_travel(state, phase),
                 telemetry_frozen_s=snap.telemetry_frozen_s,
                 position_jump_m=snap.position_step_m,
+                telemetry_late_s=snap.telemetry_late_s,
+                wall_s=snap.now_s,
             )
         )
         return verdict, stale

@@ -22,6 +22,11 @@ clock nor the vehicle time, so it can neither hold the genuine stream back nor m
 the one before, are the autopilot's clock restarting (a reboot): the last is taken as the new time. An unsigned
 link stays open to an attacker who sends a whole stream; signing (`uam keygen`) closes it.
 
+Lateness (`late_s`): each ATTITUDE's offset, receive time minus its stamp, against the smallest offset of the last
+`LATENESS_WINDOW_S` of stamps. A steady link latency and the two clocks' drift cancel out; a latency spike (a radio
+that buffers, a router that queues) shows as its own size, though the link has no time reference of its own. A
+restart of the autopilot's clock starts the window again.
+
 Pure: no asyncio, no clock (times come from the frames and the caller).
 """
 
@@ -232,6 +237,33 @@ class SampleClock:
         return True
 
 
+LATENESS_WINDOW_S = 10.0  # the smallest receive-minus-stamp offset of this much vehicle time is the on-time one
+
+
+class Lateness:
+    """How much later than the best of the last `window_s` (vehicle time) a stream's samples arrive (s)."""
+
+    def __init__(self, window_s: float = LATENESS_WINDOW_S) -> None:
+        self.window_s = window_s
+        self._best: collections.deque[tuple[float, float]] = collections.deque()  # (stamp, offset), offsets rising
+        self.late_s = 0.0
+
+    def add(self, t_mono_s: float, t_vehicle_s: float) -> float:
+        offset = t_mono_s - t_vehicle_s
+        best = self._best
+        while best and best[-1][1] >= offset:  # never the minimum again while this one is in the window
+            best.pop()
+        best.append((t_vehicle_s, offset))
+        while best[0][0] < t_vehicle_s - self.window_s:
+            best.popleft()
+        self.late_s = offset - best[0][1]
+        return self.late_s
+
+    def reset(self) -> None:
+        self._best.clear()
+        self.late_s = 0.0
+
+
 _VEHICLE_CLOCK_KINDS = (ATTITUDE, ATTITUDE_QUATERNION, LOCAL_POSITION, SERVO_OUTPUT)  # stamped by the autopilot
 
 
@@ -248,6 +280,7 @@ class Telemetry:
         self._clocks = {kind: SampleClock() for kind in KINDS}
         self._same_since: dict[str, float] = {}  # kind -> stamp of the first of the samples with the held values
         self._position_step_peak_m = 0.0  # see take_position_step_peak
+        self._lateness = Lateness()  # of ATTITUDE, the stream the control loop runs on
         self.statustexts: collections.deque[StatusText] = collections.deque(maxlen=STATUSTEXT_HISTORY)
         self.vehicle_time_s: float | None = None  # newest autopilot time stamp seen, s
         s = self.sources
@@ -289,6 +322,11 @@ class Telemetry:
         if sample is None or since is None or sample.t_vehicle_s is None:
             return 0.0
         return sample.t_vehicle_s - since
+
+    @property
+    def late_s(self) -> float:
+        """How much later (s) the newest ATTITUDE arrived than the on-time ones of the last LATENESS_WINDOW_S."""
+        return self._lateness.late_s
 
     def take_position_step_peak(self) -> float:
         """The largest step (m) of a LOCAL_POSITION_NED sample off where its predecessor's position and the two
@@ -369,8 +407,12 @@ class Telemetry:
 
     def _attitude(self, m: Any, t: float) -> str | None:
         tv = m.time_boot_ms * 1e-3
+        before = self._clocks[ATTITUDE].newest_s
         if not self._admit(ATTITUDE, tv):
             return None
+        if before is not None and tv < before:  # the autopilot's clock restarted: the old offsets say nothing
+            self._lateness.reset()
+        self._lateness.add(t, tv)
         names = ("roll", "pitch", "yaw", "rollspeed", "pitchspeed", "yawspeed")
         values = (m.roll, m.pitch, m.yaw, m.rollspeed, m.pitchspeed, m.yawspeed)
         bad = _first_non_finite(names, values)
