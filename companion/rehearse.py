@@ -693,6 +693,17 @@ async def _in_process_flight(
     assert failed is not None  # made by start()
     flight = asyncio.ensure_future(app.run())
     deadline = time.monotonic() + args.timeout_s  # wall time: the loop's clock is the simulation's
+    # the loop's clock moves only while the companion waits: one that never waits would stop it, and this task's
+    # waits with it, so the wall-time deadline is also a thread's (the loop still runs what it is handed)
+    loop = asyncio.get_running_loop()
+
+    def cancel_from_thread() -> None:
+        with contextlib.suppress(RuntimeError):  # the loop closed meanwhile: the flight is over anyway
+            loop.call_soon_threadsafe(flight.cancel)
+
+    watchdog = threading.Timer(args.timeout_s, cancel_from_thread)
+    watchdog.daemon = True
+    watchdog.start()
     seen = 0
     try:
         while True:
@@ -704,6 +715,7 @@ async def _in_process_flight(
                 break
             await asyncio.wait({flight, failed}, timeout=0.2, return_when=asyncio.FIRST_COMPLETED)
     finally:
+        watchdog.cancel()
         if not flight.done():
             flight.cancel()
             with contextlib.suppress(asyncio.CancelledError):

@@ -171,3 +171,29 @@ def test_in_process_refuses_flags_that_need_processes_or_sockets(
 ) -> None:
     line = rehearse_helpers.refused_by_subprocess("--in-process", *args)  # exit 2, one line, nothing started
     assert line.startswith(f"uam rehearse: {pattern}"), line
+
+
+def test_a_companion_that_never_waits_still_ends_at_the_wall_time_limit(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """In-process the clock moves only while the companion waits: a companion that never waits (a loop that only
+    yields) stops it, and with it every timeout on the loop. The rehearsal's wall-time limit is a thread's, so the
+    flight still ends then, reported as not finished."""
+    import argparse
+
+    from companion import app as app_mod
+    from companion import rehearse
+
+    async def spin(self: Any) -> int:
+        while True:
+            await asyncio.sleep(0)
+
+    monkeypatch.setattr(app_mod.CompanionApp, "run", spin)
+    p = argparse.ArgumentParser()
+    rehearse.add_arguments(p)
+    args = p.parse_args(["--in-process", "--json", "--timeout-s", "2", "--out", str(tmp_path / "run")])
+    t0 = time.monotonic()
+    s = rehearse.run(args)
+    took = time.monotonic() - t0
+    assert 2.0 <= took < 30.0, took
+    assert s["passed"] is False and any("did not finish within 2 s of wall time" in f for f in s["failures"]), s
