@@ -220,6 +220,7 @@ def build_configs(
 ) -> tuple[dict[str, Any], dict[str, Any]]:
     """The SITL's and the companion's configs; `gcs_port` None: the SITL has the companion's link alone."""
     lockstep = args.speedup is None and not args.realtime
+    exact = not lockstep or args.in_process  # the companion's clock runs with the vehicle's (see the safety limits)
     # lockstep: the pace of the simulation while the companion sends no setpoints (before it takes the vehicle,
     # while the autopilot lands it): faster than real time, as the lockstep flight itself is
     speedup = 1.0 if args.realtime else (args.speedup if args.speedup is not None else LOCKSTEP_IDLE_SPEEDUP)
@@ -262,20 +263,18 @@ def build_configs(
         "autopilot": {"flavor": args.flavor, "attitude_rate_hz": args.rate_hz},
         "vehicle": {"mass_kg": 1.8},
         "target": {"point_ned_m": point, "inclination_deg": args.slope_deg},
-        # lockstep: a deadline cycle would send an extra setpoint and buy an extra period, so results would
-        # depend on the machine's load; the SITL's own 0.2 s guard keeps time moving instead
-        "control": {"method": args.controller, "rate_hz": args.rate_hz, "deadline_periods": 50.0 if lockstep else 2.0},
+        # wall-time limits as on the vehicle where the companion's clock is exact: paced, or in-process (the loop's
+        # clock is the simulation's); in lockstep over sockets the simulation pauses while a process waits for the
+        # CPU, so wall-time ages say nothing there (and a deadline cycle would buy an extra period: results would
+        # depend on the host's load)
+        "control": {"method": args.controller, "rate_hz": args.rate_hz, "deadline_periods": 2.0 if exact else 50.0},
         "mission": {"force_n": args.force_n, "ramp_s": args.ramp_s, "hold_s": args.hold_s, "takeoff": True},
         "servo": {**servo_map, "angle_min_rad": -math.pi / 2.0, "angle_max_rad": math.pi / 2.0},
-        # lockstep: a reading is as old in wall time as the simulation's last pause; paced: as on the vehicle
-        "load_cell": {"enabled": bool(args.load_cell), "max_age_s": 1.0 if lockstep else 0.1},
-        # in lockstep the simulation may pause while a process waits for the CPU: wall-time ages say nothing
+        "load_cell": {"enabled": bool(args.load_cell), "max_age_s": 0.1 if exact else 1.0},
         "safety": {
-            "telemetry_stale_wall_s": 5.0 if lockstep else 0.3,
-            "setpoint_gap_max_s": 5.0 if lockstep else 0.25,
-            # lateness compares the wall clock with the vehicle's: a lockstep SITL over sockets pauses the one and
-            # not the other; in-process both are the simulation's clock, exactly
-            "telemetry_late_max_s": 5.0 if lockstep and not args.in_process else 0.15,
+            "telemetry_stale_wall_s": 0.3 if exact else 5.0,
+            "setpoint_gap_max_s": 0.25 if exact else 5.0,
+            "telemetry_late_max_s": 0.15 if exact else 5.0,  # the wall clock against the vehicle's
         },
     }
     for name, extra in (("--sitl-extra", args.sitl_extra), ("--companion-extra", args.companion_extra)):

@@ -19,8 +19,9 @@ What each fault does to a flight, each shown by a test in tests/test_link_faults
   `Lateness`) trips the supervisor's `telemetry_late`. Setpoints 30-50 ms late are not held (the hover wanders past
   the standoff's arrival check): the mission aborts, returns and lands.
 - an outage (nothing in either direction for `outage_s` from `outage_start_s` of simulation time): the autopilot
-  flies the last setpoint for its GUID_TIMEOUT, then levels and holds altitude; the companion aborts when the link
-  is back (the stream was stale for the outage's length): back off, return, land, the log complete.
+  flies the last setpoint for its GUID_TIMEOUT, then levels and holds altitude; the companion, on the vehicle's
+  wall-time limits, aborts 0.3 s in (stale), hands the vehicle to the autopilot's land mode once blind for 1 s, and
+  asks again when the link is back: the autopilot lands it, the log complete.
 In lockstep (sitl/inprocess.py) time moves whenever the companion waits, so a setpoint lost on the way to the SITL,
 an ATTITUDE lost or still on its way to the companion, and an outage all let the simulation run on as the vehicle
 would, with no special case.

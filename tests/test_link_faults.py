@@ -252,19 +252,25 @@ def test_a_lossy_link_both_ways_is_held_through(tmp_path: Path, rehearse_helpers
     assert line.count("lost") == 2, line
 
 
-def test_a_link_outage_in_the_hold_ends_in_the_abort_sequence_when_the_link_is_back(
-    tmp_path: Path, rehearse_helpers: Any
-) -> None:
+def test_a_link_outage_in_the_hold_ends_in_the_autopilots_land_mode(tmp_path: Path, rehearse_helpers: Any) -> None:
     """Nothing either way for 2 s of the hold, with the deployment's GUID_TIMEOUT (0.5 s, deploy/ardupilot.param):
-    the autopilot flies the last setpoint, then levels and holds its altitude (the contact is let go); the companion
-    hears nothing, and when the link is back it takes the stream as stale for the 2 s it was gone and aborts: the
-    force dropped, back off, return, land (written outcome). In lockstep time moves on while the companion waits.
-    With ArduPilot's default GUID_TIMEOUT of 3 s the vehicle, flying the last setpoint open loop against the
-    surface, struck it 1.7 s into the outage: the deployment's value matters (not a test: the SITL's outcome)."""
+    the autopilot flies the last setpoint, then levels and holds its altitude (the contact is let go). The companion
+    runs the vehicle's wall-time limits in-process (its clock is the simulation's): 0.3 s into the outage the
+    telemetry is stale and it aborts, blind; after blind_handover_s (1 s) without a position it hands the vehicle to
+    the autopilot's land mode, a request the outage loses and the land phase asks again once the link is back; the
+    autopilot lands it (written outcome: the companion's exit 3, the autopilot's landing; no crash, the log
+    complete). With ArduPilot's default GUID_TIMEOUT of 3 s the vehicle, flying the last setpoint open loop against
+    the surface, struck it 1.7 s into the outage: the deployment's value matters (not a test: the SITL's outcome)."""
     h = rehearse_helpers
     sitl = "{link_faults: {outage_start_s: 35.3, outage_s: 2.0}, autopilot: {param_values: {GUID_TIMEOUT: 0.5}}}"
     code, s = h.rehearse(tmp_path, "--in-process", "--sitl-extra", sitl)
-    _assert_the_hold_aborted(code, s, "telemetry_stale", "2.0", (37.25, 37.45))
+    assert s["aborts"] and s["aborts"][0]["cause"] == "telemetry_stale", s["aborts"]
+    assert "wall" in s["aborts"][0]["message"] and 35.2 <= s["aborts"][0]["t_s"] <= 35.4, s["aborts"]
+    phases = [p["phase"] for p in s["phase_log"]]
+    assert phases[phases.index("hold") + 1 :] == ["abort", "land", "done"], phases
+    land = next(p for p in s["phase_log"] if p["phase"] == "land")  # stamped with the last vehicle time heard
+    assert "no valid position for 1 s in the abort" in land["why"], land
+    assert s["crash"] is None and s["log_truncated"] is False and s["exit_code"] == 3 and code == 1
 
 
 def _assert_the_hold_aborted(code: int, s: dict[str, Any], cause: str, says: str, when_s: tuple[float, float]) -> None:
