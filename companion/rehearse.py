@@ -249,8 +249,9 @@ def build_configs(
         "autopilot": {"arming_settle_s": 0.0, "arm_servo": servo_map},
     }
     if args.flavor == "ardupilot":
-        # what an operator sets once on the real vehicle (deploy/README.md)
-        sitl["autopilot"]["param_values"] = {"GUID_OPTIONS": 8}
+        # what an operator sets once on the real vehicle (deploy/ardupilot.param, deploy/README.md): thrust as
+        # thrust, and the last setpoint held 0.5 s (not ArduPilot's 3 s) before the autopilot levels and holds
+        sitl["autopilot"]["param_values"] = {"GUID_OPTIONS": 8, "GUID_TIMEOUT": 0.5}
     faults: dict[str, float] = {}  # on the in-memory transport (run(): --in-process)
     if args.link_loss:
         faults["loss"] = args.link_loss

@@ -253,8 +253,9 @@ def test_a_lossy_link_both_ways_is_held_through(tmp_path: Path, rehearse_helpers
 
 
 def test_a_link_outage_in_the_hold_ends_in_the_autopilots_land_mode(tmp_path: Path, rehearse_helpers: Any) -> None:
-    """Nothing either way for 2 s of the hold, with the deployment's GUID_TIMEOUT (0.5 s, deploy/ardupilot.param):
-    the autopilot flies the last setpoint, then levels and holds its altitude (the contact is let go). The companion
+    """Nothing either way for 2 s of the hold, with the deployment's GUID_TIMEOUT (0.5 s, deploy/ardupilot.param, as
+    every rehearsal's ArduPilot has it): the autopilot flies the last setpoint, then levels and holds its altitude
+    (the contact is let go). The companion
     runs the vehicle's wall-time limits in-process (its clock is the simulation's): 0.3 s into the outage the
     telemetry is stale and it aborts, blind; after blind_handover_s (1 s) without a position it hands the vehicle to
     the autopilot's land mode, a request the outage loses and the land phase asks again once the link is back; the
@@ -262,8 +263,11 @@ def test_a_link_outage_in_the_hold_ends_in_the_autopilots_land_mode(tmp_path: Pa
     complete). With ArduPilot's default GUID_TIMEOUT of 3 s the vehicle, flying the last setpoint open loop against
     the surface, struck it 1.7 s into the outage: the deployment's value matters (not a test: the SITL's outcome)."""
     h = rehearse_helpers
-    sitl = "{link_faults: {outage_start_s: 35.3, outage_s: 2.0}, autopilot: {param_values: {GUID_TIMEOUT: 0.5}}}"
+    sitl = (
+        "{link_faults: {outage_start_s: 35.3, outage_s: 2.0}}"  # GUID_TIMEOUT 0.5 s: the rehearsal's, the deployment's
+    )
     code, s = h.rehearse(tmp_path, "--in-process", "--sitl-extra", sitl)
+    assert (tmp_path / "run" / "sitl.yaml").read_text().count("GUID_TIMEOUT: 0.5") == 1
     assert s["aborts"] and s["aborts"][0]["cause"] == "telemetry_stale", s["aborts"]
     assert "wall" in s["aborts"][0]["message"] and 35.2 <= s["aborts"][0]["t_s"] <= 35.4, s["aborts"]
     phases = [p["phase"] for p in s["phase_log"]]
