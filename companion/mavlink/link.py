@@ -4,11 +4,12 @@
         link.add_listener(telemetry.update)
         result = await link.command_long(1, 1, 400, (1.0,))
 
-Transports (pymavlink connection-string syntax): `udpin:HOST:PORT` listens and talks to the flight controller
-once it is heard (see below), `udpout:HOST:PORT` sends to that address and receives its replies,
-`tcp:HOST:PORT` connects as a TCP client, `DEVICE,BAUD` or `DEVICE` opens a serial port (non-blocking, watched
-with `loop.add_reader`). `MavlinkLink(config, transport=...)` carries the frames on a given
-`companion.mavlink.transport.Transport` instead (an in-memory pair: SITL and companion in one process).
+Transports (pymavlink connection-string syntax; `companion.mavlink.transport` has them behind one protocol):
+`udpin:HOST:PORT` listens and talks to the flight controller once it is heard (see below), `udpout:HOST:PORT` sends
+to that address and receives its replies, `tcp:HOST:PORT` connects as a TCP client, `DEVICE,BAUD` or `DEVICE` opens
+a serial port (non-blocking, watched with `loop.add_reader`). `MavlinkLink(config, transport=...)` carries the
+frames on a given `companion.mavlink.transport.Transport` instead (an in-memory pair: SITL and companion in one
+process).
 Receiving never blocks and never polls; sending never waits: a frame the transport cannot take now (no UDP
 peer yet, a full serial buffer, a TCP buffer over `WRITE_BUFFER_LIMIT_BYTES`) is dropped and counted.
 
@@ -43,10 +44,8 @@ import asyncio
 import collections
 import contextlib
 import dataclasses
-import fcntl
 import logging
 import math
-import os
 import struct
 import time
 from collections.abc import AsyncIterator, Callable, Sequence
@@ -56,67 +55,26 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from companion.control.params import param, validate
 from companion.mavlink.signing import SigningKey, enable_signing, load_signing_key
-from companion.mavlink.transport import Transport
+from companion.mavlink.transport import (
+    Address,
+    Endpoint,
+    GivenTransport,
+    LinkTransport,
+    Transport,
+    link_transport,
+    parse_endpoint,
+)
 
 log = logging.getLogger(__name__)
 
 Message = mavlink.MAVLink_message
 Target = tuple[int, int]  # (system id, component id)
 
-ENDPOINT_FORMS = "udpin:HOST:PORT, udpout:HOST:PORT, tcp:HOST:PORT, DEVICE,BAUD or DEVICE (e.g. /dev/serial0,921600)"
-DEFAULT_BAUD = 115200  # pymavlink's default for a serial device given without a baud rate
-WRITE_BUFFER_LIMIT_BYTES = 65536  # ~0.7 s of a 921600 baud UART: beyond it a frame is stale, drop it
-_SERIAL_READ_BYTES = 4096
-_UDP_READ_BYTES = 65535
 _PARAM_ID_MAX_CHARS = 16
 _MAV_PARAM_TYPE_REAL32 = mavlink.MAV_PARAM_TYPE_REAL32
 # With a key, the only messages taken unsigned: a SiK radio's RADIO_STATUS (link quality; it cannot change a
 # mode, an arming state or a setpoint). Everything else must carry a valid signature.
 UNSIGNED_ALLOWED = frozenset({mavlink.MAVLINK_MSG_ID_RADIO_STATUS})
-
-
-@dataclasses.dataclass(frozen=True, slots=True)
-class Endpoint:
-    """A parsed endpoint: kind is "udpin", "udpout", "tcp" or "serial"; host/port for the network kinds,
-    device/baud for serial."""
-
-    kind: str
-    host: str = ""
-    port: int = 0
-    device: str = ""
-    baud: int = 0
-
-    def __str__(self) -> str:
-        if self.kind == "serial":
-            return f"{self.device},{self.baud}"
-        return f"{self.kind}:{self.host}:{self.port}"
-
-
-def parse_endpoint(text: str) -> Endpoint:
-    """Parse a connection string; ValueError naming the value and the accepted forms when it is malformed."""
-    if not isinstance(text, str):
-        raise ValueError(f"endpoint {text!r} must be a string; accepted forms: {ENDPOINT_FORMS}")
-    if not text.strip():
-        raise ValueError(f"endpoint {text!r} is empty; accepted forms: {ENDPOINT_FORMS}")
-    for kind in ("udpin", "udpout", "tcp"):
-        if text.startswith(kind + ":"):
-            host, sep, port = text[len(kind) + 1 :].rpartition(":")
-            if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
-                raise ValueError(
-                    f"endpoint {text!r}: expected {kind}:HOST:PORT with a port in 1..65535; "
-                    f"accepted forms: {ENDPOINT_FORMS}"
-                )
-            return Endpoint(kind, host=host, port=int(port))
-    if text.startswith("/"):
-        device, sep, baud = text.rpartition(",")
-        if not sep:
-            return Endpoint("serial", device=text, baud=DEFAULT_BAUD)
-        if not device or not baud.isdigit() or int(baud) <= 0:
-            raise ValueError(
-                f"endpoint {text!r}: expected DEVICE,BAUD with a positive baud rate; accepted forms: {ENDPOINT_FORMS}"
-            )
-        return Endpoint("serial", device=device, baud=int(baud))
-    raise ValueError(f"endpoint {text!r} not understood; accepted forms: {ENDPOINT_FORMS}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -258,13 +216,20 @@ class _MavFile:
 class MavlinkLink:
     """The link. Use `open_link(config)` (or `async with MavlinkLink(config) as link`).
 
-    `transport`: carry the frames on this `Transport` (e.g. one end of an in-memory pair) instead of opening the
-    config's endpoint; its datagrams are handled as UDP datagrams of that endpoint's kind (udpin: peer locking)."""
+    The endpoint's transport (`companion.mavlink.transport.link_transport`: UDP, TCP or serial) is opened on entry.
+    `transport` injects another instead: a `LinkTransport` is driven as it is (its flags say how); a plain
+    `Transport` (e.g. one end of an in-memory pair) has its datagrams handled as UDP datagrams of the endpoint's
+    kind (udpin: peer locking). The endpoint still names the link in logs and the config."""
 
-    def __init__(self, config: LinkConfig, transport: Transport | None = None) -> None:
+    def __init__(self, config: LinkConfig, transport: Transport | LinkTransport | None = None) -> None:
         self.config = config
-        self._given_transport = transport
         self.endpoint = config.parsed_endpoint
+        if transport is None:
+            self._t: LinkTransport = link_transport(self.endpoint)
+        elif isinstance(transport, LinkTransport):
+            self._t = transport
+        else:
+            self._t = GivenTransport(transport, learns_peer=self.endpoint.kind == "udpin")
         self.stats = LinkStats()
         self.mav = mavlink.MAVLink(_MavFile(self), config.source_system, config.source_component)
         self.mav.robust_parsing = True  # bad frames come back as BAD_DATA objects instead of exceptions
@@ -277,12 +242,9 @@ class MavlinkLink:
         self._listeners: list[Callable[[Frame], None]] = []
         self._waiters: list[tuple[Callable[[Message], bool], asyncio.Future[Message | None]]] = []
         self._loop: asyncio.AbstractEventLoop | None = None
-        self._transport: Any = None  # asyncio transport (UDP, TCP) or None for serial
-        self._serial: Any = None
-        self._serial_fd = -1
-        self._udp_peer: tuple[Any, ...] | None = None  # udpin: locked to the flight controller's address
-        self._rx_addr: tuple[Any, ...] | None = None  # udpin: sender of the datagram being parsed
-        self._refused_addrs: set[tuple[Any, ...]] = set()
+        self._peer: Address | None = None  # a transport that learns_peer (udpin): the flight controller's address
+        self._rx_addr: Address | None = None  # the sender of the datagram being parsed
+        self._refused_addrs: set[Address] = set()
         self._pending_drop = False  # the frame being sent was dropped by the transport
         self._closed = True
         self._heartbeat_task: asyncio.Task[None] | None = None
@@ -299,20 +261,15 @@ class MavlinkLink:
 
     async def __aenter__(self) -> MavlinkLink:
         self._loop = asyncio.get_running_loop()
-        given = self._given_transport
-        if given is not None:
-            given.start(self._on_datagram)
-            log.info("MAVLink link open on %s (instead of %s) as %d/%d", given.name, self.endpoint, *self._ids())
-        elif self.endpoint.kind == "serial":
-            # a USB flight controller's device appears only once it is powered: a missing port is waited for
-            try:
-                self._open_serial(self._loop)
-                log.info("MAVLink link open on %s as %d/%d", self.endpoint, *self._ids())
-            except OSError as exc:
-                log.warning("MAVLink %s: cannot open (%s); retrying every %g s", self.endpoint, exc, self._retry_s())
-                self._lost_since_s = self._loop.time()
-        else:
+        try:
             await self._open()
+        except OSError as exc:
+            if not self._t.waits_for_device:
+                raise
+            # a USB flight controller's device appears only once it is powered: a missing port is waited for
+            why = exc.__cause__ or exc
+            log.warning("MAVLink %s: cannot open (%s); retrying every %g s", self.endpoint, why, self._retry_s())
+            self._lost_since_s = self._loop.time()
         self._closed = False
         self._heartbeat_task = asyncio.create_task(self._heartbeat_loop(), name="mavlink-heartbeat")
         self._watch_task = asyncio.create_task(self._watch_loop(), name="mavlink-watch")
@@ -349,20 +306,16 @@ class MavlinkLink:
         return not self._closed and self._lost_since_s is None
 
     def _transport_lost(self, why: str) -> None:
-        """The serial port or the TCP connection failed: close it, log the outage, reopen it in the background."""
+        """The transport failed (a serial port gone, a TCP connection dropped): close it, log the outage and, where it
+        `reopens`, reopen it in the background."""
         if self._closed or self._lost_since_s is not None:
             return
-        if self._serial is not None:
-            if self._loop is not None:
-                self._loop.remove_reader(self._serial_fd)
-            with contextlib.suppress(OSError):
-                self._serial.close()
-            self._serial, self._serial_fd = None, -1
-        if self._transport is not None:
-            self._transport.close()
-            self._transport = None
+        self._t.close()
         self._reset_parser()
         self._lost_since_s = self._now()
+        if not self._t.reopens:
+            log.warning("MAVLink link %s lost: %s; not reopened", self._t.name, why)
+            return
         log.warning("MAVLink link %s lost: %s; reopening every %g s", self.endpoint, why, self._retry_s())
         self._start_reconnect()
 
@@ -421,54 +374,21 @@ class MavlinkLink:
                 log.exception("MAVLink restored-listener %r failed", fn)
 
     async def _open(self) -> None:
-        ep, loop = self.endpoint, self._loop
-        if loop is None:
-            raise RuntimeError("MavlinkLink opened outside an event loop")
         try:
-            if ep.kind == "udpin":
-                self._transport, _ = await loop.create_datagram_endpoint(
-                    lambda: _UdpProtocol(self), local_addr=(ep.host, ep.port)
-                )
-            elif ep.kind == "udpout":
-                self._transport, _ = await loop.create_datagram_endpoint(
-                    lambda: _UdpProtocol(self), remote_addr=(ep.host, ep.port)
-                )
-                self._udp_peer = (ep.host, ep.port)
-            elif ep.kind == "tcp":
-                self._transport, _ = await loop.create_connection(lambda: _StreamProtocol(self), ep.host, ep.port)
-            else:
-                self._open_serial(loop)
+            await self._t.open(self._on_received, self._transport_lost)
         except OSError as exc:
-            raise OSError(f"cannot open MAVLink endpoint {ep}: {exc.strerror or exc}") from exc
+            raise OSError(f"cannot open MAVLink endpoint {self.endpoint}: {exc.strerror or exc}") from exc
         if self._lost_since_s is None:
-            log.info("MAVLink link open on %s as %d/%d", ep, *self._ids())
-
-    def _open_serial(self, loop: asyncio.AbstractEventLoop) -> None:
-        import serial  # pyserial, only needed for this transport
-
-        ep = self.endpoint
-        try:
-            port = serial.Serial(ep.device, ep.baud, timeout=0, write_timeout=0)
-        except (serial.SerialException, ValueError) as exc:
-            raise OSError(str(exc)) from exc
-        fd = port.fileno()
-        fcntl.fcntl(fd, fcntl.F_SETFL, fcntl.fcntl(fd, fcntl.F_GETFL) | os.O_NONBLOCK)
-        self._serial, self._serial_fd = port, fd
-        loop.add_reader(fd, self._on_serial_readable)
+            name = self._t.name
+            on = name if name == str(self.endpoint) else f"{name} (instead of {self.endpoint})"
+            log.info("MAVLink link open on %s as %d/%d", on, *self._ids())
 
     def _close(self) -> None:
+        was_open = not self._closed and self._lost_since_s is None
         self._closed = True
-        if self._given_transport is not None:
-            self._given_transport.close()
-        if self._serial is not None:
-            if self._loop is not None:
-                self._loop.remove_reader(self._serial_fd)
-            with contextlib.suppress(OSError):
-                self._serial.close()
-            self._serial = None
-        if self._transport is not None:
-            self._transport.close()
-            self._transport = None
+        self._t.close()
+        if was_open:  # our own close (the end of the flight): said, as it is no fault
+            log.info("MAVLink link %s closed", self._t.name)
         for _, fut in list(self._waiters):
             if not fut.done():
                 fut.set_result(None)
@@ -545,33 +465,9 @@ class MavlinkLink:
             self.stats.tx_dropped += 1
 
     def _write(self, data: bytes) -> bool:
-        if self._closed:
+        if self._closed or self._lost_since_s is not None:
             return False
-        if self._given_transport is not None:
-            return self._given_transport.send(data)
-        if self._serial is not None:
-            try:
-                n = os.write(self._serial_fd, data)
-            except BlockingIOError:
-                return False
-            except OSError as exc:
-                log.debug("serial %s: write failed: %s", self.endpoint, exc)
-                return False
-            return n == len(data)  # a partial write loses the frame's tail, as an overrun UART would
-        transport = self._transport
-        if transport is None or transport.is_closing():
-            return False
-        if transport.get_write_buffer_size() > WRITE_BUFFER_LIMIT_BYTES:
-            return False
-        if self.endpoint.kind == "udpin":
-            if self._udp_peer is None:
-                return False  # nobody has spoken to us yet: no one to reply to
-            transport.sendto(data, self._udp_peer)
-        elif self.endpoint.kind == "udpout":
-            transport.sendto(data)
-        else:
-            transport.write(data)
-        return True
+        return self._t.send(data, self._peer)
 
     def _on_sent(self, msg: Message) -> None:
         if self._pending_drop:
@@ -582,9 +478,9 @@ class MavlinkLink:
 
     # ---- receiving -------------------------------------------------------------------------------------------
 
-    def _on_datagram(self, data: bytes, addr: tuple[Any, ...]) -> None:
-        if self.endpoint.kind == "udpin":
-            peer = self._udp_peer
+    def _on_received(self, data: bytes, addr: Address) -> None:
+        if self._t.learns_peer:
+            peer = self._peer
             if peer is not None and addr != peer:
                 last = self._last_peer_rx_s
                 if last is None or self._now() - last < self.config.peer_relock_s:
@@ -599,31 +495,18 @@ class MavlinkLink:
                     peer[1],
                     self._now() - last,
                 )
-                self._udp_peer = None
+                self._peer = None
                 self._refused_addrs.discard(addr)
             elif peer is not None:
                 self._last_peer_rx_s = self._now()
             self._rx_addr = addr
         self._on_bytes(data)
         # a datagram holds whole frames: a frame cut at its end can never be completed
-        if self.mav.buf_len() > 0:
+        if self._t.datagrams and self.mav.buf_len() > 0:
             self.stats.rx_truncated += 1
             self._reset_parser()
 
-    def _on_serial_readable(self) -> None:
-        try:
-            data = os.read(self._serial_fd, _SERIAL_READ_BYTES)
-        except BlockingIOError:
-            return
-        except OSError as exc:
-            self._serial_gone(str(exc))
-            return
-        if not data:
-            self._serial_gone("end of file")  # readable at EOF forever: stop watching, or the loop would spin
-            return
-        self._on_bytes(data)
-
-    def _refuse(self, addr: tuple[Any, ...], peer: tuple[Any, ...], n_bytes: int) -> None:
+    def _refuse(self, addr: Address, peer: Address, n_bytes: int) -> None:
         self.stats.rx_bytes += n_bytes
         self.stats.rx_refused_sender += 1
         if addr not in self._refused_addrs:
@@ -637,8 +520,8 @@ class MavlinkLink:
                 peer[1],
             )
 
-    def _lock_peer(self, addr: tuple[Any, ...]) -> None:
-        self._udp_peer = addr
+    def _lock_peer(self, addr: Address) -> None:
+        self._peer = addr
         self._last_peer_rx_s = self._now()
         c = self.config
         log.info(
@@ -649,10 +532,6 @@ class MavlinkLink:
             addr[0],
             addr[1],
         )
-
-    def _serial_gone(self, why: str) -> None:
-        # readable at EOF / EIO for ever: stop watching the old descriptor at once, or the loop would spin
-        self._transport_lost(f"serial read failed: {why}")
 
     def _reset_parser(self) -> None:
         # pymavlink keeps its parse state in these attributes; resetting them discards a partial frame
@@ -714,7 +593,7 @@ class MavlinkLink:
         if msg.get_srcSystem() == self.config.source_system and msg.get_srcComponent() == self.config.source_component:
             st.rx_echo += 1
             return
-        if self.endpoint.kind == "udpin" and self._udp_peer is None:
+        if self._t.learns_peer and self._peer is None:
             if not self._from_autopilot(msg) or self._rx_addr is None:
                 st.rx_before_peer += 1
                 return
@@ -745,12 +624,6 @@ class MavlinkLink:
             except Exception:
                 self.stats.listener_errors += 1
                 log.exception("MAVLink listener %r failed on %s", fn, frame.msg.get_type())
-
-    def _connection_lost(self, exc: Exception | None) -> None:
-        if self._closed:  # our own close (the end of the flight): say so, it is no fault
-            log.info("MAVLink link %s closed", self.endpoint)
-            return
-        self._transport_lost(str(exc or "closed by the autopilot's side"))
 
     # ---- protocols -------------------------------------------------------------------------------------------
 
@@ -890,31 +763,10 @@ async def _next(queue: asyncio.Queue[Message], timeout_s: float) -> Message | No
         return None
 
 
-class _UdpProtocol(asyncio.DatagramProtocol):
-    def __init__(self, link: MavlinkLink) -> None:
-        self._link = link
-
-    def datagram_received(self, data: bytes, addr: tuple[Any, ...]) -> None:
-        self._link._on_datagram(data, addr)
-
-    def error_received(self, exc: Exception) -> None:
-        # e.g. ECONNREFUSED on udpout while the peer is not up yet: keep going
-        log.debug("MAVLink UDP %s: %s", self._link.endpoint, exc)
-
-
-class _StreamProtocol(asyncio.Protocol):
-    def __init__(self, link: MavlinkLink) -> None:
-        self._link = link
-
-    def data_received(self, data: bytes) -> None:
-        self._link._on_bytes(data)
-
-    def connection_lost(self, exc: Exception | None) -> None:
-        self._link._connection_lost(exc)
-
-
 @contextlib.asynccontextmanager
-async def open_link(config: LinkConfig, transport: Transport | None = None) -> AsyncIterator[MavlinkLink]:
+async def open_link(
+    config: LinkConfig, transport: Transport | LinkTransport | None = None
+) -> AsyncIterator[MavlinkLink]:
     """Open the link (on `transport` when given, see MavlinkLink), start its heartbeat; both end with the block."""
     async with MavlinkLink(config, transport) as link:
         yield link
