@@ -436,7 +436,7 @@ def summarize(log_path: Path, args: argparse.Namespace, exit_code: int | None) -
     contact_lost_at: float | None = None
     phases: list[dict[str, Any]] = []
     aborts: list[dict[str, Any]] = []
-    ended: list[dict[str, Any]] = []  # phase changes into ABORT_PHASES
+    ended: list[dict[str, Any]] = []  # phase changes into ABORT_PHASES, and into land other than from return
     tilt_max = 0.0
     compute: list[float] = []
     latency: list[float] = []
@@ -463,8 +463,12 @@ def summarize(log_path: Path, args: argparse.Namespace, exit_code: int | None) -
                 t_first = p["t_vehicle_s"] if t_first is None else t_first
                 t_last = p["t_vehicle_s"]
         elif r.topic == MISSION_PHASE:
+            before = phases[-1]["phase"] if phases else None
             phases.append({"t_s": round(p["t_vehicle_s"], 3), "phase": p["phase"], "why": p.get("why", "")})
-            if p["phase"] in ABORT_PHASES:
+            # land is the mission's end after return; from anywhere else (no lift-off within its timeout) the mission
+            # gave the vehicle to the autopilot's land mode early: an abort of its own (from an abort phase, that
+            # abort is already counted)
+            if p["phase"] in ABORT_PHASES or (p["phase"] == "land" and before not in ("return", *ABORT_PHASES)):
                 ended.append(phases[-1])
         elif r.topic == SAFETY_EVENT:
             aborts.append({"t_s": round(p["t_vehicle_s"], 3), "cause": p["cause"], "message": p["message"]})
@@ -502,7 +506,7 @@ def summarize(log_path: Path, args: argparse.Namespace, exit_code: int | None) -
         failures.append(f"contact lost at t = {contact_lost_at:.2f} s")
     if aborts:
         first = aborts[0]
-        mission_end = first["cause"] in ABORT_PHASES  # its message says where and why ("abort in calibrate: ...")
+        mission_end = first["cause"] in (*ABORT_PHASES, "land")  # its message says where and why ("abort in ...")
         failures.append(f"ended early: {first['message']}" if mission_end else f"aborted: {first['cause']}")
     crash = next((e["text"] for e in sim_events if e["text"].startswith(SIM_CRASH_PREFIX)), None)
     if crash is not None:

@@ -12,9 +12,10 @@ import pytest
 
 from companion.config import config_from_mapping
 from companion.control.cycle import LIFTOFF_THRUST_RATE_1_S, LIFTOFF_THRUST_START, ControlCycle, Snapshot
-from companion.log.topics import CONTROL_CYCLE
+from companion.control.thrust_model import GRAVITY_M_S2
+from companion.log.topics import CONTROL_CYCLE, ESTIMATOR_CONTACT_FORCE
 from companion.mavlink import telemetry as tm
-from companion.mission import FLYING_PHASES, Phase
+from companion.mission import FLYING_PHASES, LIFTOFF_HEIGHT_M, Phase
 
 YAW_RAD = 0.3
 PERIOD_S = 0.01
@@ -135,3 +136,44 @@ def test_a_non_finite_attitude_in_flight_trips_the_supervisor_and_keeps_the_weig
     assert r.safety_event is not None and r.safety_event["cause"] == "non_finite_telemetry", r.safety_event
     assert r.setpoint is not None and r.setpoint.throttle > 0.0
     assert dict(r.records)[CONTROL_CYCLE]["thrust_n"] == pytest.approx(config.vehicle.weight_n)
+
+
+def _lift_off(cycle: ControlCycle, v_up_m_s: float, ground_cycles: int = 250) -> tuple[list[Any], float]:
+    """The take-off ramp on the ground, then one sample 4 cm up climbing at `v_up_m_s`: (the lift-off cycle's and
+    the next cycle's results, the motors' lagged thrust in the last cycle on the ground)."""
+    results = _fly(cycle, _take_off_sequence(ground_cycles))
+    applied = dict(results[-1].records)[ESTIMATOR_CONTACT_FORCE]["thrust_applied_n"]
+    up = []
+    for k in range(2):
+        t = (ground_cycles + k + 1) * PERIOD_S
+        pos = tm.Stamped(tm.LocalPosition((0.0, 0.0, -0.09 - 0.002 * k), (0.0, 0.0, -v_up_m_s)), t, t)
+        up.append(_snap(t, armed=True, attitude_mode=True, position=pos, cycle_index=ground_cycles + k))
+    return _fly(cycle, up), applied
+
+
+def test_the_lift_off_seeds_the_thrust_scale_from_the_thrust_that_lifted_the_vehicle() -> None:
+    """Real thrust at lift-off = m (g + v^2 / 2h): the model's scale becomes m (g + a) / (the motors' thrust), so the
+    climb flies a vehicle off its model on what lifted it (the hover calibration measures it later)."""
+    config = _config()
+    cycle = ControlCycle(config)
+    (lift, after), applied = _lift_off(cycle, 0.2)
+    seeded = [m for _, m in lift.events if m.startswith("lift-off: thrust scale")]
+    a_up = 0.2**2 / (2.0 * LIFTOFF_HEIGHT_M)
+    expected = config.vehicle.mass_kg * (GRAVITY_M_S2 + a_up) / applied
+    assert len(seeded) == 1 and f"{expected:.4f}" in seeded[0], (seeded, expected)
+    assert cycle.thrust_model.scale == pytest.approx(expected, rel=0.01)  # the lag's one more cycle on the ground
+    assert dict(after.records)[CONTROL_CYCLE]["phase"] == "takeoff"
+    # lifted 1.5 s into the ramp (at ~0.75 of the weight): a strong vehicle, the same newtons on less throttle
+    assert expected > 1.2
+    assert cycle.thrust_model.throttle(20.0) < ControlCycle(config).thrust_model.throttle(20.0)
+    assert not [m for _, m in after.events if "thrust scale" in m]  # once
+
+
+def test_an_implausible_lift_off_thrust_leaves_the_configured_model() -> None:
+    """A lift-off at a thrust that would mean a scale outside the hover calibration's plausible range (here a
+    10 m/s climb 4 cm up: an estimator jump, not a lift-off) is said and not used."""
+    cycle = ControlCycle(_config())
+    (lift, _), _ = _lift_off(cycle, 10.0)
+    warned = [m for lvl, m in lift.events if "implausible" in m]
+    assert len(warned) == 1 and warned[0].startswith("lift-off: thrust scale"), lift.events
+    assert cycle.thrust_model.scale == 1.0

@@ -200,18 +200,9 @@ def test_an_approach_faster_than_a_touch_can_be_held_is_refused_before_anything_
     [
         ("0.2", "1"),
         ("-0.2", "1"),
-        pytest.param(
-            "-0.2",
-            "3",
-            marks=pytest.mark.xfail(
-                strict=True,
-                reason="OPEN DEFECT (issue 15 notes): a 20 % lighter vehicle with the load cell, seed 3, misses the "
-                "0.5 N hold limit: a 60 ms dip of the true force to 9.28 N at 38.35 s, late in the hold (0.72 N max "
-                "error), the throttle at 0.08 (the lighter vehicle leans on the surface near the motors' floor) as "
-                "a gust pushes it; seeds 1, 2, 4, 5: 0.37, 0.20, 0.24, 0.45 N. In-process runs are bit-identical "
-                "now, so this is the seed's flight, not scheduling",
-            ),
-        ),
+        # seed 3 missed (0.72 N: a 60 ms dip late in the hold, the throttle near its floor as a gust pushed)
+        # until the lift-off seeded the thrust scale (issue 15 notes); seeds 1-5 then: 0.20-0.27 N
+        ("-0.2", "3"),
     ],
 )
 def test_rehearsal_mass_error_with_load_cell_holds_within_half_a_newton(
@@ -234,6 +225,39 @@ def test_mass_error_without_load_cell_shows_up_as_a_force_error_and_a_warning(tm
     assert 1.5 < hold["force_error_mean_n"] < 2.5, hold  # about +20 % of 10 N
     assert any("configured mass" in w and "+20%" in w for w in s["warnings"]), s["warnings"]
     assert s["passed"] is False and code == 1
+
+
+def test_a_heavy_weak_vehicle_lifts_off_and_climbs_on_the_thrust_that_lifted_it(tmp_path: Path) -> None:
+    """The operating range's corner (issue 15): 18 % heavier with 15 % weaker motors needs 1.39 times the configured
+    thrust. The open-loop lift-off ramp stopped at 1.25 (no lift-off within 10 s: handed to the land mode); up to 1.6
+    it lifted off but climbed on the configured model and lagged 0.5 m (a position_error abort in the take-off). Now
+    the lift-off seeds the thrust scale (ControlCycle._seed_thrust_scale): the climb, the hover calibration and the
+    whole mission are flown, the seed within 3 % of the calibration's scale. The hold itself misses 0.5 N here
+    (1.04 N with the load cell; issue 15 notes): asserted is the flight, not the hold's accuracy."""
+    code, s = rehearse(tmp_path, "--in-process", "--mass-error", "0.18", "--thrust-error", "-0.15", "--load-cell")
+    assert s["aborts"] == [] and s["crash"] is None, (s["aborts"], s["crash"])
+    assert code in (0, 1) and all(f.startswith("hold force error") for f in s["failures"]), s["failures"]
+    phases = [p["phase"] for p in s["phase_log"]]
+    assert phases[phases.index("takeoff") :] == [
+        "takeoff",
+        "calibrate",
+        "goto_standoff",
+        "approach",
+        "contact",
+        "ramp",
+        "hold",
+        "release",
+        "retract",
+        "hover",
+        "return",
+        "land",
+        "done",
+    ], phases
+    assert s["contact_lost"] is False
+    log = (tmp_path / "run" / "companion.log").read_text()
+    seed = float(re.search(r"lift-off: thrust scale (\d\.\d+) until the hover calibration", log).group(1))
+    calibrated = float(re.search(r"hover calibration: hover throttle [\d.]+, thrust scale (\d\.\d+)", log).group(1))
+    assert 0.65 < seed < 0.8 and abs(seed / calibrated - 1.0) <= 0.03, (seed, calibrated)
 
 
 def test_target_retreat_in_hold_is_a_contact_loss_abort(tmp_path: Path) -> None:
@@ -351,6 +375,18 @@ def test_a_hover_calibration_timeout_is_among_the_aborts(tmp_path: Path) -> None
     assert "ended early: abort in calibrate: hover calibration not done within 2.5 s" in s["failures"], s["failures"]
     phases = [p["phase"] for p in s["phase_log"]]
     assert phases[phases.index("calibrate") + 1] == "abort" and phases[-1] == "done", phases
+
+
+def test_no_lift_off_is_among_the_aborts(tmp_path: Path) -> None:
+    # 40 % heavier with 15 % weaker motors needs 1.65 of the configured thrust, past the lift-off ramp's 1.6: no
+    # lift-off within 10 s, and the mission hands the vehicle to the autopilot's land mode (no abort phase, no
+    # SAFETY_EVENT): the summary names it as the flight's end
+    code, s = rehearse(tmp_path, "--in-process", "--mass-error", "0.4", "--thrust-error", "-0.15")
+    assert code == 1 and s["passed"] is False
+    why = "no lift-off within 10 s: handing over to the autopilot's land mode"
+    assert s["aborts"] == [{"t_s": s["aborts"][0]["t_s"], "cause": "land", "message": why}], s["aborts"]
+    assert f"ended early: {why}" in s["failures"], s["failures"]
+    assert [p["phase"] for p in s["phase_log"]][-3:] == ["takeoff", "land", "done"], s["phase_log"]
 
 
 def test_a_childs_reason_is_its_last_exception_or_error_line(tmp_path: Path) -> None:

@@ -32,7 +32,13 @@ from companion.control import frames
 from companion.control.flight import FlightController, FlightOutput, FlightReference
 from companion.control.force_estimate import contact_force_from_thrust, thrust_vector
 from companion.control.state import VehicleState
-from companion.control.thrust_model import HoverCalibration, HoverCalibrationRefused, HoverCalibrator, ThrustModel
+from companion.control.thrust_model import (
+    GRAVITY_M_S2,
+    HoverCalibration,
+    HoverCalibrationRefused,
+    HoverCalibrator,
+    ThrustModel,
+)
 from companion.log.topics import (
     CONTROL_CYCLE,
     ESTIMATOR_CONTACT_FORCE,
@@ -46,6 +52,7 @@ from companion.mission import (
     CONTACT_PHASES,
     END_PHASES,
     FLYING_PHASES,
+    LIFTOFF_HEIGHT_M,
     Geometry,
     Mission,
     MissionInputs,
@@ -63,8 +70,10 @@ TRACKED_PHASES = frozenset(
     {Phase.TAKEOFF, Phase.APPROACH, Phase.CONTACT, Phase.RAMP, Phase.HOLD, Phase.RELEASE, Phase.RETRACT, Phase.HOVER}
 )
 # take-off on the ground: thrust / weight from 0.4 rising 0.25 a second (lift-off ~2.4 s in, just after ArduPilot's
-# ~2 s spool-up; a vehicle off its thrust model lifts a little earlier or later) up to 1.25 (0.25 g to climb on)
-LIFTOFF_THRUST_START, LIFTOFF_THRUST_RATE_1_S, LIFTOFF_THRUST_MAX = 0.4, 0.25, 1.25
+# ~2 s spool-up; a vehicle off its thrust model lifts a little earlier or later) up to 1.6: the operating range's
+# heaviest, weakest vehicle (+18 % mass, -15 % thrust) needs 1.39 of the configured weight, and some to climb on (the
+# cap was 1.25: it never lifted off). The lift-off then seeds the thrust scale (`ControlCycle._seed_thrust_scale`).
+LIFTOFF_THRUST_START, LIFTOFF_THRUST_RATE_1_S, LIFTOFF_THRUST_MAX = 0.4, 0.25, 1.6
 FREE_BIAS_TIME_CONSTANT_S = 1.0  # the force estimate's free-flight bias, tracked until contact (`_unbias`)
 TARE_SETTLE_S = 1.0  # the load cell's tare starts this long after the standoff (or approach) is entered
 SCENE_EVERY_CYCLES = 5  # the Foxglove scene (/scene) at a fifth of the loop rate: 20 Hz keeps the log small
@@ -186,6 +195,7 @@ class ControlCycle:
         self.servo = ArmServo(c.servo)
         self.servo_angle_rad: float | None = None  # last joint angle commanded
         self.thrust_applied_n: float | None = None  # the commanded thrust through the motors' lag
+        self._ramping = False  # the last cycle flew the open-loop lift-off ramp
         self.cell_ratio = 1.0  # true / estimated force, learned from the load cell (`_fuse`)
         self.free_bias_n = 0.0  # the force estimate's reading in free flight (see `_unbias`)
         self.tare_n: float | None = None
@@ -406,6 +416,9 @@ class ControlCycle:
     ) -> tuple[float, str | None]:
         """(the throttle sent, in [0, 1], a failure or None): the motors' lag advanced, the thrust mapped through
         the calibrated model with the autopilot's angle boost, and the hover calibration driven in CALIBRATE."""
+        if self._ramping and mo.liftoff_s is None and mo.phase == Phase.TAKEOFF and self.calibration is None:
+            self._seed_thrust_scale(state, events)
+        self._ramping = mo.liftoff_s is not None
         self._motor_lag(thrust_n if armed else 0.0, dt)
         model = self.calibration.model if self.calibration is not None else self.thrust_model
         throttle_raw = model.throttle(thrust_n) if thrust_n > 0.0 else 0.0
@@ -621,6 +634,42 @@ class ControlCycle:
             )
         )
         return verdict, stale
+
+    def _seed_thrust_scale(self, state: VehicleState | None, events: list[tuple[LogLevel, str]]) -> None:
+        """At lift-off, the thrust model's scale from the lift-off itself, until the hover calibration measures it.
+
+        The vehicle leaves the ground when its real thrust exceeds its real weight: at the first sample
+        LIFTOFF_HEIGHT_M up, climbing at v from rest, it accelerates at about a = v^2 / (2 h), so its real thrust is
+        m_real (g + a) while the motors make the lagged command T (newtons of the configured model). The hover
+        calibration's scale (weight_configured / nominal thrust at hover, SPEC section 5) is then m_configured (g + a)
+        / T. Without it, a vehicle far off its model (heavier, weaker: +18 % mass and -15 % thrust need 1.39 times the
+        configured thrust) climbed on the configured model and lagged its reference by 0.5 m (a position_error
+        abort). Seen on rehearsals: this seed within 3 % of the hover calibration's scale from 0.71 to 1.46.
+        Outside the calibration's plausible range it is not used (said), and the climb flies the configured model."""
+        applied = self.thrust_applied_n
+        if state is None or applied is None or applied <= 0.0:
+            return
+        v_up = max(0.0, state.vel_m_s[2])
+        a_up = v_up * v_up / (2.0 * LIFTOFF_HEIGHT_M)
+        seed = self.config.vehicle.mass_kg * (GRAVITY_M_S2 + a_up) / applied
+        p = self.config.hover_calibration
+        if not (math.isfinite(seed) and p.scale_min <= seed <= p.scale_max):
+            events.append(
+                (
+                    LogLevel.WARNING,
+                    f"lift-off: thrust scale {seed:.3f} implausible (outside {p.scale_min:g}..{p.scale_max:g}): "
+                    "climbing on the configured thrust model",
+                )
+            )
+            return
+        self.thrust_model = self.thrust_model.with_scale(seed)
+        events.append(
+            (
+                LogLevel.INFO,
+                f"lift-off: thrust scale {seed:.4f} until the hover calibration (motors {applied:.2f} N, "
+                f"climbing {v_up:.3f} m/s)",
+            )
+        )
 
     def _motor_lag(self, target_n: float, dt: float) -> None:
         """The thrust the motors produce: the command through their first-order lag (0 while disarmed)."""
