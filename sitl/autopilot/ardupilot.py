@@ -220,8 +220,8 @@ class ArduPilotFlavour(Flavour):
         if t == 0.5:
             return 0.0
         if t > 0.5:
-            return (t - 0.5) * 2.0 * self._param_values()["WPNAV_SPEED_UP"] / 100.0
-        return (0.5 - t) * 2.0 * -self._param_values()["WPNAV_SPEED_DN"] / 100.0
+            return (t - 0.5) * 2.0 * self.param_protocol.values()["WPNAV_SPEED_UP"] / 100.0
+        return (0.5 - t) * 2.0 * -self.param_protocol.values()["WPNAV_SPEED_DN"] / 100.0
 
     def _positive_demand(self) -> bool:
         sp = self._setpoint
@@ -349,7 +349,7 @@ class ArduPilotFlavour(Flavour):
             return FAILED
         if not math.isfinite(alt_m) or alt_m <= self._home_ned_m[2] - self._pos.pos_ned_m[2]:
             return FAILED
-        pv = self._param_values()
+        pv = self.param_protocol.values()
         if self.mode == _GUIDED:
             speed = pv["WPNAV_SPEED_UP"]
         else:  # Mode::_TakeOff::start: the pilot's takeoff speed
@@ -376,7 +376,7 @@ class ArduPilotFlavour(Flavour):
         self._spool, self._spin_up_ratio = Spool.SHUT_DOWN, 0.0
         self._fallback.stop()
         out.append(Outgoing(statustext(6, "Disarming motors"), 1, None))
-        out.append(self._announce_param("MOT_THST_HOVER"))
+        out.append(self.param_protocol.announce("MOT_THST_HOVER"))
 
     # ---- setpoints -------------------------------------------------------------------------------------------
 
@@ -402,7 +402,7 @@ class ArduPilotFlavour(Flavour):
             return False
         if not math.isfinite(msg.thrust):
             return False
-        self._use_thrust = bool(int(self._param_values()["GUID_OPTIONS"]) & USE_THRUST_BIT)
+        self._use_thrust = bool(int(self.param_protocol.values()["GUID_OPTIONS"]) & USE_THRUST_BIT)
         thrust = min(max(msg.thrust, -1.0), 1.0) if self._use_thrust else min(max(msg.thrust, 0.0), 1.0)
         self._setpoint = _Setpoint(q, rates, thrust, now_s)
         self._guided_update_s = now_s
@@ -436,7 +436,7 @@ class ArduPilotFlavour(Flavour):
         return self.mode == _LOITER and self._pilot_climb_rate_m_s() > 0.0
 
     def _update(self, dt_s: float, now_s: float, accel_ned_m_s2: Vec3, out: list[Outgoing]) -> None:
-        pv = self._param_values()
+        pv = self.param_protocol.values()
         mode, armed, land = self.mode, self.armed, self._land
         ground = self._ground_handling()
         in_delay = armed and now_s - self._arm_time_s < self.config.arming_delay_s
@@ -586,7 +586,7 @@ class ArduPilotFlavour(Flavour):
     def _pilot_climb_rate_m_s(self) -> float:
         """Copter::get_pilot_desired_climb_rate from the RC_CHANNELS_OVERRIDE throttle (0 without RC)."""
         rc = self._rc_throttle
-        pv = self._param_values()
+        pv = self.param_protocol.values()
         timeout = pv["RC_OVERRIDE_TIME"]
         if rc is None or (timeout >= 0.0 and self._now_us / 1e6 - rc[1] > timeout):
             return 0.0
@@ -666,6 +666,6 @@ class ArduPilotFlavour(Flavour):
             if flight != self._saved_flight_time:
                 self._saved_flight_time = flight
                 self.params.set_internal("STAT_FLTTIME", flight)
-                out.append(self._announce_param("STAT_FLTTIME"))
+                out.append(self.param_protocol.announce("STAT_FLTTIME"))
             self.params.set_internal("STAT_RUNTIME", int(now_s))
-            out.append(self._announce_param("STAT_RUNTIME"))
+            out.append(self.param_protocol.announce("STAT_RUNTIME"))

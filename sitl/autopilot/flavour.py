@@ -10,7 +10,7 @@ Frames and units follow `sitl/physics/types.py`: NED world, FRD body, quaternion
 NED, SI units; MAVLink's own units (cm, cdeg, mm, mV, cA) appear only when a message is built.
 
 What the base does for both flavours: links and per-link streams (SET_MESSAGE_INTERVAL, REQUEST_MESSAGE,
-GET_MESSAGE_INTERVAL), the PARAM protocol over a `ParamTable`, TIMESYNC replies, DO_SET_SERVO and the
+GET_MESSAGE_INTERVAL), the PARAM protocol (`ParamProtocol`, param_protocol.py), TIMESYNC replies, DO_SET_SERVO and the
 arm-servo PWM -> angle map, the land detector, the battery estimate, the ground-truth / load-cell
 components (`truth.py`) and, through `MessageBuilders` (`builders.py`), the streamed messages. The flavours
 decide modes, arming, the spool-up and what a setpoint means.
@@ -18,7 +18,6 @@ decide modes, arming, the spool-up and what a setpoint means.
 
 from __future__ import annotations
 
-import collections
 import dataclasses
 import functools
 import math
@@ -32,10 +31,11 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 from companion.control.params import param, validate
 from sitl.autopilot.builders import MessageBuilders
 from sitl.autopilot.climb import level_attitude_demand
-from sitl.autopilot.params import MavParamType, ParamTable, ParamValue, decode_bytewise, encode_bytewise
+from sitl.autopilot.param_protocol import ParamProtocol
+from sitl.autopilot.params import MavParamType, ParamTable
 from sitl.autopilot.streams import StreamScheduler
 from sitl.autopilot.truth import GroundTruthPublisher, LoadCellPublisher
-from sitl.autopilot.types import AttitudeDemand, AxisDemands, MixerOutput
+from sitl.autopilot.types import AttitudeDemand, AxisDemands, MixerOutput, Outgoing
 from sitl.physics.battery import Battery, BatteryParams
 from sitl.physics.types import AttitudeSample, LoadCellSample, PositionSample, Quat, Vec3, WorldState
 
@@ -52,13 +52,6 @@ TEMPORARILY_REJECTED = mavlink.MAV_RESULT_TEMPORARILY_REJECTED  # 1
 DENIED = mavlink.MAV_RESULT_DENIED  # 2
 UNSUPPORTED = mavlink.MAV_RESULT_UNSUPPORTED  # 3
 FAILED = mavlink.MAV_RESULT_FAILED  # 4
-
-
-@dataclasses.dataclass(frozen=True, slots=True)
-class Outgoing:
-    msg: MAVLinkMessage  # a pymavlink ardupilotmega (MAVLink 2) message object, unpacked
-    component: int  # source component id (1 = autopilot; others for truth / load cell)
-    link: int | None = None  # None = every link; else only the link the request came on
 
 
 @dataclasses.dataclass(frozen=True, slots=True)
@@ -297,6 +290,7 @@ class Flavour(MessageBuilders):
     component_id: int = 1
     autopilot_type: int = mavlink.MAV_AUTOPILOT_GENERIC
     param_bytewise: bool = False  # PX4 encodes integer parameters bytewise
+    param_index_always: bool = False  # PX4 reports the index in a by-name PARAM_VALUE too (ArduPilot: -1)
     # message id -> builder name; what SET_MESSAGE_INTERVAL / REQUEST_MESSAGE accept
     STREAMABLE: ClassVar[Mapping[int, str]] = {
         mavlink.MAVLINK_MSG_ID_HEARTBEAT: "_msg_heartbeat",
@@ -333,10 +327,11 @@ class Flavour(MessageBuilders):
         self.mixer = mixer
         self.climb = climb
         self.params = table
+        self.param_protocol = ParamProtocol(
+            table, bytewise=self.param_bytewise, index_always=self.param_index_always, per_tick=self.PARAM_SEND_PER_TICK
+        )
         self._streams = StreamScheduler(default_intervals_us)
         self._links: list[int] = []
-        self._param_queues: dict[int, collections.deque[int]] = {}
-        self._params_queued = False  # some link's queue is not empty
         self._now_us = 0
         self._last_tick_s: float | None = None  # last main-loop run
         self._next_loop_us: int | None = None
@@ -357,9 +352,7 @@ class Flavour(MessageBuilders):
         self._pos: PositionSample = PositionSample(0.0, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
         self._truth = GroundTruthPublisher(config.ground_truth_component, config.ground_truth_rate_hz)
         self._load_cell = LoadCellPublisher(config.load_cell_component)
-        # caches for the per-step work (see `_param_values` and `tick`)
-        self._param_cache: dict[str, float] = {}
-        self._param_cache_key: tuple[ParamTable, int] | None = None
+        # caches for the per-step work (see `tick`)
         self._servo_dirty = True  # _servo_pwm changed since the servo outputs were last built
         self._out_motor_pwm: tuple[float, float, float, float] | None = None
         self._out_servo: Mapping[int, int] = MappingProxyType({})
@@ -373,7 +366,7 @@ class Flavour(MessageBuilders):
         if link not in self._links:
             self._links.append(link)
             self._streams.add_link(link, self._now_us)
-            self._param_queues[link] = collections.deque()
+            self.param_protocol.add_link(link)
 
     def setpoint_received(self) -> bool:
         """True once per SET_ATTITUDE_TARGET received since the last call, accepted or not (lockstep pacing)."""
@@ -405,14 +398,12 @@ class Flavour(MessageBuilders):
         if t == "SET_MODE":
             return self._set_mode_message(msg, link)
         if t == "PARAM_REQUEST_LIST":
-            self._param_queues[link].extend(range(self.params.count))
-            self._params_queued = True  # `_send_queued_params` clears it once every queue is empty
+            self.param_protocol.request_list(link)
             return []
         if t == "PARAM_REQUEST_READ":
-            pv = self.params.by_index(msg.param_index) if msg.param_index >= 0 else self.params.by_name(msg.param_id)
-            return [] if pv is None else [Outgoing(self._param_value(pv, by_name=msg.param_index < 0), 1, link)]
+            return self.param_protocol.request_read(msg, link)
         if t == "PARAM_SET":
-            return self._param_set(msg)
+            return self.param_protocol.set(msg)[1]
         if t == "RC_CHANNELS_OVERRIDE":
             self._rc_override(msg)
             return []
@@ -471,8 +462,9 @@ class Flavour(MessageBuilders):
                 msg = self._build(msg_id)
                 if msg is not None:
                     out.append(Outgoing(msg, self.component_id, link))
-        if self._params_queued:
-            self._send_queued_params(out)
+        params = self.param_protocol
+        if params.pending:
+            params.send_queued(out)
         rig = self._truth
         if t_us >= rig.next_due_us:
             component = rig.component
@@ -487,16 +479,6 @@ class Flavour(MessageBuilders):
             if idle is not None:
                 return idle  # nothing sent, outputs held: the previous idle output (never mutated)
         return self._tick_output(out)
-
-    def _send_queued_params(self, out: list[Outgoing]) -> None:
-        """PARAM_VALUEs of a PARAM_REQUEST_LIST, PARAM_SEND_PER_TICK per link per step."""
-        for link, queue in self._param_queues.items():
-            if queue:
-                for _ in range(min(self.PARAM_SEND_PER_TICK, len(queue))):
-                    pv = self.params.by_index(queue.popleft())
-                    if pv is not None:
-                        out.append(Outgoing(self._param_value(pv, by_name=False), 1, link))
-        self._params_queued = any(self._param_queues.values())
 
     def _tick_output(self, out: list[Outgoing]) -> TickOutput:
         """The tick's TickOutput; the servo map and (when nothing is sent) the object itself are reused while the
@@ -601,44 +583,10 @@ class Flavour(MessageBuilders):
     def _unknown_stream(self, msg_id: int) -> tuple[int, list[Outgoing]]:
         return DENIED, []
 
-    # ---- parameters ----------------------------------------------------------------------------------
-
-    def _param_values(self) -> dict[str, float]:
-        """Every parameter value by name, re-read only after the table changed (per-name lookups in every loop
-        cost more than the loop's arithmetic)."""
-        table = self.params
-        key = (table, table.version)
-        if key != self._param_cache_key:
-            self._param_cache, self._param_cache_key = table.snapshot(), key
-        return self._param_cache
-
-    def _param_value(self, pv: ParamValue, by_name: bool) -> MAVLinkMessage:
-        value = encode_bytewise(pv.value, pv.mav_type) if self.param_bytewise else float(pv.value)
-        return mavlink.MAVLink_param_value_message(pv.name.encode("ascii"), value, int(pv.mav_type), pv.count, pv.index)
-
-    def _param_set(self, msg: MAVLinkMessage) -> list[Outgoing]:
-        name = msg.param_id
-        if name not in self.params:
-            return []  # ArduPilot and PX4 ignore an unknown name
-        d = self.params.definition(name)
-        value = decode_bytewise(msg.param_value, d.mav_type) if self.param_bytewise else msg.param_value
-        pv = self.params.set(name, value)
-        if pv is None:
-            return []
-        self._param_changed(name)
-        return [Outgoing(self._param_value(pv, by_name=True), 1, None)]  # a set is announced on every link
-
-    def _param_changed(self, name: str) -> None:
-        """Hook: a parameter was set over MAVLink."""
+    # ---- hooks ----------------------------------------------------------------------------------------
 
     def _rc_override(self, msg: MAVLinkMessage) -> None:
         """Hook: an RC_CHANNELS_OVERRIDE addressed to this system (ignored unless the flavour reads RC)."""
-
-    def _announce_param(self, name: str) -> Outgoing:
-        pv = self.params.by_name(name)
-        if pv is None:
-            raise KeyError(name)
-        return Outgoing(self._param_value(pv, by_name=True), 1, None)
 
     # ---- state shared by the flavours ----------------------------------------------------------------
 

@@ -40,7 +40,7 @@ from sitl.autopilot.flavour import (
     quat_norm,
     statustext,
 )
-from sitl.autopilot.params import PX4_PARAMS, ParamTable, ParamValue
+from sitl.autopilot.params import PX4_PARAMS, ParamTable
 from sitl.autopilot.types import AttitudeDemand, AxisDemands
 from sitl.physics.types import Vec3
 
@@ -165,6 +165,7 @@ class Px4Flavour(Flavour):
 
     autopilot_type = mavlink.MAV_AUTOPILOT_PX4
     param_bytewise = True
+    param_index_always = True  # PX4 always reports the parameter's index
 
     def __init__(
         self,
@@ -238,11 +239,6 @@ class Px4Flavour(Flavour):
         return mavlink.MAVLink_autopilot_version_message(
             CAPABILITIES, FLIGHT_SW_VERSION, 0, 0, 0, list(b"uamsitl1"), [0] * 8, [0] * 8, 0x26AC, 0x0011, 1, [0] * 18
         )
-
-    def _param_value(self, pv: ParamValue, by_name: bool) -> MAVLinkMessage:
-        # PX4 always reports the parameter's index.
-        index = self.params.index_of(pv.name)
-        return super()._param_value(ParamValue(pv.name, pv.value, pv.mav_type, index, pv.count), by_name)
 
     # ---- commands ----------------------------------------------------------------------------------------------
 
@@ -362,7 +358,7 @@ class Px4Flavour(Flavour):
     # ---- the loop ------------------------------------------------------------------------------------------------
 
     def _update(self, dt_s: float, now_s: float, accel_ned_m_s2: Vec3, out: list[Outgoing]) -> None:
-        pv = self._param_values()
+        pv = self.param_protocol.values()
         if self.mode == OFFBOARD and self.armed and not self.failsafe:
             last = self._stream_last_s
             if last is None or now_s - last > pv["COM_OF_LOSS_T"]:

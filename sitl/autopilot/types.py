@@ -9,8 +9,18 @@ turns those into four motor PWMs (quad X, ArduPilot motor order: 1 front-right, 
 from __future__ import annotations
 
 import dataclasses
+from typing import Any
 
 from sitl.physics.types import Quat, Vec3, slot_constructor
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class Outgoing:
+    """A message the emulation sends: from which component, to which link."""
+
+    msg: Any  # a pymavlink ardupilotmega (MAVLink 2) message object, unpacked
+    component: int  # source component id (1 = autopilot; others for truth / load cell)
+    link: int | None = None  # None = every link; else only the link the request came on
 
 
 @dataclasses.dataclass(frozen=True, slots=True)
