@@ -46,7 +46,8 @@ def add_arguments(p: argparse.ArgumentParser, parents: Sequence[argparse.Argumen
         help="real-time factor of `uam sitl` in lockstep over MAVLink on loopback",
         description="Start `uam sitl --lockstep` (1 kHz physics) as its own process, fly it from a pymavlink client "
         "sending one SET_ATTITUDE_TARGET per 10 ms of simulation time (100 Hz setpoints, ATTITUDE streamed at 100 "
-        "Hz): arm, climb, hover. Prints simulation time over wall time. Goal: at least 20x.",
+        "Hz): arm, climb, hover. Prints simulation time over wall time, beside the same flight through the Python "
+        "kernel and the readable model and a reference figure of the host, all in the same run. Goal: at least 50x.",
     )
     s.add_argument("--sim-seconds", type=float, default=20.0, help="simulation time to fly (default 20 s)")
     s.add_argument("--json", action="store_true", help="print the figures as JSON")
@@ -280,6 +281,11 @@ def bench_sitl(sim_seconds: float, bar: Progress | None = None) -> dict[str, Any
 
     res = _bench_sitl_flight(sim_seconds, "kernel", bar, "kernel")
     res["kernel"] = "c" if World.compiled_kernel_built() else "python"
+    # the host, right after the kernel's flight (as in uam bench control): a step in multiply-adds of plain Python
+    res["reference_median_us"] = statistics.median(_reference_us() for _ in range(2000))
+    res["reference_multiply_adds"] = REFERENCE_MULTIPLY_ADDS
+    if res.get("sitl_step_us") is not None:
+        res["sitl_step_references"] = res["sitl_step_us"] / res["reference_median_us"]
     python = _bench_sitl_flight(sim_seconds, "python-kernel", bar, "Python kernel")
     readable = _bench_sitl_flight(sim_seconds, "readable", bar, "readable model")
     res["python_kernel_real_time_factor"] = python["real_time_factor"]
@@ -374,6 +380,11 @@ def bench_sitl_main(args: argparse.Namespace) -> int:
                 f"  uam sitl in-process: {res['sitl_step_us']:.1f} us per 1 ms physics step (flight controller, "
                 f"physics, encoding, sending): {100.0 * res['sitl_step_share']:.0f} % of the wall time, the rest "
                 "is messaging"
+            )
+            print(
+                f"  reference, same run: {res['reference_multiply_adds']} Python float multiply-adds take "
+                f"{res['reference_median_us']:.1f} us (median), so a physics step costs "
+                f"{res['sitl_step_references']:.1f} of them (as in uam bench control)"
             )
         print(
             f"  the kernel run: {'compiled (C)' if res['kernel'] == 'c' else 'Python (the C kernel was not built)'}; "

@@ -85,6 +85,9 @@ def test_bench_sitl_prints_real_time_factor():
     assert res["python_kernel_real_time_factor"] > 0 and res["python_kernel_sitl_step_us"] > 0
     assert res["compiled_speedup"] == res["real_time_factor"] / res["python_kernel_real_time_factor"]
     assert res["goal_real_time_factor"] == 50.0
+    # the host's reference figure, same run: a physics step in plain-Python multiply-adds
+    assert res["reference_median_us"] > 0 and res["reference_multiply_adds"] == 200
+    assert res["sitl_step_references"] == res["sitl_step_us"] / res["reference_median_us"]
 
 
 def test_sitl_config_physics_model(tmp_path):
