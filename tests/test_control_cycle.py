@@ -177,3 +177,14 @@ def test_an_implausible_lift_off_thrust_leaves_the_configured_model() -> None:
     warned = [m for lvl, m in lift.events if "implausible" in m]
     assert len(warned) == 1 and warned[0].startswith("lift-off: thrust scale"), lift.events
     assert cycle.thrust_model.scale == 1.0
+
+
+def test_a_nan_climb_rate_at_lift_off_seeds_nothing_and_sends_a_finite_throttle() -> None:
+    """A NaN velocity in the first sample off the ground (a broken estimator, a forged frame): no state that cycle,
+    so no seed and no exception; the throttle sent stays finite and the configured model stays."""
+    cycle = ControlCycle(_config())
+    (lift, after), _ = _lift_off(cycle, math.nan)
+    assert not [m for _, m in lift.events + after.events if "thrust scale" in m]
+    assert cycle.thrust_model.scale == 1.0
+    for r in (lift, after):
+        assert r.setpoint is None or math.isfinite(r.setpoint.throttle)
