@@ -254,6 +254,18 @@ class CompanionApp:
             with contextlib.suppress(NotImplementedError, RuntimeError):
                 loop.remove_signal_handler(sig)
 
+    def stop(self, why: str) -> bool:
+        """The operator ends a companion that does not fly the vehicle (handed back to the pilot, waiting, landing
+        under the autopilot), as a signal ends it there; refused (False, nothing done) while it flies: a stop in
+        flight is an abort, a signal's business. `uam rehearse --start hover` ends the operator flow this way once
+        the pilot has the vehicle back."""
+        if self.mission.phase in FLYING_PHASES:
+            return False
+        self._signals += 1
+        self._event(LogLevel.INFO, f"operator: {why}: exiting")
+        self._stop.set()
+        return True
+
     def _on_signal(self, sig: int) -> None:
         self._signals += 1
         name = signal.Signals(sig).name
@@ -513,7 +525,11 @@ class CompanionApp:
             # before the first sample (streams not yet requested) the loop idles at its nominal rate
             streaming = self.telemetry.latest(tm.ATTITUDE) is not None
             deadline = deadline_periods * period_s if streaming else period_s
-            await asyncio.wait_for(self._attitude_event.wait(), timeout=deadline)
+            # asyncio.timeout, not asyncio.wait_for: Python 3.11's wait_for swallows a cancellation of this task
+            # that lands in the loop iteration where its timeout fires (CPython gh-86296, fixed in 3.12), and on
+            # the lockstep loop's period grid it always does: the rehearsal's wall-time limit (a cancel) was lost
+            async with asyncio.timeout(deadline):
+                await self._attitude_event.wait()
             fresh = True
         except TimeoutError:
             fresh = False

@@ -554,7 +554,8 @@ def bench_campaign(runs: int, bar: Progress) -> dict[str, Any]:
     from companion.campaign.runner import fly_run
     from companion.campaign.scenario import scenario_from_mapping
 
-    doc = {"runs": runs, "seed": 1, "sweep": {"hold_s": 1.0}}
+    # the goal's runs: ten-second missions (the 5 s ramp and a 5 s hold) starting in hover near the target
+    doc = {"runs": runs, "seed": 1, "sweep": {"start": "hover", "ramp_s": 5.0, "hold_s": 5.0}}
     with tempfile.TemporaryDirectory() as tmp:
         bar.update(None, "one run alone in this process (the reference)")
         spec = scenario_from_mapping(doc).run(0)
@@ -581,8 +582,8 @@ def bench_campaign(runs: int, bar: Progress) -> dict[str, Any]:
         "alone_real_time_factor": round(flight_s / alone_s, 2) if alone_s > 0 else None,
         "goal_runs_per_minute": CAMPAIGN_GOAL_RUNS_PER_MINUTE,
         "goal_met": rpm >= CAMPAIGN_GOAL_RUNS_PER_MINUTE,
-        "goal_note": "the goal's runs are ten-second missions starting in hover near the target; these runs fly "
-        "the whole mission from the ground (take-off, transit, approach, contact, ramp, hold, return, landing)",
+        "goal_note": "ten-second missions (5 s ramp, 5 s hold) starting in hover at the standoff point: the pilot's "
+        "hand-over, hover calibration, approach, contact, ramp, hold, release, retract, the pilot's take-back",
     }
 
 
@@ -596,8 +597,8 @@ def bench_campaign_main(args: argparse.Namespace) -> int:
         print(json.dumps(res, indent=2))
         return 0
     print(
-        f"uam campaign, {res['runs']} runs of the default mission (1 s hold, {res['flight_time_s']:.0f} s of flight "
-        f"each) on {res['workers']} workers: {res['runs_per_minute']:.1f} runs per minute "
+        f"uam campaign, {res['runs']} ten-second missions from hover (5 s ramp, 5 s hold, {res['flight_time_s']:.0f} s "
+        f"of flight each) on {res['workers']} workers: {res['runs_per_minute']:.1f} runs per minute "
         f"({res['campaign_wall_time_s']:.0f} s; {res['passed']} passed)"
     )
     print(

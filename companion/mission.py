@@ -464,6 +464,25 @@ class Mission:
         n = self.geometry.normal
         return abs(v[0] * n[0] + v[1] * n[1] + v[2] * n[2]) <= self.params.contact_still_m_s
 
+    @property
+    def standoff_m(self) -> Vec3:
+        """The vehicle's centre at the standoff point (mission frame): the tip `standoff_m` off the surface."""
+        return self._standoff()
+
+    @property
+    def waiting_for_pilot(self) -> bool:
+        """Hovering for the pilot to take the vehicle back (the operator flow without `land_after`): at standoff
+        after the task, or in an abort once the force is released and the back-off flown."""
+        p = self.params
+        if p.land_after or self._t_s is None:
+            return False
+        if self.phase == Phase.HOVER:
+            return self.completed
+        seg = self._segment
+        if self.phase != Phase.ABORT or seg is None or self._force_ref_n != 0.0:
+            return False
+        return self._t_s >= max(seg.end_s, self.phase_since_s or 0.0) + p.abort_release_s
+
     def _standoff(self) -> Vec3:
         n, s = self.geometry.normal, self.params.standoff_m
         return self.geometry.centre_for_tip((s * n[0], s * n[1], s * n[2]), self._pose, 0.0)

@@ -34,7 +34,7 @@ import yaml
 from companion.config import ConfigError, ControlConfig, TargetConfig, config_from_mapping
 from companion.control.params import param, validate
 from companion.extras import missing
-from companion.mission import MissionParams, Phase
+from companion.mission import FLYING_PHASES, MissionParams, Phase
 from companion.progress import Progress, on_terminal
 from companion.review.metrics import (
     ABORT_PHASES,
@@ -71,6 +71,10 @@ MAX_STATUS_TEXTS = 200  # the ground station keeps the first ones (a flight send
 EXIT_REFUSED = 2  # a flag or a configuration refused: nothing was started
 # --in-process: the port named in the configs written (nothing opens it: the link is the in-memory transport)
 IN_PROCESS_PORT = 14550
+START_CHOICES = ("ground", "hover")
+# --start hover: the emulated pilot's hand-over (sim time): after the companion has seen the hold mode in a HEARTBEAT
+# (1 Hz, the first at 1 s) and done its preflight (about 1 s); one that first sees the attitude mode stays passive
+PILOT_HANDOVER_S = 2.0
 IN_PROCESS_NOTE = (
     "# uam rehearse --in-process: the SITL and the companion ran in one process over an in-memory MAVLink transport;\n"
     "# the endpoints below were not opened\n"
@@ -171,6 +175,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--sensor-noise", type=float, default=1.0, help="every sensor's noise times this (default 1)")
     p.add_argument("--seed", type=int, default=1, help="random seed of the simulation (default 1)")
+    p.add_argument(
+        "--start",
+        choices=START_CHOICES,
+        default="ground",
+        help="ground (default): the companion arms and takes off 3 m from the target, flies the task and lands; "
+        "hover: the vehicle already hovers at the standoff point in the autopilot's hold mode (ArduPilot LOITER, "
+        f"PX4 Hold), an emulated pilot hands it over {PILOT_HANDOVER_S:g} s in (the operator flow) and takes it "
+        "back once the task is flown or aborted: approach, contact, ramp, hold, release, no take-off or landing "
+        "(--in-process only)",
+    )
     clock = p.add_mutually_exclusive_group()
     clock.add_argument("--lockstep", action="store_true", help="one control period per setpoint (the default)")
     clock.add_argument("--speedup", type=float, default=None, help="paced at N times real time instead")
@@ -278,6 +292,11 @@ def build_configs(
             "telemetry_late_max_s": 0.15 if exact else 5.0,  # the wall clock against the vehicle's
         },
     }
+    if args.start == "hover":
+        # the operator flow: the pilot hands over a hovering vehicle and takes it back at the end (no landing)
+        companion["mission"].update(takeoff=False, land_after=False)
+        sitl["scenario"]["initial_on_ground"] = False
+        sitl["autopilot"].update(start_airborne=True, pilot_handover_s=PILOT_HANDOVER_S)
     for name, extra in (("--sitl-extra", args.sitl_extra), ("--companion-extra", args.companion_extra)):
         if not extra:
             continue
@@ -291,7 +310,24 @@ def build_configs(
             sitl = _merge(sitl, parsed)
         else:
             companion = _merge(companion, parsed)
+    if args.start == "hover" and "initial_pos_ned_m" not in sitl["scenario"]:
+        try:
+            sitl["scenario"]["initial_pos_ned_m"] = hover_start_ned(config_from_mapping(companion))
+        except ConfigError:
+            pass  # check_configs refuses the companion's config with its reason
     return sitl, companion
+
+
+def hover_start_ned(config: CompanionConfig) -> list[float]:
+    """Where `--start hover` puts the vehicle (NED, m): the centre at the mission's standoff point (the tip
+    `mission.standoff_m` off the surface, the arm posed), as the pilot would bring it there."""
+    from companion.control.frames import mission_to_ned
+    from companion.mission import Geometry, Mission
+
+    c = config
+    geometry = Geometry(c.target.normal_m, c.vehicle.arm_length_m, c.vehicle.arm_base_offset_m, c.vehicle.weight_n)
+    offset = mission_to_ned(Mission(c.mission, geometry).standoff_m, c.target.azimuth_rad)
+    return [round(p + o, 6) for p, o in zip(c.target.point_ned_m, offset, strict=True)]
 
 
 def check_configs(sitl_cfg: dict[str, Any], comp_cfg: dict[str, Any]) -> None:
@@ -468,7 +504,11 @@ def summarize(log_path: Path, args: argparse.Namespace, exit_code: int | None) -
             # land is the mission's end after return; from anywhere else (no lift-off within its timeout) the mission
             # gave the vehicle to the autopilot's land mode early: an abort of its own (from an abort phase, that
             # abort is already counted)
-            if p["phase"] in ABORT_PHASES or (p["phase"] == "land" and before not in ("return", *ABORT_PHASES)):
+            # pilot from hover is the operator flow's normal end (the pilot took the vehicle back after the task)
+            handed_back = p["phase"] == "pilot" and before == "hover"
+            if (p["phase"] in ABORT_PHASES and not handed_back) or (
+                p["phase"] == "land" and before not in ("return", *ABORT_PHASES)
+            ):
                 ended.append(phases[-1])
         elif r.topic == SAFETY_EVENT:
             aborts.append({"t_s": round(p["t_vehicle_s"], 3), "cause": p["cause"], "message": p["message"]})
@@ -496,7 +536,8 @@ def summarize(log_path: Path, args: argparse.Namespace, exit_code: int | None) -
     failures = []
     if exit_code != 0:
         failures.append(f"the companion exited with status {exit_code}")
-    if last_phase != "done":
+    handed_back_at_end = last_phase == "pilot" and len(phases) >= 2 and phases[-2]["phase"] == "hover"
+    if last_phase != "done" and not handed_back_at_end:
         failures.append(f"the mission ended in phase {last_phase}")
     if hold is None:
         failures.append("no hold phase was flown")
@@ -677,6 +718,30 @@ def _fly_in_process(
             sitl.close()
 
 
+OPERATOR_PERIOD_S = 0.2  # in-process: how often (simulation time) the rehearsal looks at the flight
+CANCEL_TRIES, CANCEL_WAIT_S = 20, 0.5  # in-process: a flight past its limit is cancelled this often, this far apart
+
+
+class _Pilot:
+    """`--start hover`'s pilot and operator, beside the emulated pilot's hand-over in the SITL: once the companion
+    hovers waiting for the pilot (the task flown, or an abort backed off), the pilot switches the autopilot back to
+    its hold mode; once the companion has seen that (PILOT) or ended, the operator stops it, as a crew ends the
+    operator flow (`uam fly` under systemd: `systemctl stop`)."""
+
+    def __init__(self, app: Any, sitl: InProcessSitl) -> None:
+        self.app, self.sitl = app, sitl
+        self.taken_back = False
+        self.stopped = False
+
+    def step(self) -> None:
+        mission = self.app.mission
+        if not self.taken_back and mission.waiting_for_pilot:
+            self.sitl.server.flavour.pilot_take_back()
+            self.taken_back = True
+        elif self.taken_back and not self.stopped and mission.phase not in FLYING_PHASES:
+            self.stopped = self.app.stop("the pilot has the vehicle back")
+
+
 async def _in_process_flight(
     args: argparse.Namespace,
     config: CompanionConfig,
@@ -709,6 +774,7 @@ async def _in_process_flight(
     watchdog.daemon = True
     watchdog.start()
     seen = 0
+    pilot = _Pilot(app, sitl) if args.start == "hover" else None
     try:
         while True:
             ended = flight.done() or failed.done() or time.monotonic() >= deadline
@@ -717,17 +783,28 @@ async def _in_process_flight(
                 watch(lines)
             if ended:
                 break
-            await asyncio.wait({flight, failed}, timeout=0.2, return_when=asyncio.FIRST_COMPLETED)
+            if pilot is not None:
+                pilot.step()
+            await asyncio.wait({flight, failed}, timeout=OPERATOR_PERIOD_S, return_when=asyncio.FIRST_COMPLETED)
     finally:
         watchdog.cancel()
-        if not flight.done():
+        # cancelled again while it runs on: a coroutine that swallowed one cancellation must not outlive the limit
+        # (one did: companion/app.py `_wait_for_attitude`); each wait is on the simulation's clock, so bounded
+        for _ in range(CANCEL_TRIES):
+            if flight.done():
+                break
             flight.cancel()
+            await asyncio.wait({flight}, timeout=CANCEL_WAIT_S)
+        if flight.done():
             with contextlib.suppress(asyncio.CancelledError):
                 await flight
     failure = failed.result() if failed.done() else None
+    clog = logging.getLogger("companion.fly")
+    if not flight.done():
+        clog.error("uam fly did not end when cancelled %d times", CANCEL_TRIES)
+        return None, failure
     if flight.cancelled():
         return None, failure
-    clog = logging.getLogger("companion.fly")
     try:
         return flight.result(), failure
     except (BackendUnavailableError, OSError) as exc:  # as `uam fly`: it could not start
@@ -788,6 +865,10 @@ def run(args: argparse.Namespace, watch: FlightWatch | None = None) -> dict[str,
     for flag, value in link:
         if value and not args.in_process:
             raise RehearsalError(f"{flag} needs --in-process: over sockets the operating system carries the bytes")
+    if args.start == "hover" and not args.in_process:
+        raise RehearsalError(
+            "--start hover needs --in-process: the rehearsal plays the pilot who takes the vehicle back at the end"
+        )
     if args.in_process:
         companion_port: int = IN_PROCESS_PORT
     else:

@@ -135,7 +135,6 @@ def build_world_and_flavour(cfg: SitlConfig) -> tuple[Any, Any]:
 
     preset = load_preset(cfg.vehicle)
     model = cfg.physics_model
-    world = World(preset, cfg.scenario, cfg.seed, readable=model == "readable", compiled=model == "kernel")
     rot = preset.rotors
     # the autopilot is configured for the vehicle's nominal motors (a thrust-model error lives in the world)
     mixer_params = MixerParams(
@@ -157,6 +156,13 @@ def build_world_and_flavour(cfg: SitlConfig) -> tuple[Any, Any]:
         flavour: Any = ArduPilotFlavour(cfg.autopilot, attitude, QuadXMixer(mixer_params), climb, values)
     else:
         flavour = Px4Flavour(cfg.autopilot, attitude, QuadXMixer(mixer_params), climb)
+    scenario = cfg.scenario
+    if cfg.autopilot.start_airborne:
+        # a hover start: the rotors already turn at the autopilot's hover throttle (its belief: a mass or thrust
+        # error shows as the vehicle settling, as it would under a pilot's hover)
+        pwm = QuadXMixer(mixer_params).thrust_to_pwm(flavour.hover_throttle())
+        scenario = dataclasses.replace(scenario, initial_motor_pwm_us=pwm)
+    world = World(preset, scenario, cfg.seed, readable=model == "readable", compiled=model == "kernel")
     return world, flavour
 
 

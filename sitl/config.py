@@ -89,6 +89,12 @@ class SitlConfig:
             raise ValueError(f"vehicle = {self.vehicle!r}; allowed: paper, x680 or a preset file path")
         if not self.mavlink:
             raise ValueError("mavlink: at least one endpoint is needed")
+        if self.autopilot.start_airborne == self.scenario.initial_on_ground:
+            raise ValueError(
+                "autopilot.start_airborne and scenario.initial_on_ground disagree: a hover start needs the world "
+                "in the air (initial_on_ground: false, initial_pos_ned_m above the ground) and the autopilot "
+                "flying it (start_airborne: true); a ground start neither"
+            )
 
 
 def _section(cls: type, raw: Any, where: str) -> Any:

@@ -380,3 +380,18 @@ def test_the_operator_flow_ends_when_the_pilot_takes_back_control(
         assert before  # PX4 needs the stream before OFFBOARD and ignores it in the other modes
     handed = next(p for p in _phases(records) if p["phase"] == "pilot")["t_vehicle_s"]
     assert sps and max(sp["fields"]["time_boot_ms"] for sp in sps) / 1e3 <= handed + 1e-6
+
+
+def test_the_operator_stop_is_refused_while_the_companion_flies(tmp_path: Path) -> None:
+    # `uam rehearse --start hover`'s operator ends the companion once the pilot has the vehicle back; in flight a
+    # stop is an abort (a signal's business), never a quiet exit that leaves the vehicle without setpoints
+    from companion.app import CompanionApp
+    from companion.config import config_from_mapping
+    from companion.mission import Phase
+
+    config = config_from_mapping({"link": {"endpoint": "udpout:127.0.0.1:9"}, "log": {"dir": str(tmp_path)}})
+    app = CompanionApp(config, "", "companion.yaml", tmp_path / "run" / "flight.mcap")
+    app.mission._enter(Phase.HOLD, 10.0)
+    assert app.stop("test") is False and not app._stop.is_set()
+    app.mission._enter(Phase.PILOT, 11.0)
+    assert app.stop("the pilot has the vehicle back") is True and app._stop.is_set()

@@ -3,6 +3,7 @@
 import dataclasses
 import itertools
 import math
+from typing import Any
 
 import pytest
 
@@ -777,6 +778,49 @@ def test_the_operator_flow_after_a_completed_task_ends_cleanly_when_the_pilot_ta
     v.armed = v.airborne = False
     assert v.step().phase == Phase.DONE
     assert v.mission.completed and v.mission.abort_cause is None
+
+
+def _engaged_operator_flow(**params: Any) -> FakeVehicle:
+    """The operator flow without land_after, handed over and calibrating."""
+    v = FakeVehicle(fast_params(takeoff=False, land_after=False, **params), geometry(30.0), (-1.0, 0.0, 0.8), False)
+    v.armed = v.attitude_mode = v.airborne = False
+    v.run_to(Phase.ARM)
+    v.step()
+    v.armed = v.attitude_mode = v.airborne = True
+    return v
+
+
+def test_the_mission_says_when_it_waits_for_the_pilot_after_the_task():
+    v = _engaged_operator_flow()
+    while v.mission.phase != Phase.HOVER:
+        assert not v.mission.waiting_for_pilot, v.mission.phase  # flying the task: not for the pilot yet
+        v.step()
+        assert v.t_s < 200.0
+    assert v.mission.waiting_for_pilot and v.mission.completed
+
+
+def test_the_mission_waits_for_the_pilot_after_an_abort_only_once_released_and_backed_off():
+    v = _engaged_operator_flow()
+    v.run_to(Phase.HOLD)
+    v.abort = "force_limit"
+    v.step()
+    assert v.mission.phase == Phase.ABORT and not v.mission.waiting_for_pilot  # dropping the force, backing off
+    seen_at = None
+    while seen_at is None and v.t_s < 100.0:
+        v.step()
+        if v.mission.waiting_for_pilot:
+            seen_at = v.t_s
+    assert seen_at is not None and v.mission.phase == Phase.ABORT
+    assert v.mission.params.abort_release_s <= seen_at - v.mission.phase_since_s
+    assert v.out is not None and v.out.force_ref_n == 0.0 and v.out.stream  # it still flies the hover meanwhile
+
+
+def test_a_mission_that_lands_by_itself_never_waits_for_the_pilot():
+    v = FakeVehicle(fast_params(), geometry(30.0))
+    while v.mission.phase not in (Phase.DONE, Phase.FAILED):
+        assert not v.mission.waiting_for_pilot, v.mission.phase
+        v.step()
+        assert v.t_s < 300.0
 
 
 def test_a_take_back_on_the_first_cycle_at_standoff_is_still_the_clean_end():

@@ -60,14 +60,15 @@ def rehearse(tmp_path: Path, *args: str, gcs: bool = False, flown: bool = True) 
     return finish_rehearsal(tmp_path, start_rehearsal(tmp_path, *args, gcs=gcs), flown)
 
 
-def assert_flight_met_limits(code: int, s: dict[str, Any], min_hold_samples: float = 400) -> None:
+def assert_flight_met_limits(code: int, s: dict[str, Any], min_hold_samples: float = 400, end: str = "done") -> None:
+    """`end`: the mission's last phase: done (landed and disarmed), or pilot for `--start hover` (taken back)."""
     hold = s["phases"]["hold"]
     detail = f"hold {hold}, failures {s['failures']}"
     assert hold["samples"] >= min_hold_samples, detail  # 5 s at 100 Hz, less the phase edges
     assert hold["force_error_max_n"] <= HOLD_LIMIT_N, detail
     assert s["contact_lost"] is False, detail
     assert s["aborts"] == [], detail
-    assert [p["phase"] for p in s["phase_log"]][-1] == "done", detail
+    assert [p["phase"] for p in s["phase_log"]][-1] == end, detail
     assert "ramp" in s["phases"] and s["phases"]["ramp"]["force_error_rms_n"] >= 0.0  # reported
     assert s["passed"] is True and code == 0, detail
 
@@ -102,17 +103,19 @@ def test_default_rehearsal_holds_10_n_within_half_a_newton(tmp_path: Path) -> No
 @pytest.mark.parametrize(
     "args",
     [
+        # the slope's two ends from the ground: take-off, the transit, and the return to land beside a floor target
+        # and a wall; the other variants start in hover at the standoff point (the task alone, a third of the time)
         ("--slope-deg", "0"),
-        ("--slope-deg", "60"),
+        ("--slope-deg", "60", "--start", "hover"),
         ("--slope-deg", "90"),
-        ("--flavor", "px4"),
-        ("--thrust-error", "0.15"),
+        ("--flavor", "px4", "--start", "hover"),
+        ("--thrust-error", "0.15", "--start", "hover"),
         # 15 % weaker motors: the least attitude authority at the low collective of a 30 deg slope (seeds 1-4:
         # 0.17-0.18 N, issue 4 notes)
-        ("--thrust-error", "-0.15"),
+        ("--thrust-error", "-0.15", "--start", "hover"),
         # ArduPilot with ATC_ANGLE_BOOST = 0: the companion reads it at preflight and pre-compensates no boost
         # (before, it always divided by the lean's cosine: 14 % too much thrust at the hold's 29 deg)
-        ("--sitl-extra", "{autopilot: {param_values: {ATC_ANGLE_BOOST: 0}}}"),
+        ("--sitl-extra", "{autopilot: {param_values: {ATC_ANGLE_BOOST: 0}}}", "--start", "hover"),
     ],
     ids=["floor", "slope60", "wall", "px4", "thrust+15%", "thrust-15%", "no-angle-boost"],
 )
@@ -120,7 +123,47 @@ def test_rehearsal_variants_hold_within_half_a_newton(tmp_path: Path, args: tupl
     # in-process (the same MAVLink bytes on an in-memory transport, lockstep): the UDP path is the default
     # rehearsal's and the paced rate test's; this saves the processes' start and the sockets (~4 s of CPU a flight)
     code, s = rehearse(tmp_path, "--in-process", *args)
-    assert_flight_met_limits(code, s)
+    assert_flight_met_limits(code, s, end="pilot" if "hover" in args else "done")
+
+
+@pytest.mark.parametrize("flavor", ["ardupilot", "px4"])
+def test_a_hover_start_flies_the_task_between_the_pilots_hand_over_and_take_back(tmp_path: Path, flavor: str) -> None:
+    code, s = rehearse(tmp_path, "--in-process", "--start", "hover", "--flavor", flavor)
+    assert_flight_met_limits(code, s, end="pilot")
+    phases = [p["phase"] for p in s["phase_log"]]
+    assert phases == [
+        "wait_link", "preflight", "arm", "calibrate", "goto_standoff", "approach", "contact", "ramp", "hold",
+        "release", "retract", "hover", "pilot",
+    ]  # fmt: skip
+    by_phase = {p["phase"]: p for p in s["phase_log"]}
+    assert by_phase["calibrate"]["why"] == "engaged by the operator: calibrating"
+    assert by_phase["calibrate"]["t_s"] >= 2.0  # not before the emulated pilot's hand-over
+    assert by_phase["pilot"]["t_s"] - by_phase["hover"]["t_s"] < 1.0  # taken back as soon as it hovered
+    sitl_log = (tmp_path / "run" / "sitl.log").read_text()
+    # ArduPilot takes the switch at once; PX4 only once the companion's setpoint stream has run 1 s (retried 0.5 s on)
+    handed = "2.000" if flavor == "ardupilot" else "2.500"
+    assert f"emulated pilot: switched to the attitude mode at sim time {handed} s" in sitl_log
+    assert "emulated pilot: switched to the hold mode" in sitl_log
+    comp_log = (tmp_path / "run" / "companion.log").read_text()
+    assert "operator: the pilot has the vehicle back: exiting" in comp_log
+    assert s["flight_time_s"] < 35.0  # no take-off, transit or landing (the ground start flies about 58 s)
+
+
+def test_the_wall_time_limit_ends_a_companion_waiting_for_a_hand_over(tmp_path: Path) -> None:
+    # the pilot switches to GUIDED_NOGPS before the companion has seen any other mode: it stays passive and waits for
+    # a fresh hand-over (hours, as an operator may take). The rehearsal's limit cancels it: before, the cancel was
+    # lost in asyncio.wait_for (CPython 3.11, gh-86296) and the flight ran on until the SITL failed at 4295 s of
+    # simulation (a uint32 microsecond field), about 10 minutes here
+    proc = start_rehearsal(
+        tmp_path, "--in-process", "--start", "hover", "--timeout-s", "4", "--sitl-extra",
+        "{autopilot: {pilot_handover_s: 0.0}}",
+    )  # fmt: skip
+    code, s = finish_rehearsal(tmp_path, proc)
+    assert code == 1 and s["passed"] is False
+    assert s["failures"][0] == "the flight did not finish within 4 s of wall time"
+    # the limit plus the log's close and the scoring; generous for a loaded host
+    assert s["wall_time_s"] < 60.0, s["wall_time_s"]
+    assert "staying passive until a fresh hand-over" in (tmp_path / "run" / "companion.log").read_text()
 
 
 @pytest.mark.parametrize(
@@ -333,6 +376,11 @@ def refused(capsys: pytest.CaptureFixture[str], *args: str) -> str:
         (("--in-process", "--latency-ms", "-1"), r"--latency-ms = -1\.0 is out of range"),
         (("--inertia-error", "2"), r"--inertia-error = 2\.0 is out of range"),
         (("--sensor-noise", "nan"), r"--sensor-noise = nan is not finite"),
+        (("--start", "hover"), r"--start hover needs --in-process: the rehearsal plays the pilot"),
+        (
+            ("--in-process", "--start", "hover", "--sitl-extra", "{autopilot: {pilot_handover_s: -2}}"),
+            r"the SITL would refuse its config: autopilot: FlavourConfig\.pilot_handover_s = -2",
+        ),
     ],
 )
 def test_rehearsal_flags_are_refused_up_front(

@@ -57,6 +57,7 @@ DIMENSIONS: dict[str, tuple[Any, str]] = {
     "fan": ("bool", "--no-fan"),
     "flavor": (("ardupilot", "px4"), "--flavor"),
     "controller": (("rbfnn", "ngftsmc"), "--controller"),
+    "start": (("ground", "hover"), "--start"),
 }
 MAX_RUNS = 100_000
 SEED_LIMIT = 2**31  # simulation seeds are drawn below this
@@ -91,7 +92,8 @@ class Dimension:
 # The operating range (what the controller must hold inside): slopes 0-90 deg, forces 2-15 N, mean wind up
 # to 5 m/s from any direction with gusts up to 2 m/s, friction >= 0.2, thrust-model error +-15 %, mass error +-20 %
 # with the load cell; both flavours, the supported control rates, the paper's method (RBF). The ramp is the paper's
-# 5 s (a faster one is a different envelope: see the notes), the hold shortened to 3 s so a run costs less.
+# 5 s (a faster one is a different envelope: see the notes), the hold shortened to 3 s so a run costs less, and every
+# run starts hovering at the standoff point (`--start hover`: the contact task without take-off and landing).
 DEFAULT_SWEEP: dict[str, Any] = {
     "slope_deg": {"uniform": [0.0, 90.0]},
     "force_n": {"uniform": [2.0, 15.0]},
@@ -108,6 +110,7 @@ DEFAULT_SWEEP: dict[str, Any] = {
     "flavor": {"choice": ["ardupilot", "px4"]},
     "controller": "rbfnn",
     "rate_hz": {"choice": [50.0, 100.0, 250.0]},
+    "start": "hover",
 }
 DEFAULT_RUNS = 50
 

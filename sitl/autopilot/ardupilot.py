@@ -573,6 +573,20 @@ class ArduPilotFlavour(Flavour):
         q = quat_from_euler((roll, pitch, self._hold_yaw_rad))
         return new_attitude_demand(q, None, self._boost(throttle, pv)), throttle
 
+    def _start_in_air(self, out: list[Outgoing]) -> None:
+        """The hover start: booted long ago (no banner), armed, spooled up and holding in LOITER where it is."""
+        self._banner_next, self._ready = len(BOOT_BANNER), True
+        self._start_flying(out)
+        self._booted = True
+        self.mode = CopterMode.LOITER
+        self._spool, self._spin_up_ratio = _THROTTLE_UNLIMITED, 1.0
+        self._auto_armed = True
+        self._start_position_hold()
+
+    def _pilot_mode_switch(self, to_attitude: bool) -> tuple[int, list[Outgoing]]:
+        """The transmitter's flight-mode switch: GUIDED_NOGPS, or back to LOITER (as a DO_SET_MODE would)."""
+        return self._set_mode(int(CopterMode.GUIDED_NOGPS if to_attitude else CopterMode.LOITER))
+
     def _start_position_hold(self) -> None:
         """Entering LOITER or GUIDED: hold where the vehicle is, at the current target yaw."""
         n, e, down = self._pos.pos_ned_m

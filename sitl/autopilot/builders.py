@@ -113,7 +113,8 @@ class MessageBuilders:
     def _msg_servo_output_raw(self) -> MAVLinkMessage:
         motors = [round(v) for v in self._motor_pwm]
         extra = [self._servo_pwm[n] for n in range(5, 17)]
-        return mavlink.MAVLink_servo_output_raw_message(self._now_us, 0, *motors, *extra)
+        # time_usec is a uint32 here (AP_HAL::micros() as ArduPilot sends it): it wraps after 71.6 min, as there
+        return mavlink.MAVLink_servo_output_raw_message(self._now_us & 0xFFFFFFFF, 0, *motors, *extra)
 
     def _msg_vfr_hud(self) -> MAVLinkMessage:
         vn, ve, vd = self._pos.vel_ned_m_s

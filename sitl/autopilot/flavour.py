@@ -19,6 +19,7 @@ decide modes, arming, the spool-up and what a setpoint means.
 from __future__ import annotations
 
 import dataclasses
+import logging
 import math
 import operator
 from collections.abc import Callable, Mapping
@@ -40,11 +41,15 @@ from sitl.physics.battery import Battery, BatteryParams
 from sitl.physics.types import AttitudeSample, LoadCellSample, PositionSample, Quat, Vec3, WorldState
 
 MAVLinkMessage = mavlink.MAVLink_message
+log = logging.getLogger(__name__)
 
 GRAVITY_M_S2 = 9.80665
 FORCE_MAGIC = 21196  # MAV_CMD_COMPONENT_ARM_DISARM param2: skip checks
 _TICK_DT_MAX_S = 0.05  # a longer gap between ticks is clamped (the loops see at most this step)
 MAIN_LOOP_PERIOD_US = 2500  # 400 Hz, ArduCopter's SCHED_LOOP_RATE default (PX4's rate loop runs faster, 250 Hz+)
+PILOT_RETRY_S = 0.5  # the emulated pilot tries a refused mode switch again after this (sim time)
+PILOT_HANDOVER_MAX_S = 3600.0
+ARMED_BEFORE_START_S = -3600.0  # a hover start's arming time (sim time): long before t = 0
 
 # MAV_RESULT
 ACCEPTED = mavlink.MAV_RESULT_ACCEPTED  # 0
@@ -164,6 +169,16 @@ class FlavourConfig:
     ground_truth_rate_hz: float = param(100.0, unit="Hz", min=1.0, max=1000.0, doc="ground-truth (CTRUTH) rate")
     load_cell_component: int = param(158, unit="-", min=2, max=255, doc="component id of the load-cell board")
     param_values: tuple[tuple[str, float], ...] = ()  # initial parameter values (name, value); a mapping is accepted
+    # A hover start (short rehearsals and campaign runs): the vehicle is already flying at t = 0, as a pilot would
+    # have flown it up near the target: booted, position source up, armed and hovering at the hover throttle in
+    # the flavour's hold mode (ArduPilot LOITER, PX4 Hold). The world must start in the air with it
+    # (scenario.initial_on_ground false; sitl/config.py checks the pair).
+    start_airborne: bool = False
+    # The emulated pilot's hand-over (with start_airborne): from this sim time on, the transmitter's flight-mode
+    # switch goes to the attitude mode (GUIDED_NOGPS, OFFBOARD), tried again every PILOT_RETRY_S while the
+    # autopilot refuses it (PX4 refuses OFFBOARD until a setpoint stream is up). None: no emulated pilot.
+    # `Flavour.pilot_take_back()` is the same pilot switching back to the hold mode.
+    pilot_handover_s: float | None = None
 
     def __post_init__(self) -> None:
         if self.attitude_controller not in ("ardupilot", "ngftsmc"):
@@ -174,8 +189,23 @@ class FlavourConfig:
             raise ValueError("FlavourConfig.arm_servo must be an ArmServoMap")
         if not isinstance(self.battery, BatteryParams):
             raise ValueError("FlavourConfig.battery must be a BatteryParams")
-        if not isinstance(self.position_source, bool):
-            raise ValueError(f"FlavourConfig.position_source = {self.position_source!r} must be true or false")
+        for name in ("position_source", "start_airborne"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"FlavourConfig.{name} = {getattr(self, name)!r} must be true or false")
+        h = self.pilot_handover_s
+        if h is not None:
+            if isinstance(h, bool) or not isinstance(h, int | float) or not 0.0 <= h <= PILOT_HANDOVER_MAX_S:
+                raise ValueError(
+                    f"FlavourConfig.pilot_handover_s = {h!r} must be a sim time in [0, {PILOT_HANDOVER_MAX_S:g}] s "
+                    "or null"
+                )
+            if not self.start_airborne:
+                raise ValueError(
+                    "FlavourConfig.pilot_handover_s needs start_airborne: the emulated pilot hands over a vehicle "
+                    "that is flying"
+                )
+            if not self.position_source:
+                raise ValueError("FlavourConfig.start_airborne needs position_source: the hold mode holds a position")
         values = self.param_values
         if isinstance(values, Mapping):
             values = tuple(sorted(values.items()))
@@ -300,6 +330,61 @@ class Flavour(MessageBuilders):
         self._out_servo: Mapping[int, int] = MappingProxyType({})
         self._out_angle_rad = 0.0
         self._idle_output: TickOutput | None = None  # the last tick's output when it sent nothing
+        # the hover start (done on the first tick, which has the first samples) and the emulated pilot's switches
+        self._start_pending = config.start_airborne
+        self._pilot_next_s: float | None = config.pilot_handover_s  # sim time of the next try, None = none due
+        self._pilot_to_attitude = True  # what the next switch asks for: the attitude mode, else the hold mode
+        self.pilot_log: list[tuple[float, str]] = []  # (sim time, what the emulated pilot did), for logs and tests
+
+    # ---- the hover start and the emulated pilot ------------------------------------------------------
+
+    def pilot_take_back(self) -> None:
+        """The emulated pilot takes the vehicle back: on the next tick the transmitter's mode switch goes to the
+        hold mode (ArduPilot LOITER, PX4 Hold), and the companion sees the attitude mode left, as it would see a
+        real pilot's take-back (the operator flow's end: `uam rehearse --start hover` once the task is flown)."""
+        self._pilot_to_attitude = False
+        self._pilot_next_s = self._now_us / 1e6
+
+    def _pilot_switch(self, now_s: float, out: list[Outgoing]) -> None:
+        to_attitude = self._pilot_to_attitude
+        result, extras = self._pilot_mode_switch(to_attitude)
+        out.extend(extras)
+        what = "the attitude mode" if to_attitude else "the hold mode"
+        if result == ACCEPTED:
+            self.pilot_log.append((now_s, f"the pilot switched to {what}"))
+            log.info("emulated pilot: switched to %s at sim time %.3f s", what, now_s)
+            self._pilot_next_s = None
+        else:
+            told = f"the pilot's switch to {what} refused (MAV_RESULT {result}); trying every {PILOT_RETRY_S:g} s"
+            if not self.pilot_log or self.pilot_log[-1][1] != told:  # said once, not at every retry
+                self.pilot_log.append((now_s, told))
+                log.info("emulated pilot at sim time %.3f s: %s", now_s, told)
+            self._pilot_next_s = now_s + PILOT_RETRY_S
+
+    def _start_flying(self, out: list[Outgoing]) -> None:
+        """What both flavours' hover starts share: armed long ago on the ground below, airborne, the position
+        source up, the loops at the hover throttle and the vehicle's attitude."""
+        n, e, _ = self._pos.pos_ned_m
+        self.armed = True
+        self._arm_time_s = ARMED_BEFORE_START_S
+        self._land.landed, self._land.timer_s = False, 0.0
+        self._set_origin(out)
+        self._home_ned_m = (n, e, 0.0)  # armed on the ground below the start point
+        self._throttle_applied = self._hover_throttle()
+        self.attitude.reset(self._att.q_wxyz)
+        self.climb.reset(0.0)
+        self._last_tick_s = self._now_us / 1e6 - MAIN_LOOP_PERIOD_US / 1e6  # the loops ran a period ago
+
+    def hover_throttle(self) -> float:
+        """The hover throttle parameter (ArduPilot MOT_THST_HOVER, PX4 MPC_THR_HOVER)."""
+        return self._hover_throttle()
+
+    def _start_in_air(self, out: list[Outgoing]) -> None:
+        raise NotImplementedError
+
+    def _pilot_mode_switch(self, to_attitude: bool) -> tuple[int, list[Outgoing]]:
+        """The pilot's mode switch: to the attitude mode (True) or the hold mode; (MAV_RESULT, messages)."""
+        raise NotImplementedError
 
     # ---- public interface ----------------------------------------------------------------------------
 
@@ -376,6 +461,11 @@ class Flavour(MessageBuilders):
             self._now_us = now_us
         self._att, self._pos = attitude, position
         out: list[Outgoing] = []
+        if self._start_pending:  # the hover start, from the first samples
+            self._start_pending = False
+            self._start_in_air(out)
+        if self._pilot_next_s is not None and now_s + 1e-9 >= self._pilot_next_s:
+            self._pilot_switch(now_s, out)
         # the main loop (modes, attitude controller, mixer) runs at MAIN_LOOP_HZ like the real scheduler;
         # between its runs the motor outputs hold, while streams and the truth rig run every physics step
         next_loop_us = self._next_loop_us

@@ -301,6 +301,17 @@ class Px4Flavour(Flavour):
         self.mode = mode
         self.failsafe = False
 
+    def _start_in_air(self, out: list[Outgoing]) -> None:
+        """The hover start: armed, taken off and holding in Hold (AUTO LOITER) where it is."""
+        self._start_flying(out)
+        self._enter(LOITER)
+        self._taken_off = self._flying = True
+
+    def _pilot_mode_switch(self, to_attitude: bool) -> tuple[int, list[Outgoing]]:
+        """The operator's switch: OFFBOARD (refused until the setpoint stream is up, as PX4 refuses it), or back
+        to Hold."""
+        return self._switch(OFFBOARD if to_attitude else LOITER, [])
+
     def _arm(self, forced: bool) -> tuple[int, list[Outgoing]]:
         if self.armed:
             return ACCEPTED, []
