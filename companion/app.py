@@ -92,6 +92,8 @@ from companion.servo import ServoBackend, make_backend
 log = logging.getLogger(__name__)
 
 MSG_ATTITUDE, MSG_LOCAL_POSITION_NED, MSG_SYS_STATUS, MSG_SERVO_OUTPUT_RAW = 30, 32, 1, 36
+MSG_ATTITUDE_TARGET = 83  # its throttle at the hand-over seeds the thrust model (ControlCycle._seed_from_autopilot)
+AUTOPILOT_THROTTLE_MAX_AGE_S = 1.5  # older (wall) says nothing of the hover now: three samples at the 2 Hz status rate
 MSG_EXTENDED_SYS_STATE = 245
 MSG_SYSTEM_TIME = 2
 
@@ -411,6 +413,7 @@ class CompanionApp:
                 MSG_SYS_STATUS: a.status_rate_hz,
                 MSG_SERVO_OUTPUT_RAW: a.status_rate_hz,
                 MSG_EXTENDED_SYS_STATE: a.status_rate_hz,  # landed state: the operator flow
+                MSG_ATTITUDE_TARGET: a.status_rate_hz,  # the autopilot's throttle: the operator flow's engage
             },
         )
 
@@ -559,6 +562,10 @@ class CompanionApp:
             if lc is not None and age is not None and age.wall_s <= c.load_cell.max_age_s:
                 axial = float(lc.value.force_n)
         truth = tel.latest(tm.GROUND_TRUTH)
+        target, target_age = tel.latest(tm.ATTITUDE_TARGET), tel.age_s(tm.ATTITUDE_TARGET, now)
+        ap_throttle = None
+        if target is not None and target_age is not None and target_age.wall_s <= AUTOPILOT_THROTTLE_MAX_AGE_S:
+            ap_throttle = target.value.thrust
         ap = self.autopilot
         return Snapshot(
             now_s=now,
@@ -586,6 +593,7 @@ class CompanionApp:
             telemetry_frozen_s=max(tel.frozen_s(k) for k in (tm.ATTITUDE, tm.ATTITUDE_QUATERNION, tm.LOCAL_POSITION)),
             position_step_m=tel.take_position_step_peak(),
             telemetry_late_s=tel.late_s,
+            autopilot_throttle=ap_throttle,
         )
 
     def _cycle(self, fresh: bool) -> bool:

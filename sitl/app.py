@@ -131,7 +131,7 @@ def build_world_and_flavour(cfg: SitlConfig) -> tuple[Any, Any]:
     from sitl.autopilot.mixer import MixerParams, QuadXMixer
     from sitl.autopilot.px4 import Px4Flavour
     from sitl.physics.presets import load_preset
-    from sitl.physics.world import World
+    from sitl.physics.world import World, hover_thrust_fraction
 
     preset = load_preset(cfg.vehicle)
     model = cfg.physics_model
@@ -158,9 +158,12 @@ def build_world_and_flavour(cfg: SitlConfig) -> tuple[Any, Any]:
         flavour = Px4Flavour(cfg.autopilot, attitude, QuadXMixer(mixer_params), climb)
     scenario = cfg.scenario
     if cfg.autopilot.start_airborne:
-        # a hover start: the rotors already turn at the autopilot's hover throttle (its belief: a mass or thrust
-        # error shows as the vehicle settling, as it would under a pilot's hover)
-        pwm = QuadXMixer(mixer_params).thrust_to_pwm(flavour.hover_throttle())
+        # a hover start trimmed as a pilot's hover leaves it: the rotors at the real vehicle's hover thrust and the
+        # autopilot's altitude loop integrated to the throttle that gives it; at its hover parameter instead, a heavy
+        # weak vehicle (+16 % mass, -13 % thrust) sank into a shallow target at the start
+        throttle = min(hover_thrust_fraction(preset, scenario), 1.0)
+        flavour.trim_hover_start(throttle)
+        pwm = QuadXMixer(mixer_params).thrust_to_pwm(throttle)
         scenario = dataclasses.replace(scenario, initial_motor_pwm_us=pwm)
     world = World(preset, scenario, cfg.seed, readable=model == "readable", compiled=model == "kernel")
     return world, flavour

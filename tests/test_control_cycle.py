@@ -188,3 +188,54 @@ def test_a_nan_climb_rate_at_lift_off_seeds_nothing_and_sends_a_finite_throttle(
     assert cycle.thrust_model.scale == 1.0
     for r in (lift, after):
         assert r.setpoint is None or math.isfinite(r.setpoint.throttle)
+
+
+def _operator_config() -> Any:
+    return config_from_mapping({"link": {"endpoint": "udpout:127.0.0.1:14550"}, "mission": {"takeoff": False}})
+
+
+def _hand_over(cycle: ControlCycle, throttle: float | None, px4: bool = False, n: int = 200) -> list[Any]:
+    """The operator flow: an armed vehicle hovering 1 m up in the hold mode (the autopilot reporting `throttle`),
+    switched to the attitude mode at cycle n // 2."""
+    snaps = []
+    for i in range(n):
+        t = (i + 1) * PERIOD_S
+        pos = tm.Stamped(tm.LocalPosition((0.0, 0.0, -1.0), (0.0, 0.0, 0.0)), t, t)
+        mode = i >= n // 2
+        snaps.append(
+            _snap(t, armed=True, attitude_mode=mode, position=pos, landed_state=2, cycle_index=i, px4=px4,
+                  autopilot_throttle=throttle)
+        )  # fmt: skip
+    return _fly(cycle, snaps)
+
+
+def test_the_hand_over_flies_on_the_throttle_the_autopilot_hovered_on() -> None:
+    """A vehicle 30 % heavier than configured hovers on 0.48, not the configured 0.37: from the hand-over the thrust
+    model's scale is W / T_model(0.48), so the first setpoint asks for the thrust that holds it (a campaign run that
+    engaged on the configured model sank into the target and crashed), and PX4's stream before OFFBOARD mirrors it."""
+    config = _operator_config()
+    cycle = ControlCycle(config)
+    results = _hand_over(cycle, 0.48, px4=True)
+    expected = config.vehicle.weight_n / ControlCycle(config).thrust_model.nominal_thrust_n(0.48)
+    assert cycle.thrust_model.scale == pytest.approx(expected)
+    engaged = next(r for r in results if r.phase == Phase.CALIBRATE)
+    told = [m for _, m in engaged.events if m.startswith("engage: thrust scale")]
+    assert len(told) == 1 and f"{expected:.4f}" in told[0] and "0.4800" in told[0], engaged.events
+    assert engaged.setpoint is not None and engaged.setpoint.throttle == pytest.approx(0.48, abs=0.01)
+    before = [r for r in results if r.phase == Phase.ARM and r.setpoint is not None]
+    assert before and all(r.setpoint.throttle == pytest.approx(0.48, abs=1e-6) for r in before)  # PX4's pre-stream
+
+
+@pytest.mark.parametrize(
+    ("throttle", "words"),
+    [(None, "reported no throttle"), (0.95, "implausible"), (math.nan, "reported no throttle")],
+)
+def test_a_hand_over_without_a_plausible_autopilot_throttle_flies_the_configured_model(
+    throttle: float | None, words: str
+) -> None:
+    cycle = ControlCycle(_operator_config())
+    results = _hand_over(cycle, throttle)
+    engaged = next(r for r in results if r.phase == Phase.CALIBRATE)
+    warned = [m for lvl, m in engaged.events if m.startswith("engage:")]
+    assert len(warned) == 1 and words in warned[0], engaged.events
+    assert cycle.thrust_model.scale == 1.0

@@ -314,3 +314,19 @@ def test_real_ardupilot_capture_decodes_through_the_link_and_telemetry():
         assert tel.vehicle_time_s > 100.0  # ArduPilot's boot time at the end of the 106 s capture
 
     run(main())
+
+
+def test_attitude_target_throttle_from_the_autopilot_only_and_finite():
+    from companion.mavlink.telemetry import ATTITUDE_TARGET, AttitudeTarget
+
+    tel = Telemetry()
+    target = mavlink.MAVLink_attitude_target_message(2000, 0, [1, 0, 0, 0], 0.0, 0.0, 0.0, 0.4712)
+    assert tel.update(rx(target, 5.0)) == ATTITUDE_TARGET
+    assert tel.latest(ATTITUDE_TARGET).value == AttitudeTarget(pytest.approx(0.4712))
+    assert tel.latest(ATTITUDE_TARGET).t_vehicle_s == pytest.approx(2.0)
+    nan = mavlink.MAVLink_attitude_target_message(2100, 0, [1, 0, 0, 0], 0.0, 0.0, 0.0, NAN)
+    assert tel.update(rx(nan, 5.1)) is None
+    assert tel.rejected_non_finite[ATTITUDE_TARGET] == 1
+    other = mavlink.MAVLink_attitude_target_message(2200, 0, [1, 0, 0, 0], 0.0, 0.0, 0.0, 0.9)
+    assert tel.update(rx(other, 5.2, component=191)) is None  # not the flight controller's
+    assert tel.latest(ATTITUDE_TARGET).value.thrust == pytest.approx(0.4712)

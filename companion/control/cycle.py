@@ -109,6 +109,7 @@ class Snapshot:
     telemetry_frozen_s: float = 0.0  # how long attitude or position values have repeated bit for bit (vehicle s)
     telemetry_late_s: float = 0.0  # how much later than the on-time ones the newest ATTITUDE arrived (s)
     position_step_m: float = 0.0  # the largest position step off its velocity since the last cycle, m
+    autopilot_throttle: float | None = None  # the autopilot's own collective throttle (ATTITUDE_TARGET), if fresh
 
 
 @dataclasses.dataclass(frozen=True, slots=True)
@@ -195,6 +196,9 @@ class ControlCycle:
         self.servo = ArmServo(c.servo)
         self.servo_angle_rad: float | None = None  # last joint angle commanded
         self.thrust_applied_n: float | None = None  # the commanded thrust through the motors' lag
+        # the operator flow: the autopilot's hover throttle the thrust scale follows until the hand-over, or why not
+        self._engage_throttle: float | None = None
+        self._engage_refused: str | None = None
         self._ramping = False  # the last cycle flew the open-loop lift-off ramp
         self.cell_ratio = 1.0  # true / estimated force, learned from the load cell (`_fuse`)
         self.free_bias_n = 0.0  # the force estimate's reading in free flight (see `_unbias`)
@@ -239,6 +243,10 @@ class ControlCycle:
 
         mo = self.mission.step(self._mission_inputs(snap, t_s, state, stale, armed, attitude_mode, fused, verdict))
         change = self._phase_change(mo, events)
+        if mo.phase == Phase.ARM and not self.config.mission.takeoff and self.calibration is None:
+            self._follow_autopilot_throttle(snap)  # the operator flow, before the hand-over
+        if change is not None and change.previous == Phase.ARM and change.phase == Phase.CALIBRATE:
+            self._tell_engage_seed(events)  # the operator flow's engage: the first setpoint follows
         out, thrust_n, q, rates = self._command(snap, state, mo, dt, fused)
         throttle, failure = self._throttle(snap, t_s, dt, state, mo, out, thrust_n, tilt, armed, events)
         setpoint = None
@@ -670,6 +678,59 @@ class ControlCycle:
                 f"climbing {v_up:.3f} m/s)",
             )
         )
+
+    def _follow_autopilot_throttle(self, snap: Snapshot) -> None:
+        """Waiting for the operator's hand-over: the thrust model's scale from the throttle the autopilot hovers on,
+        so the hand-over is bumpless (the first setpoint asks for the thrust the vehicle already makes, and PX4's
+        setpoint stream before OFFBOARD mirrors the autopilot's throttle); the take-off flow's lift-off seeds the
+        scale instead (`_seed_thrust_scale`), the hover calibration measures it after either.
+
+        The vehicle the pilot flies hovers: its real thrust is its real weight, made by the autopilot's throttle u
+        (ATTITUDE_TARGET.thrust, before the angle boost, as the companion's own throttle). The calibration's scale
+        (weight_configured / nominal thrust at hover, SPEC section 5) is then W / T_model(u). Without it, a vehicle
+        far off its model got the configured model's hover thrust at the first setpoint: +16 % mass with -13 %
+        thrust (PX4, a 16 deg slope) sank into the target within a second of the hand-over (a crash in a
+        campaign). Only a fresh throttle, and a scale inside the calibration's plausible range, is followed."""
+        u = snap.autopilot_throttle
+        if u is None or not (math.isfinite(u) and 0.0 < u <= 1.0):
+            return
+        nominal_n = self.thrust_model.nominal_thrust_n(u)
+        seed = self.config.vehicle.weight_n / nominal_n if nominal_n > 0.0 else math.inf
+        p = self.config.hover_calibration
+        if math.isfinite(seed) and p.scale_min <= seed <= p.scale_max:
+            self.thrust_model = self.thrust_model.with_scale(seed)
+            self._engage_throttle = u
+        else:
+            self._engage_throttle = None
+            self._engage_refused = f"thrust scale {seed:.3f} from the autopilot's throttle {u:.4f}"
+
+    def _tell_engage_seed(self, events: list[tuple[LogLevel, str]]) -> None:
+        """At the hand-over: what the thrust model flies on until the hover calibration."""
+        p = self.config.hover_calibration
+        if self._engage_throttle is not None:
+            events.append(
+                (
+                    LogLevel.INFO,
+                    f"engage: thrust scale {self.thrust_model.scale:.4f} until the hover calibration (the autopilot "
+                    f"hovered on throttle {self._engage_throttle:.4f})",
+                )
+            )
+        elif self._engage_refused is not None:
+            events.append(
+                (
+                    LogLevel.WARNING,
+                    f"engage: {self._engage_refused} implausible (outside {p.scale_min:g}..{p.scale_max:g}): flying "
+                    "the configured thrust model until the hover calibration",
+                )
+            )
+        else:
+            events.append(
+                (
+                    LogLevel.WARNING,
+                    "engage: the autopilot reported no throttle (ATTITUDE_TARGET): flying the configured thrust model "
+                    "until the hover calibration",
+                )
+            )
 
     def _motor_lag(self, target_n: float, dt: float) -> None:
         """The thrust the motors produce: the command through their first-order lag (0 while disarmed)."""

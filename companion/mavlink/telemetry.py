@@ -51,7 +51,11 @@ VEHICLE_STATUS = "vehicle_status"
 LOAD_CELL = "load_cell"
 GROUND_TRUTH = "ground_truth"
 STATUSTEXT = "statustext"
-KINDS = (ATTITUDE, ATTITUDE_QUATERNION, LOCAL_POSITION, SERVO_OUTPUT, VEHICLE_STATUS, LOAD_CELL, GROUND_TRUTH)
+ATTITUDE_TARGET = "attitude_target"
+KINDS = (
+    ATTITUDE, ATTITUDE_QUATERNION, LOCAL_POSITION, SERVO_OUTPUT, VEHICLE_STATUS, LOAD_CELL, GROUND_TRUTH,
+    ATTITUDE_TARGET,
+)  # fmt: skip
 
 MAV_MODE_FLAG_SAFETY_ARMED = 128
 _SERVO_TIME_WRAP_S = 2.0**32 * 1e-6  # SERVO_OUTPUT_RAW.time_usec is uint32: wraps every 71.6 min
@@ -94,6 +98,15 @@ class ServoOutput:
 
     pwm_us: tuple[int, ...]
     port: int = 0
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class AttitudeTarget:
+    """ATTITUDE_TARGET: the autopilot's own attitude target; `thrust` the normalized collective throttle its
+    attitude controller is given (before the angle boost: ArduPilot's get_throttle_in), in any mode: in a hover
+    the pilot flies, the throttle that holds the real vehicle."""
+
+    thrust: float
 
 
 @dataclasses.dataclass(frozen=True, slots=True)
@@ -264,7 +277,8 @@ class Lateness:
         self.late_s = 0.0
 
 
-_VEHICLE_CLOCK_KINDS = (ATTITUDE, ATTITUDE_QUATERNION, LOCAL_POSITION, SERVO_OUTPUT)  # stamped by the autopilot
+# stamped by the autopilot
+_VEHICLE_CLOCK_KINDS = (ATTITUDE, ATTITUDE_QUATERNION, LOCAL_POSITION, SERVO_OUTPUT, ATTITUDE_TARGET)
 
 
 class Telemetry:
@@ -289,6 +303,7 @@ class Telemetry:
             "ATTITUDE_QUATERNION": self._attitude_quaternion,
             "LOCAL_POSITION_NED": self._local_position,
             "SERVO_OUTPUT_RAW": self._servo_output,
+            "ATTITUDE_TARGET": self._attitude_target,
             "HEARTBEAT": self._heartbeat,
         }
         self._components = {s.load_cell_component: self._load_cell, s.ground_truth_component: self._ground_truth}
@@ -451,6 +466,15 @@ class Telemetry:
             step = math.sqrt(sum((v[i] - p0[i] - 0.5 * (u0[i] + v[3 + i]) * dt) ** 2 for i in range(3)))
             self._position_step_peak_m = max(self._position_step_peak_m, step)
         return self._store(LOCAL_POSITION, LocalPosition((v[0], v[1], v[2]), (v[3], v[4], v[5])), t, tv)
+
+    def _attitude_target(self, m: Any, t: float) -> str | None:
+        tv = m.time_boot_ms * 1e-3
+        if not self._admit(ATTITUDE_TARGET, tv):
+            return None
+        if not math.isfinite(m.thrust):
+            self._reject(ATTITUDE_TARGET, "thrust", t, tv)
+            return None
+        return self._store(ATTITUDE_TARGET, AttitudeTarget(float(m.thrust)), t, tv)
 
     def _servo_output(self, m: Any, t: float) -> str | None:
         tv = m.time_usec * 1e-6

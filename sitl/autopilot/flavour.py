@@ -334,6 +334,7 @@ class Flavour(MessageBuilders):
         self._start_pending = config.start_airborne
         self._pilot_next_s: float | None = config.pilot_handover_s  # sim time of the next try, None = none due
         self._pilot_to_attitude = True  # what the next switch asks for: the attitude mode, else the hold mode
+        self._start_throttle: float | None = None  # trim_hover_start
         self.pilot_log: list[tuple[float, str]] = []  # (sim time, what the emulated pilot did), for logs and tests
 
     # ---- the hover start and the emulated pilot ------------------------------------------------------
@@ -370,10 +371,18 @@ class Flavour(MessageBuilders):
         self._land.landed, self._land.timer_s = False, 0.0
         self._set_origin(out)
         self._home_ned_m = (n, e, 0.0)  # armed on the ground below the start point
-        self._throttle_applied = self._hover_throttle()
+        hover = self._hover_throttle()
+        self._throttle_applied = self._start_throttle if self._start_throttle is not None else hover
         self.attitude.reset(self._att.q_wxyz)
-        self.climb.reset(0.0)
+        self.climb.reset(self._throttle_applied - hover)  # the altitude loop's integrator where the hover left it
         self._last_tick_s = self._now_us / 1e6 - MAIN_LOOP_PERIOD_US / 1e6  # the loops ran a period ago
+
+    def trim_hover_start(self, throttle: float) -> None:
+        """The throttle the hover start flies at (the real vehicle's hover, which the altitude loop's integrator has
+        found by then), instead of the hover parameter; before the first tick."""
+        if not (math.isfinite(throttle) and 0.0 < throttle <= 1.0):
+            raise ValueError(f"trim_hover_start: throttle = {throttle!r} must lie in (0, 1]")
+        self._start_throttle = throttle
 
     def hover_throttle(self) -> float:
         """The hover throttle parameter (ArduPilot MOT_THST_HOVER, PX4 MPC_THR_HOVER)."""

@@ -112,6 +112,13 @@ class WorldScenario:
             )
 
 
+def hover_thrust_fraction(preset: Preset, scenario: WorldScenario) -> float:
+    """Each rotor's static thrust, as a fraction of its real maximum, that holds the real vehicle (the scenario's
+    mass and thrust-model errors in) level in still air: the truth a hover start is trimmed to."""
+    weight_n = preset.body.mass_kg * (1.0 + scenario.mass_error_fraction) * preset.body.gravity_m_s2
+    return weight_n / (4.0 * preset.rotors.motor_thrust_max_n * (1.0 + scenario.thrust_error_fraction))
+
+
 class World:
     """One simulated UAM in its world. Deterministic for a given preset, scenario, seed and input sequence."""
 
