@@ -468,13 +468,18 @@ class Telemetry:
         return self._store(LOCAL_POSITION, LocalPosition((v[0], v[1], v[2]), (v[3], v[4], v[5])), t, tv)
 
     def _attitude_target(self, m: Any, t: float) -> str | None:
-        tv = m.time_boot_ms * 1e-3
-        if not self._admit(ATTITUDE_TARGET, tv):
+        return self._scalar(ATTITUDE_TARGET, t, m.time_boot_ms * 1e-3, m.thrust, "thrust", AttitudeTarget)
+
+    def _scalar(
+        self, kind: str, t: float, tv: float, value: float, field: str, make: Callable[[float], Any]
+    ) -> str | None:
+        """A one-number sample: admitted on its clock, rejected (and counted) when not finite."""
+        if not self._admit(kind, tv):
             return None
-        if not math.isfinite(m.thrust):
-            self._reject(ATTITUDE_TARGET, "thrust", t, tv)
+        if not math.isfinite(value):
+            self._reject(kind, field, t, tv)
             return None
-        return self._store(ATTITUDE_TARGET, AttitudeTarget(float(m.thrust)), t, tv)
+        return self._store(kind, make(float(value)), t, tv)
 
     def _servo_output(self, m: Any, t: float) -> str | None:
         tv = m.time_usec * 1e-6
@@ -499,13 +504,7 @@ class Telemetry:
     def _load_cell(self, m: Any, t: float) -> str | None:
         if m.get_type() != "NAMED_VALUE_FLOAT" or str(m.name) != "TIPF":
             return None
-        tv = m.time_boot_ms * 1e-3
-        if not self._admit(LOAD_CELL, tv):
-            return None
-        if not math.isfinite(m.value):
-            self._reject(LOAD_CELL, "TIPF", t, tv)
-            return None
-        return self._store(LOAD_CELL, LoadCell(float(m.value)), t, tv)
+        return self._scalar(LOAD_CELL, t, m.time_boot_ms * 1e-3, m.value, "TIPF", LoadCell)
 
     def _ground_truth(self, m: Any, t: float) -> str | None:
         if m.get_type() != "DEBUG_FLOAT_ARRAY" or str(m.name) != TRUTH_NAME:
