@@ -326,6 +326,7 @@ PX4_PARAMS: tuple[ParamDef, ...] = (
     _px4("NAV_DLL_ACT", 0, _I32, 0, 6, "datalink loss action"),
     _px4("MPC_THR_HOVER", 0.5, _R, 0.1, 0.8, "hover thrust"),
     _px4("MPC_THR_MIN", 0.12, _R, 0.05, 1.0, "minimum collective thrust in auto modes"),
+    _px4("MPC_TILTMAX_AIR", 45.0, _R, 20.0, 89.0, "maximum tilt in the position-controlled modes, deg"),
     _px4("MPC_LAND_SPEED", 0.7, _R, 0.6, 10.0, "landing descent rate, m/s"),
     _px4("MPC_TKO_SPEED", 1.5, _R, 1.0, 5.0, "takeoff climb rate, m/s"),
     _px4("MPC_Z_VEL_MAX_UP", 3.0, _R, 0.5, 8.0, "max climb rate, m/s"),

@@ -23,6 +23,8 @@ from collections.abc import Mapping
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from companion.control.frames import quat_from_euler
+from sitl.autopilot.attitude import yaw_of
 from sitl.autopilot.climb import LevelHoldFallback, angle_boost
 from sitl.autopilot.flavour import (
     ACCEPTED,
@@ -41,6 +43,7 @@ from sitl.autopilot.flavour import (
     statustext,
 )
 from sitl.autopilot.params import PX4_PARAMS, ParamTable
+from sitl.autopilot.position import PositionHold, PositionHoldGains
 from sitl.autopilot.types import AttitudeDemand, AxisDemands
 from sitl.physics.types import Vec3
 
@@ -105,6 +108,9 @@ OFFBOARD_LOSS_NAME: Mapping[int, str] = {
 STREAM_GAP_MAX_S = 0.5  # >= 2 Hz
 STREAM_MIN_DURATION_S = 1.0
 LAND_DETECTOR_TRIGGER_S = 1.0
+# Hold's position loop: PX4 v1.14's defaults (MPC_XY_P, MPC_XY_VEL_P_ACC, MPC_XY_VEL_I_ACC, MPC_XY_VEL_MAX, MPC_ACC_HOR)
+# on the same cascade as ArduPilot's (sitl/autopilot/position.py)
+HOLD_GAINS = PositionHoldGains(pos_p=0.95, vel_p=1.8, vel_i=0.4, speed_max_m_s=12.0, accel_max_m_s2=3.0)
 
 HZ = {  # PX4 "onboard" mode defaults (mavlink_main.cpp), Hz
     mavlink.MAVLINK_MSG_ID_HEARTBEAT: 1.0,
@@ -182,6 +188,7 @@ class Px4Flavour(Flavour):
         self.mode: Mode = LOITER
         self.failsafe = False
         self._fallback = LevelHoldFallback(climb)  # type: ignore[arg-type]
+        self._hold = PositionHold()  # Hold's horizontal point
         self._stream_start_s: float | None = None
         self._stream_last_s: float | None = None
         self._taken_off = False
@@ -421,10 +428,19 @@ class Px4Flavour(Flavour):
         if self.mode in (LAND, RTL):
             throttle = self.climb.update(dt_s, -pv["MPC_LAND_SPEED"], vd, hover)
             return self._attitude_demand_level(angle_boost(throttle, q_body))
-        # Hold, Position, Altitude (after a failsafe): level, hold the altitude
+        # Hold, Position, Altitude (after a failsafe): hold the altitude; Hold with a position estimate also holds
+        # the point where it was entered (PX4's auto loiter), the others fly level
         if not self._fallback.active:
             self._fallback.start(self.attitude.target_q_wxyz, down, self._throttle_applied, hover)
-        return self._fallback.update(dt_s, down, vd, hover, q_body)
+            self._hold.reset((self._pos.pos_ned_m[0], self._pos.pos_ned_m[1]))
+        demand = self._fallback.update(dt_s, down, vd, hover, q_body)
+        if self.mode != LOITER or not self._origin_set:
+            return demand
+        (n, e, _), (vn, ve, _) = self._pos.pos_ned_m, self._pos.vel_ned_m_s
+        yaw = yaw_of(demand.q_wxyz)
+        lean_max = math.radians(pv["MPC_TILTMAX_AIR"])
+        roll, pitch = self._hold.update(dt_s, HOLD_GAINS, (n, e), (vn, ve), yaw, lean_max)
+        return AttitudeDemand(quat_from_euler((roll, pitch, yaw)), (0.0, 0.0, 0.0), demand.throttle)
 
     def _offboard_lost(self, out: list[Outgoing]) -> None:
         action = int(self._p("COM_OBL_RC_ACT"))

@@ -4,6 +4,7 @@ PX4 until a setpoint stream is up) and takes it back; the configs that cannot be
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import pytest
@@ -18,11 +19,15 @@ from sitl.harness import with_source
 START_NED = (2.0, 0.5, -1.5)
 
 
-def _hover_start(flavor: str, **autopilot: Any) -> tuple[Any, Any]:
+def _hover_start(flavor: str, wind_ned_m_s: tuple[float, float, float] = (0.0, 0.0, 0.0), **autopilot: Any) -> Any:
     cfg = config_from_mapping(
         {
             "flavor": flavor,
-            "scenario": {"initial_on_ground": False, "initial_pos_ned_m": list(START_NED)},
+            "scenario": {
+                "initial_on_ground": False,
+                "initial_pos_ned_m": list(START_NED),
+                "wind": {"mean_ned_m_s": list(wind_ned_m_s)},
+            },
             "autopilot": {"start_airborne": True, **autopilot},
         }
     )
@@ -66,6 +71,20 @@ def test_a_hover_start_flies_from_t0_in_the_hold_mode(flavor: str) -> None:
         texts = [msg.text for msg in sent if msg.get_type() == "STATUSTEXT"]
         assert "ArduPilot Ready" not in texts
         assert beats[0].system_status == m.MAV_STATE_ACTIVE
+
+
+@pytest.mark.parametrize("flavor", ["ardupilot", "px4"])
+def test_the_hold_mode_holds_its_point_in_wind(flavor: str) -> None:
+    # 4.4 m/s towards the north-west: PX4's Hold as its auto loiter holds the point it was entered at (before, the
+    # emulation only held the altitude, and a hover start beside a wall drifted into it in 1.7 s)
+    world, flavour = _hover_start(flavor, (3.9, -2.1, 0.0))
+    worst = 0.0
+    for _ in range(6):
+        _run(world, flavour, 1.0)
+        n, e, d = world.state().pos_ned_m
+        worst = max(worst, math.hypot(n - START_NED[0], e - START_NED[1]))
+    assert worst < 0.2, worst
+    assert abs(d - START_NED[2]) < 0.1
 
 
 def test_the_ardupilot_pilot_hands_over_at_its_time_and_takes_back() -> None:
