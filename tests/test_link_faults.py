@@ -344,14 +344,16 @@ def test_link_latency_and_a_latency_spike_are_held_through(tmp_path: Path, rehea
     keeps holding (written outcome; seen 0.20 N at most). (Setpoints 30-50 ms late are not held: the hover wanders
     past the standoff's arrival check and the mission aborts safely, open in issue 15's notes.)"""
     h = rehearse_helpers
+    # the steady latencies from hover (the task alone, handed over and back); the spike, timed into the hold at
+    # 35.3 s, on the whole mission from the ground
     faults = "{link_faults: {latency_s: 0.03, jitter_s: 0.02, direction: to_companion}}"
-    code, s = h.rehearse(tmp_path / "steady", "--in-process", "--sitl-extra", faults)
+    code, s = h.rehearse(tmp_path / "steady", "--in-process", "--start", "hover", "--sitl-extra", faults)
     # the jitter hands the companion 0 or 2 ATTITUDEs in some periods, and it answers one a period: ~75 % of the
     # clean flight's hold samples (372 seen), a lockstep artifact (on the vehicle the loop runs on every sample)
-    h.assert_flight_met_limits(code, s, min_hold_samples=300)
+    h.assert_flight_met_limits(code, s, min_hold_samples=300, end="pilot")
     setpoints = "{link_faults: {latency_s: 0.02, jitter_s: 0.005, direction: to_sitl}}"
-    code, s = h.rehearse(tmp_path / "setpoints", "--in-process", "--sitl-extra", setpoints)
-    h.assert_flight_met_limits(code, s)
+    code, s = h.rehearse(tmp_path / "setpoints", "--in-process", "--start", "hover", "--sitl-extra", setpoints)
+    h.assert_flight_met_limits(code, s, end="pilot")
     log = (tmp_path / "setpoints" / "run" / "sitl.log").read_text()
     line = next(x for x in log.splitlines() if "link faults:" in x)
     assert "from it: passed" in line and "delayed" in line.split("from it:")[1], line

@@ -239,31 +239,32 @@ def test_an_approach_faster_than_a_touch_can_be_held_is_refused_before_anything_
 
 
 @pytest.mark.parametrize(
-    ("mass_error", "seed"),
+    ("mass_error", "seed", "start"),
     [
-        ("0.2", "1"),
-        ("-0.2", "1"),
+        ("0.2", "1", "ground"),  # the heavy vehicle's lift-off seeds the thrust scale
+        ("-0.2", "1", "hover"),  # the light one handed over in hover: the autopilot's throttle seeds it
         # seed 3 missed (0.72 N: a 60 ms dip late in the hold, the throttle near its floor as a gust pushed)
         # until the lift-off seeded the thrust scale (issue 15 notes); seeds 1-5 then: 0.20-0.27 N
-        ("-0.2", "3"),
+        ("-0.2", "3", "ground"),
     ],
 )
 def test_rehearsal_mass_error_with_load_cell_holds_within_half_a_newton(
-    tmp_path: Path, mass_error: str, seed: str
+    tmp_path: Path, mass_error: str, seed: str, start: str
 ) -> None:
     # Without the load cell a 20 % mass error is a 2 N force error (next test). With it, its ratio to the
     # thrust-and-attitude estimate measures the scale (m_true / m_configured): fed forward, and the contact centre
     # swung to the lean of the force commanded, the hold meets the same limits as on defaults (seeds 1-4: 0.22-0.49
     # N, issue 4 notes).
-    code, s = rehearse(tmp_path, "--in-process", "--mass-error", mass_error, "--load-cell", "--seed", seed)
-    assert_flight_met_limits(code, s)
+    args = ("--mass-error", mass_error, "--load-cell", "--seed", seed, "--start", start)
+    code, s = rehearse(tmp_path, "--in-process", *args)
+    assert_flight_met_limits(code, s, end="pilot" if start == "hover" else "done")
     assert abs(s["phases"]["hold"]["force_error_mean_n"]) <= 0.3, s["phases"]["hold"]  # without the cell: ~2 N
     assert not any("configured mass" in w for w in s["warnings"])  # the load cell answers that warning
 
 
 def test_mass_error_without_load_cell_shows_up_as_a_force_error_and_a_warning(tmp_path: Path) -> None:
     # SPEC section 5: hover calibrates only the thrust-to-weight ratio, so a 20 % heavier vehicle pushes 20 % harder
-    code, s = rehearse(tmp_path, "--in-process", "--mass-error", "0.2")
+    code, s = rehearse(tmp_path, "--in-process", "--mass-error", "0.2", "--start", "hover")
     hold = s["phases"]["hold"]
     assert 1.5 < hold["force_error_mean_n"] < 2.5, hold  # about +20 % of 10 N
     assert any("configured mass" in w and "+20%" in w for w in s["warnings"]), s["warnings"]
