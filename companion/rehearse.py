@@ -458,6 +458,16 @@ class GroundStation:
         }
 
 
+def _scored(topic: str, data: bytes) -> bool:
+    """The records the score decodes: all of its topics but the received MAVLink frames, of which only the truth
+    rig's STATUSTEXTs (the SITL's faults and crash) and SERVO_OUTPUT_RAW (the servo's tracking); the rest of that
+    topic, most of the log, is skipped undecoded (the type's name is in the record's bytes: a cheap, exact test of
+    absence)."""
+    from companion.log.topics import MAVLINK_RX
+
+    return topic != MAVLINK_RX or b'"STATUSTEXT"' in data or b'"SERVO_OUTPUT_RAW"' in data
+
+
 def summarize(log_path: Path, args: argparse.Namespace, exit_code: int | None) -> dict[str, Any]:
     """Score a flight log against the ground truth it carries (SITL component 25, logged by the companion)."""
     from companion.log.reader import read_log_report
@@ -467,7 +477,7 @@ def summarize(log_path: Path, args: argparse.Namespace, exit_code: int | None) -
 
     topics = [CONTROL_CYCLE, MISSION_PHASE, SAFETY_EVENT, TIMING_CYCLE, SERVO_COMMAND, MAVLINK_RX]
     # no log: the companion was stopped (or failed) before it opened one; the summary says what it can
-    records, truncated = read_log_report(log_path, topics) if log_path.is_file() else ([], False)
+    records, truncated = read_log_report(log_path, topics, _scored) if log_path.is_file() else ([], False)
     errors: dict[str, list[float]] = {p: [] for p in SCORED_PHASES}
     contact_lost_at: float | None = None
     phases: list[dict[str, Any]] = []

@@ -295,6 +295,23 @@ def test_foxglove_helpers():
 # --- round trip -------------------------------------------------------------------------------------------------
 
 
+def test_a_keep_test_skips_records_undecoded_and_keeps_the_rest_in_order(tmp_path):
+    path = tmp_path / "flight.mcap"
+    with FlightLog(path, {"config": config_metadata("", "companion.yaml")}) as log:
+        _write_every_topic(log)
+    full, _ = read_log_report(path)
+    seen: list[str] = []
+
+    def keep(topic: str, data: bytes) -> bool:
+        seen.append(topic)
+        json.loads(data)  # handed the record's own JSON bytes
+        return topic != T.MAVLINK_RX
+
+    records, truncated = read_log_report(path, keep=keep)
+    assert not truncated and seen == [r.topic for r in full] and T.MAVLINK_RX in seen
+    assert records == [r for r in full if r.topic != T.MAVLINK_RX]
+
+
 def test_every_topic_round_trips_through_a_finished_file(tmp_path):
     path = tmp_path / "flight.mcap"
     config = config_metadata("controller: rbfnn\n", "companion.yaml")

@@ -12,7 +12,7 @@ import json
 import logging
 import struct
 import zlib
-from collections.abc import Collection, Iterator
+from collections.abc import Callable, Collection, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -237,9 +237,12 @@ class RawMessageIterator(Iterator[RawMessage]):
 class LogIterator(Iterator[LogRecord]):
     """Iterator over the records of a flight log; `truncated` is None until it is exhausted, then a bool."""
 
-    def __init__(self, path: Path | str, topics: Collection[str] | None) -> None:
+    def __init__(
+        self, path: Path | str, topics: Collection[str] | None, keep: Callable[[str, bytes], bool] | None = None
+    ) -> None:
         self._raw = RawMessageIterator(path, topics)
         self._sequences: dict[str, int] = {}
+        self._keep = keep
         self._records = self._generate()
 
     @property
@@ -253,7 +256,10 @@ class LogIterator(Iterator[LogRecord]):
         return next(self._records)
 
     def _generate(self) -> Iterator[LogRecord]:
+        keep = self._keep
         for m in self._raw:
+            if keep is not None and not keep(m.topic, m.data):
+                continue
             try:
                 payload = json.loads(m.data)
             except ValueError as exc:
@@ -284,9 +290,13 @@ def read_raw(path: Path | str, topics: Collection[str] | None = None) -> RawMess
     return RawMessageIterator(path, topics)
 
 
-def read_log_report(path: Path | str, topics: Collection[str] | None = None) -> LogReadReport:
-    """All messages of the flight log at `path` and whether the file was truncated (see `read_log`)."""
-    it = read_log(path, topics)
+def read_log_report(
+    path: Path | str, topics: Collection[str] | None = None, keep: Callable[[str, bytes], bool] | None = None
+) -> LogReadReport:
+    """All messages of the flight log at `path` and whether the file was truncated (see `read_log`). `keep(topic,
+    the record's JSON bytes)`, when given, picks the records worth decoding; the others are skipped undecoded (a
+    reader that wants a few message types of the MAVLink topics: their JSON is most of the log)."""
+    it = LogIterator(path, topics, keep)
     records = list(it)
     return LogReadReport(records, bool(it.truncated))
 
