@@ -75,6 +75,7 @@ START_CHOICES = ("ground", "hover")
 # --start hover: the emulated pilot's hand-over (sim time): after the companion has seen the hold mode in a HEARTBEAT
 # (1 Hz, the first at 1 s) and done its preflight (about 1 s); one that first sees the attitude mode stays passive
 PILOT_HANDOVER_S = 2.0
+ENGAGE_WAIT_S = 10.0  # --start hover: the companion not flying this long (sim time) after the hand-over: ended
 IN_PROCESS_NOTE = (
     "# uam rehearse --in-process: the SITL and the companion ran in one process over an in-memory MAVLink transport;\n"
     "# the endpoints below were not opened\n"
@@ -742,13 +743,23 @@ class _Pilot:
         self.app, self.sitl = app, sitl
         self.taken_back = False
         self.stopped = False
+        self.engaged = False
 
     def step(self) -> None:
         mission = self.app.mission
-        if not self.taken_back and mission.waiting_for_pilot:
-            self.sitl.server.flavour.pilot_take_back()
-            self.taken_back = True
-        elif self.taken_back and not self.stopped and mission.phase not in FLYING_PHASES:
+        self.engaged = self.engaged or mission.phase in FLYING_PHASES
+        if not self.taken_back:
+            # a companion that has not taken the vehicle ENGAGE_WAIT_S after the hand-over never will (it stays
+            # passive): the pilot takes it back and the operator ends the run, not the wall-time limit minutes on
+            late = not self.engaged and self.sitl.server.sim_time_s >= PILOT_HANDOVER_S + ENGAGE_WAIT_S
+            if mission.waiting_for_pilot or late:
+                if late:
+                    logging.getLogger("companion.fly").error(
+                        "the companion did not take the vehicle within %g s of the pilot's hand-over", ENGAGE_WAIT_S
+                    )
+                self.sitl.server.flavour.pilot_take_back()
+                self.taken_back = True
+        elif not self.stopped and mission.phase not in FLYING_PHASES:
             self.stopped = self.app.stop("the pilot has the vehicle back")
 
 

@@ -149,21 +149,38 @@ def test_a_hover_start_flies_the_task_between_the_pilots_hand_over_and_take_back
     assert s["flight_time_s"] < 35.0  # no take-off, transit or landing (the ground start flies about 58 s)
 
 
-def test_the_wall_time_limit_ends_a_companion_waiting_for_a_hand_over(tmp_path: Path) -> None:
-    # the pilot switches to GUIDED_NOGPS before the companion has seen any other mode: it stays passive and waits for
-    # a fresh hand-over (hours, as an operator may take). The rehearsal's limit cancels it: before, the cancel was
-    # lost in asyncio.wait_for (CPython 3.11, gh-86296) and the flight ran on until the SITL failed at 4295 s of
-    # simulation (a uint32 microsecond field), about 10 minutes here
+def test_the_wall_time_limit_ends_an_in_process_flight_that_waits(tmp_path: Path) -> None:
+    # arming refused for 600 s of simulation, and the companion told to wait that long: the rehearsal's wall-time limit
+    # cancels it. Before, the cancel was lost in asyncio.wait_for (CPython 3.11, gh-86296: the companion's attitude wait
+    # timed out in the same loop iteration, as it always does on the lockstep loop's period grid) and a waiting flight
+    # ran on past any limit (seen: a passive companion until the SITL failed at 4295 s of simulation, ~10 minutes)
     proc = start_rehearsal(
-        tmp_path, "--in-process", "--start", "hover", "--timeout-s", "4", "--sitl-extra",
-        "{autopilot: {pilot_handover_s: 0.0}}",
+        tmp_path, "--in-process", "--timeout-s", "4", "--sitl-extra", "{autopilot: {arming_settle_s: 600}}",
+        "--companion-extra", "{mission: {arm_timeout_s: 600}}",
     )  # fmt: skip
     code, s = finish_rehearsal(tmp_path, proc)
     assert code == 1 and s["passed"] is False
     assert s["failures"][0] == "the flight did not finish within 4 s of wall time"
     # the limit plus the log's close and the scoring; generous for a loaded host
     assert s["wall_time_s"] < 60.0, s["wall_time_s"]
-    assert "staying passive until a fresh hand-over" in (tmp_path / "run" / "companion.log").read_text()
+    assert [p["phase"] for p in s["phase_log"]][-1] == "arm"
+
+
+def test_a_hover_start_the_companion_never_takes_is_ended_by_the_pilot(tmp_path: Path) -> None:
+    # the pilot switches to GUIDED_NOGPS before the companion has seen any other mode: it stays passive, waiting for
+    # a fresh hand-over (hours, as an operator may take). The rehearsal's pilot takes the vehicle back 10 s after the
+    # hand-over and the operator stops the companion: the run ends in seconds, not at the wall-time limit
+    early = "{autopilot: {pilot_handover_s: 0}}"
+    code, s = rehearse(tmp_path, "--in-process", "--start", "hover", "--sitl-extra", early)
+    assert code == 1 and s["passed"] is False
+    assert s["exit_code"] == 3  # the companion stopped before the task: exit 3, as a signal there
+    assert [p["phase"] for p in s["phase_log"]][-1] == "arm"
+    assert "the mission ended in phase arm" in s["failures"]
+    comp_log = (tmp_path / "run" / "companion.log").read_text()
+    assert "staying passive until a fresh hand-over" in comp_log
+    assert "did not take the vehicle within 10 s of the pilot's hand-over" in comp_log
+    assert "operator: the pilot has the vehicle back: exiting" in comp_log
+    assert s["wall_time_s"] < 60.0, s["wall_time_s"]
 
 
 @pytest.mark.parametrize(

@@ -47,7 +47,7 @@ class MessageBuilders:
         present, enabled, health = self._sys_status_sensors()
         current_ca = round(self._battery_current_a() * 100.0)
         voltage_mv = round(self._battery.voltage_v * 1000.0)
-        remaining = self._battery_remaining_pct()
+        remaining = self._battery.remaining_pct(self._battery_capacity_mah())
         return mavlink.MAVLink_sys_status_message(
             present, enabled, health, 0, voltage_mv, current_ca, remaining, 0, 0, 0, 0, 0, 0, 0, 0, 0
         )
@@ -64,9 +64,9 @@ class MessageBuilders:
             32767,
             cells,
             round(self._battery_current_a() * 100.0),
-            round(self._charge_used_mah),
+            round(self._battery.charge_used_mah),
             -1,
-            self._battery_remaining_pct(),
+            self._battery.remaining_pct(self._battery_capacity_mah()),
         )
 
     def _msg_system_time(self) -> MAVLinkMessage:

@@ -11,8 +11,9 @@ NED, SI units; MAVLink's own units (cm, cdeg, mm, mV, cA) appear only when a mes
 
 What the base does for both flavours: links and per-link streams (SET_MESSAGE_INTERVAL, REQUEST_MESSAGE,
 GET_MESSAGE_INTERVAL), the PARAM protocol (`ParamProtocol`, param_protocol.py), TIMESYNC replies, DO_SET_SERVO and the
-arm-servo PWM -> angle map, the land detector, the battery estimate, the ground-truth / load-cell
-components (`truth.py`) and, through `MessageBuilders` (`builders.py`), the streamed messages. The flavours
+arm-servo PWM -> angle map, the land detector (`land_detector.py`), the battery monitor (`battery_monitor.py`), the
+ground-truth / load-cell components (`truth.py`), through `MessageBuilders` (`builders.py`) the streamed messages,
+and the hover start with its emulated pilot (`FlavourConfig.start_airborne`, `pilot_handover_s`). The flavours
 decide modes, arming, the spool-up and what a setpoint means.
 """
 
@@ -29,6 +30,7 @@ from typing import ClassVar, Protocol
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from companion.control.params import param, validate
+from sitl.autopilot.battery_monitor import BatteryMonitor
 from sitl.autopilot.builders import MessageBuilders
 from sitl.autopilot.climb import level_attitude_demand
 from sitl.autopilot.land_detector import LandDetector
@@ -37,7 +39,7 @@ from sitl.autopilot.params import MavParamType, ParamTable
 from sitl.autopilot.streams import StreamScheduler
 from sitl.autopilot.truth import GroundTruthPublisher, LoadCellPublisher
 from sitl.autopilot.types import AttitudeDemand, AxisDemands, MixerOutput, Outgoing
-from sitl.physics.battery import Battery, BatteryParams
+from sitl.physics.battery import BatteryParams
 from sitl.physics.types import AttitudeSample, LoadCellSample, PositionSample, Quat, Vec3, WorldState
 
 MAVLinkMessage = mavlink.MAVLink_message
@@ -317,7 +319,7 @@ class Flavour(MessageBuilders):
         self._throttle_applied = 0.0  # what ATTITUDE_TARGET.thrust reports (0 until spooled up)
         self._mixer_output: MixerOutput | None = None
         self._servo_pwm: dict[int, int] = {n: 0 for n in range(5, 17)}
-        self._battery = Battery(config.battery)
+        self._battery = BatteryMonitor(config.battery, config.battery_current_at_full_a)
         self._origin_set = False
         self._home_ned_m: Vec3 = (0.0, 0.0, 0.0)
         self._att: AttitudeSample = AttitudeSample(0.0, (1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
@@ -487,7 +489,7 @@ class Flavour(MessageBuilders):
                 st = world() if callable(world) else world
                 q_true, specific_force = st.q_wxyz, st.specific_force_frd_m_s2
             self._update(dt, now_s, earth_accel_ned(q_true, specific_force), out)
-            self._update_battery(dt)
+            self._battery.step(self.armed, self._motor_fraction, dt)
             nxt = now_us if next_loop_us is None else next_loop_us
             while nxt <= now_us:
                 nxt += MAIN_LOOP_PERIOD_US
@@ -647,21 +649,8 @@ class Flavour(MessageBuilders):
     def _hover_throttle(self) -> float:
         raise NotImplementedError
 
-    def _update_battery(self, dt_s: float) -> None:
-        self._battery.step(self._battery_current_a(), dt_s)
-
-    @property
-    def _charge_used_mah(self) -> float:
-        return self._battery.charge_used_ah * 1000.0
-
-    def _battery_remaining_pct(self) -> int:
-        capacity = self._battery_capacity_mah()
-        return 100 if capacity <= 0 else max(0, min(100, round(100.0 * (1.0 - self._charge_used_mah / capacity))))
-
     def _battery_current_a(self) -> float:
-        if not self.armed:
-            return 0.0
-        return self.config.battery_current_at_full_a * sum(self._motor_fraction) / 4.0
+        return self._battery.current_a(self.armed, self._motor_fraction)
 
     def _battery_capacity_mah(self) -> float:
         raise NotImplementedError
