@@ -41,7 +41,9 @@ from companion.review.metrics import (
     CONTACT_PHASES,
     SCORED_PHASES,
     force_error_stats,
+    handed_back_after_task,
     mission_aborts,
+    mission_end,
     percentile,
 )
 from companion.yamlfile import parse_yaml, yaml_error_line
@@ -516,7 +518,7 @@ def summarize(log_path: Path, args: argparse.Namespace, exit_code: int | None) -
             # gave the vehicle to the autopilot's land mode early: an abort of its own (from an abort phase, that
             # abort is already counted)
             # pilot from hover is the operator flow's normal end (the pilot took the vehicle back after the task)
-            handed_back = p["phase"] == "pilot" and before == "hover"
+            handed_back = handed_back_after_task(before, p["phase"])
             if (p["phase"] in ABORT_PHASES and not handed_back) or (
                 p["phase"] == "land" and before not in ("return", *ABORT_PHASES)
             ):
@@ -547,8 +549,7 @@ def summarize(log_path: Path, args: argparse.Namespace, exit_code: int | None) -
     failures = []
     if exit_code != 0:
         failures.append(f"the companion exited with status {exit_code}")
-    handed_back_at_end = last_phase == "pilot" and len(phases) >= 2 and phases[-2]["phase"] == "hover"
-    if last_phase != "done" and not handed_back_at_end:
+    if mission_end(phases) not in ("done", "handed_back"):
         failures.append(f"the mission ended in phase {last_phase}")
     if hold is None:
         failures.append("no hold phase was flown")
@@ -558,8 +559,8 @@ def summarize(log_path: Path, args: argparse.Namespace, exit_code: int | None) -
         failures.append(f"contact lost at t = {contact_lost_at:.2f} s")
     if aborts:
         first = aborts[0]
-        mission_end = first["cause"] in (*ABORT_PHASES, "land")  # its message says where and why ("abort in ...")
-        failures.append(f"ended early: {first['message']}" if mission_end else f"aborted: {first['cause']}")
+        mission_ended = first["cause"] in (*ABORT_PHASES, "land")  # its message says where and why ("abort in ...")
+        failures.append(f"ended early: {first['message']}" if mission_ended else f"aborted: {first['cause']}")
     crash = next((e["text"] for e in sim_events if e["text"].startswith(SIM_CRASH_PREFIX)), None)
     if crash is not None:
         failures.insert(0, f"the vehicle crashed in the simulation: {crash}")

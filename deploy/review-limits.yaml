@@ -3,7 +3,7 @@
 # min or equals, and `if_present: true` when only some logs carry the metric (ground truth: rehearsals only;
 # the load cell: where fitted). Forces in N, times in s, angles in deg.
 limits:
-  last_phase: {equals: done, why: "the mission ended as planned"}
+  mission_end: {in: [done, handed_back], why: "the mission ended as planned: landed and disarmed, or handed back to the pilot after the task"}
   abort_count: {max: 0, why: "no safety abort, no mission abort"}
   log_truncated: {equals: false, why: "a complete log (the companion was not killed)"}
   contact_lost: {equals: false, why: "contact kept through ramp, hold and release"}

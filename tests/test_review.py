@@ -225,6 +225,8 @@ def test_limits_file_errors_name_the_entry(tmp_path):
         ("limits: {x: {max: nope}}", "x.max"),
         ("limits: {x: {}}", "no bound"),
         ("nolimits: 1", "'limits'"),
+        ("limits: {x: {in: []}}", "x.in"),
+        ("limits: {x: {in: done}}", "x.in"),
     ):
         bad.write_text(text)
         with pytest.raises(LimitsError, match=fragment):
@@ -239,6 +241,30 @@ def test_limits_semantics(tmp_path):
     assert [r.passed for r in results] == [False, True, True, False]
     assert "a: 1.5 above the limit 1" in results[0].message and "e: 1 above" in results[3].message
     assert not check({}, limits)[0].passed  # a metric the log lacks fails unless if_present
+
+
+def test_a_limit_of_allowed_values(tmp_path):
+    f = tmp_path / "l.yaml"
+    f.write_text("limits: {mission_end: {in: [done, handed_back], why: as planned}}")
+    limits = load_limits(f)
+    assert [r.passed for r in check({"mission_end": "handed_back"}, limits)] == [True]
+    (bad,) = check({"mission_end": "pilot"}, limits)
+    assert not bad.passed and "is 'pilot', must be one of 'done', 'handed_back' (as planned)" in bad.message
+
+
+def test_the_hand_back_after_the_task_is_the_operator_flows_end_not_an_abort():
+    from companion.review.metrics import ended_early, mission_end
+
+    def log(*names: str) -> list[dict[str, object]]:
+        return [{"t_s": float(i), "phase": n, "why": ""} for i, n in enumerate(names)]
+
+    operator = log("arm", "calibrate", "hold", "release", "retract", "hover", "pilot")
+    assert mission_end(operator) == "handed_back" and ended_early(operator) == []
+    taken = log("arm", "calibrate", "hold", "pilot")  # the pilot took it mid-task
+    assert mission_end(taken) == "pilot" and [p["phase"] for p in ended_early(taken)] == ["pilot"]
+    landed = log("hold", "release", "retract", "hover", "return", "land", "done")
+    assert mission_end(landed) == "done" and ended_early(landed) == []
+    assert mission_end([]) is None
 
 
 def test_review_json_does_not_import_matplotlib(good):

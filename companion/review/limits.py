@@ -6,7 +6,8 @@ The file maps a metric key (dotted for nested metrics, e.g. `phases.hold.force_e
       phases.hold.force_error_max_n: {max: 0.5, if_present: true}
       contact_lost: {equals: false}
 
-`max` and `min` bound a number (a list counts as its length), `equals` any value. A metric the log does not have
+`max` and `min` bound a number (a list counts as its length), `equals` any value, `in` a list of the values
+allowed (e.g. `mission_end: {in: [done, handed_back]}`). A metric the log does not have
 fails its limit, unless the limit says `if_present: true` (e.g. truth metrics, which only rehearsals carry).
 """
 
@@ -22,7 +23,7 @@ import yaml
 
 from companion.yamlfile import parse_yaml
 
-_BOUNDS = ("max", "min", "equals")
+_BOUNDS = ("max", "min", "equals", "in")
 _KEYS = frozenset((*_BOUNDS, "if_present", "why"))
 
 
@@ -37,6 +38,7 @@ class Limit:
     min: float | None = None
     equals: Any = None
     has_equals: bool = False
+    one_of: tuple[Any, ...] | None = None  # `in`: the values allowed
     if_present: bool = False
     why: str = ""  # shown with a failure
 
@@ -63,6 +65,8 @@ def _limit(where: str, metric: Any, spec: Any) -> Limit:
         v = spec.get(b)
         if b in spec and (isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v)):
             raise LimitsError(f"{where}: {metric}.{b} = {v!r} must be a finite number")
+    if "in" in spec and (not isinstance(spec["in"], list) or not spec["in"]):
+        raise LimitsError(f"{where}: {metric}.in = {spec['in']!r} must be a non-empty list of the values allowed")
     if not isinstance(spec.get("if_present", False), bool):
         raise LimitsError(f"{where}: {metric}.if_present must be true or false")
     return Limit(
@@ -71,6 +75,7 @@ def _limit(where: str, metric: Any, spec: Any) -> Limit:
         min=None if "min" not in spec else float(spec["min"]),
         equals=spec.get("equals"),
         has_equals="equals" in spec,
+        one_of=tuple(spec["in"]) if "in" in spec else None,
         if_present=bool(spec.get("if_present", False)),
         why=str(spec.get("why", "")),
     )
@@ -111,6 +116,8 @@ def check_limit(metrics: Mapping[str, Any], limit: Limit) -> LimitResult:
     problems = []
     if limit.has_equals and value != limit.equals:
         problems.append(f"is {value!r}, must be {limit.equals!r}")
+    if limit.one_of is not None and value not in limit.one_of:
+        problems.append(f"is {value!r}, must be one of {', '.join(map(repr, limit.one_of))}")
     if limit.max is not None and not (isinstance(number, (int, float)) and number <= limit.max):
         problems.append(f"{number!r} above the limit {limit.max:g}")
     if limit.min is not None and not (isinstance(number, (int, float)) and number >= limit.min):

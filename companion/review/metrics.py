@@ -50,6 +50,33 @@ def force_error_stats(errors_n: Sequence[float], prefix: str = "force_error") ->
     }
 
 
+def handed_back_after_task(before: str | None, phase: str) -> bool:
+    """PILOT entered from HOVER: the operator flow's normal end (the pilot took the vehicle back once the task was
+    flown), not an early end."""
+    return phase == "pilot" and before == "hover"
+
+
+def ended_early(phases: Sequence[Mapping[str, Any]]) -> list[Mapping[str, Any]]:
+    """The phase changes ({t_s, phase, why}, in order) that end a flight early: into ABORT_PHASES, but the hand-back
+    after the task."""
+    return [
+        p
+        for i, p in enumerate(phases)
+        if p["phase"] in ABORT_PHASES and not handed_back_after_task(phases[i - 1]["phase"] if i else None, p["phase"])
+    ]
+
+
+def mission_end(phases: Sequence[Mapping[str, Any]]) -> str | None:
+    """How the mission ended: "done" (landed and disarmed), "handed_back" (the pilot took it back after the task),
+    else the last phase (None without one)."""
+    if not phases:
+        return None
+    last = phases[-1]["phase"]
+    if len(phases) >= 2 and handed_back_after_task(phases[-2]["phase"], last):
+        return "handed_back"
+    return last
+
+
 def mission_aborts(ended: Sequence[Mapping[str, Any]], safety: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
     """The mission's own ends among `ended` (phase changes into ABORT_PHASES, {t_s, phase, why}) as aborts, cause =
     the phase; a supervisor's abort is already in `safety` ({cause, message}; the phase change quotes it)."""
@@ -327,7 +354,7 @@ def _events(flight: Flight) -> dict[str, Any]:
         }
         for e in flight.safety_events
     ]
-    aborts = safety + mission_aborts([p for p in phases if p["phase"] in ABORT_PHASES], safety)
+    aborts = safety + mission_aborts(ended_early(phases), safety)
     return {"phase_log": phases, "safety_events": safety, "aborts": aborts, "abort_count": len(aborts)}
 
 
@@ -369,6 +396,7 @@ def review_metrics(flight: Flight) -> dict[str, Any]:
         "load_cell": bool(np.isfinite(c.load_cell_n).any()),
         "force_source": source,
         "last_phase": last,
+        "mission_end": mission_end(events["phase_log"]),
         "flight_time_s": round(span, 2),
         "loop_rate_hz": round(int(flying.sum()) / span, 2) if span > 0 else None,
         "max_tilt_deg": _r(math.degrees(float(tilt.max())), 2) if len(tilt) else None,
