@@ -752,7 +752,9 @@ class _Pilot:
         if not self.taken_back:
             # a companion that has not taken the vehicle ENGAGE_WAIT_S after the hand-over never will (it stays
             # passive): the pilot takes it back and the operator ends the run, not the wall-time limit minutes on
-            late = not self.engaged and self.sitl.server.sim_time_s >= PILOT_HANDOVER_S + ENGAGE_WAIT_S
+            handover_s = self.sitl.cfg.autopilot.pilot_handover_s
+            handover_s = PILOT_HANDOVER_S if handover_s is None else handover_s
+            late = not self.engaged and self.sitl.server.sim_time_s >= handover_s + ENGAGE_WAIT_S
             if mission.waiting_for_pilot or late:
                 if late:
                     logging.getLogger("companion.fly").error(

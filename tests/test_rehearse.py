@@ -180,6 +180,9 @@ def test_a_hover_start_the_companion_never_takes_is_ended_by_the_pilot(tmp_path:
     assert "staying passive until a fresh hand-over" in comp_log
     assert "did not take the vehicle within 10 s of the pilot's hand-over" in comp_log
     assert "operator: the pilot has the vehicle back: exiting" in comp_log
+    # taken back 10 s after this run's own hand-over (at 0 s here, not the default 2 s)
+    sitl_log = (tmp_path / "run" / "sitl.log").read_text()
+    assert re.search(r"switched to the hold mode at sim time 10\.[0-2]\d* s", sitl_log), sitl_log[-500:]
     assert s["wall_time_s"] < 60.0, s["wall_time_s"]
 
 
