@@ -40,8 +40,8 @@ from companion.review.metrics import (
     ABORT_PHASES,
     CONTACT_PHASES,
     SCORED_PHASES,
+    ended_early,
     force_error_stats,
-    handed_back_after_task,
     mission_aborts,
     mission_end,
     percentile,
@@ -485,7 +485,6 @@ def summarize(log_path: Path, args: argparse.Namespace, exit_code: int | None) -
     contact_lost_at: float | None = None
     phases: list[dict[str, Any]] = []
     aborts: list[dict[str, Any]] = []
-    ended: list[dict[str, Any]] = []  # phase changes into ABORT_PHASES, and into land other than from return
     tilt_max = 0.0
     compute: list[float] = []
     latency: list[float] = []
@@ -512,17 +511,7 @@ def summarize(log_path: Path, args: argparse.Namespace, exit_code: int | None) -
                 t_first = p["t_vehicle_s"] if t_first is None else t_first
                 t_last = p["t_vehicle_s"]
         elif r.topic == MISSION_PHASE:
-            before = phases[-1]["phase"] if phases else None
             phases.append({"t_s": round(p["t_vehicle_s"], 3), "phase": p["phase"], "why": p.get("why", "")})
-            # land is the mission's end after return; from anywhere else (no lift-off within its timeout) the mission
-            # gave the vehicle to the autopilot's land mode early: an abort of its own (from an abort phase, that
-            # abort is already counted)
-            # pilot from hover is the operator flow's normal end (the pilot took the vehicle back after the task)
-            handed_back = handed_back_after_task(before, p["phase"])
-            if (p["phase"] in ABORT_PHASES and not handed_back) or (
-                p["phase"] == "land" and before not in ("return", *ABORT_PHASES)
-            ):
-                ended.append(phases[-1])
         elif r.topic == SAFETY_EVENT:
             aborts.append({"t_s": round(p["t_vehicle_s"], 3), "cause": p["cause"], "message": p["message"]})
         elif r.topic == TIMING_CYCLE:
@@ -542,7 +531,7 @@ def summarize(log_path: Path, args: argparse.Namespace, exit_code: int | None) -
             done = [pwm for t, pwm in servo_cmds if t <= t_rx - 0.05]
             if done and float(p["fields"]["servo9_raw"]) > 0.0:  # 0 = output not driven yet
                 servo_errors.append(abs(float(p["fields"]["servo9_raw"]) - done[-1]))
-    aborts += mission_aborts(ended, aborts)
+    aborts += mission_aborts(ended_early(phases), aborts)
     phase_stats = {ph: {"samples": len(errs), **force_error_stats(errs)} for ph, errs in errors.items() if errs}
     last_phase = phases[-1]["phase"] if phases else None
     hold = phase_stats.get("hold")

@@ -264,6 +264,12 @@ def test_the_hand_back_after_the_task_is_the_operator_flows_end_not_an_abort():
     assert mission_end(taken) == "pilot" and [p["phase"] for p in ended_early(taken)] == ["pilot"]
     landed = log("hold", "release", "retract", "hover", "return", "land", "done")
     assert mission_end(landed) == "done" and ended_early(landed) == []
+    # no lift-off within its timeout: the autopilot's land mode from the take-off, an early end the review counts
+    # as the rehearsal's score does (one rule); from an abort, the abort is the early end, not its landing
+    no_liftoff = log("arm", "takeoff", "land", "done")
+    assert [p["phase"] for p in ended_early(no_liftoff)] == ["land"] and mission_end(no_liftoff) == "done"
+    aborted = log("hold", "abort", "land", "done")
+    assert [p["phase"] for p in ended_early(aborted)] == ["abort"]
     assert mission_end([]) is None
 
 

@@ -58,12 +58,16 @@ def handed_back_after_task(before: str | None, phase: str) -> bool:
 
 def ended_early(phases: Sequence[Mapping[str, Any]]) -> list[Mapping[str, Any]]:
     """The phase changes ({t_s, phase, why}, in order) that end a flight early: into ABORT_PHASES, but the hand-back
-    after the task."""
-    return [
-        p
-        for i, p in enumerate(phases)
-        if p["phase"] in ABORT_PHASES and not handed_back_after_task(phases[i - 1]["phase"] if i else None, p["phase"])
-    ]
+    after the task; and into land other than from return (no lift-off within its timeout, a blind abort: the
+    mission gave the vehicle to the autopilot's land mode early; from an abort phase that abort is counted already).
+    The one rule of `uam rehearse`'s score and `uam review`'s abort count."""
+    out = []
+    for i, p in enumerate(phases):
+        before = phases[i - 1]["phase"] if i else None
+        early = p["phase"] in ABORT_PHASES and not handed_back_after_task(before, p["phase"])
+        if early or (p["phase"] == "land" and before not in ("return", *ABORT_PHASES)):
+            out.append(p)
+    return out
 
 
 def mission_end(phases: Sequence[Mapping[str, Any]]) -> str | None:
