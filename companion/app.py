@@ -92,7 +92,7 @@ from companion.servo import ServoBackend, make_backend
 log = logging.getLogger(__name__)
 
 MSG_ATTITUDE, MSG_LOCAL_POSITION_NED, MSG_SYS_STATUS, MSG_SERVO_OUTPUT_RAW = 30, 32, 1, 36
-MSG_ATTITUDE_TARGET = 83  # its throttle at the hand-over seeds the thrust model (ControlCycle._seed_from_autopilot)
+MSG_ATTITUDE_TARGET = 83  # its throttle before the hand-over seeds the thrust model (`_follow_autopilot_throttle`)
 AUTOPILOT_THROTTLE_MAX_AGE_S = 1.5  # older (wall) says nothing of the hover now: three samples at the 2 Hz status rate
 MSG_EXTENDED_SYS_STATE = 245
 MSG_SYSTEM_TIME = 2

@@ -158,6 +158,13 @@ def build_world_and_flavour(cfg: SitlConfig) -> tuple[Any, Any]:
         flavour = Px4Flavour(cfg.autopilot, attitude, QuadXMixer(mixer_params), climb)
     scenario = cfg.scenario
     if cfg.autopilot.start_airborne:
+        clearance_m = -scenario.initial_pos_ned_m[2] - preset.gear.gear_height_m
+        if clearance_m <= 0.0:
+            raise ValueError(
+                f"scenario.initial_pos_ned_m = {list(scenario.initial_pos_ned_m)}: a hover start there has the feet "
+                f"{-clearance_m:.2f} m in the ground (they hang {preset.gear.gear_height_m:g} m below the centre): "
+                "start it higher"
+            )
         # a hover start trimmed as a pilot's hover leaves it: the rotors at the real vehicle's hover thrust and the
         # autopilot's altitude loop integrated to the throttle that gives it; at its hover parameter instead, a heavy
         # weak vehicle (+16 % mass, -13 % thrust) sank into a shallow target at the start

@@ -194,17 +194,20 @@ def _operator_config() -> Any:
     return config_from_mapping({"link": {"endpoint": "udpout:127.0.0.1:14550"}, "mission": {"takeoff": False}})
 
 
-def _hand_over(cycle: ControlCycle, throttle: float | None, px4: bool = False, n: int = 200) -> list[Any]:
-    """The operator flow: an armed vehicle hovering 1 m up in the hold mode (the autopilot reporting `throttle`),
-    switched to the attitude mode at cycle n // 2."""
+def _hand_over(
+    cycle: ControlCycle, throttle: float | None, px4: bool = False, n: int = 200, last: Any = "same"
+) -> list[Any]:
+    """The operator flow: an armed vehicle hovering 1 m up in the hold mode (the autopilot reporting `throttle`,
+    and `last` over the ten cycles before the switch unless "same"), switched to the attitude mode at cycle n // 2."""
     snaps = []
     for i in range(n):
         t = (i + 1) * PERIOD_S
         pos = tm.Stamped(tm.LocalPosition((0.0, 0.0, -1.0), (0.0, 0.0, 0.0)), t, t)
         mode = i >= n // 2
+        u = last if n // 2 - 10 <= i and last != "same" else throttle
         snaps.append(
             _snap(t, armed=True, attitude_mode=mode, position=pos, landed_state=2, cycle_index=i, px4=px4,
-                  autopilot_throttle=throttle)
+                  autopilot_throttle=u)
         )  # fmt: skip
     return _fly(cycle, snaps)
 
@@ -238,4 +241,24 @@ def test_a_hand_over_without_a_plausible_autopilot_throttle_flies_the_configured
     engaged = next(r for r in results if r.phase == Phase.CALIBRATE)
     warned = [m for lvl, m in engaged.events if m.startswith("engage:")]
     assert len(warned) == 1 and words in warned[0], engaged.events
+    assert cycle.thrust_model.scale == 1.0
+
+
+@pytest.mark.parametrize(
+    ("last", "words"),
+    [(None, "reported no throttle"), (0.97, "implausible"), (0.0, "reported no throttle")],
+    ids=["went-stale", "forged-or-implausible", "zero"],
+)
+def test_a_seed_is_dropped_when_the_autopilots_throttle_stops_being_fresh_or_plausible(
+    last: float | None, words: str
+) -> None:
+    """A good hover throttle (0.48) for a second, then none fresh (the stream stopped: the app gives None past
+    1.5 s), an implausible one (a forged or broken frame) or 0 just before the switch: the hand-over flies the
+    configured model, not the old seed, and says so truly."""
+    cycle = ControlCycle(_operator_config())
+    results = _hand_over(cycle, 0.48, last=last)
+    engaged = next(r for r in results if r.phase == Phase.CALIBRATE)
+    told = [m for _, m in engaged.events if m.startswith("engage:")]
+    assert len(told) == 1 and words in told[0], engaged.events
+    assert "configured thrust model" in told[0]
     assert cycle.thrust_model.scale == 1.0

@@ -330,3 +330,9 @@ def test_attitude_target_throttle_from_the_autopilot_only_and_finite():
     other = mavlink.MAVLink_attitude_target_message(2200, 0, [1, 0, 0, 0], 0.0, 0.0, 0.0, 0.9)
     assert tel.update(rx(other, 5.2, component=191)) is None  # not the flight controller's
     assert tel.latest(ATTITUDE_TARGET).value.thrust == pytest.approx(0.4712)
+    # a replayed or duplicated older frame (an earlier stamp) does not replace the newest sample
+    replay = mavlink.MAVLink_attitude_target_message(1500, 0, [1, 0, 0, 0], 0.0, 0.0, 0.0, 0.9)
+    assert tel.update(rx(replay, 5.3)) is None
+    assert tel.update(rx(target, 5.4)) is None  # the same frame again
+    assert tel.latest(ATTITUDE_TARGET).value.thrust == pytest.approx(0.4712)
+    assert tel.out_of_order[ATTITUDE_TARGET] == 2

@@ -690,19 +690,22 @@ class ControlCycle:
         (weight_configured / nominal thrust at hover, SPEC section 5) is then W / T_model(u). Without it, a vehicle
         far off its model got the configured model's hover thrust at the first setpoint: +16 % mass with -13 %
         thrust (PX4, a 16 deg slope) sank into the target within a second of the hand-over (a crash in a
-        campaign). Only a fresh throttle, and a scale inside the calibration's plausible range, is followed."""
+        campaign). Only a fresh throttle, and a scale inside the calibration's plausible range, is followed: without
+        one (none, stale, NaN, 0 on the ground) or with an implausible one the configured model is back at once, so
+        an old or forged value is never what the hand-over flies on."""
         u = snap.autopilot_throttle
-        if u is None or not (math.isfinite(u) and 0.0 < u <= 1.0):
-            return
-        nominal_n = self.thrust_model.nominal_thrust_n(u)
-        seed = self.config.vehicle.weight_n / nominal_n if nominal_n > 0.0 else math.inf
-        p = self.config.hover_calibration
-        if math.isfinite(seed) and p.scale_min <= seed <= p.scale_max:
-            self.thrust_model = self.thrust_model.with_scale(seed)
-            self._engage_throttle = u
-        else:
-            self._engage_throttle = None
-            self._engage_refused = f"thrust scale {seed:.3f} from the autopilot's throttle {u:.4f}"
+        self._engage_throttle, self._engage_refused = None, None
+        scale = 1.0  # the configured model
+        if u is not None and math.isfinite(u) and 0.0 < u <= 1.0:
+            nominal_n = self.thrust_model.nominal_thrust_n(u)
+            seed = self.config.vehicle.weight_n / nominal_n if nominal_n > 0.0 else math.inf
+            p = self.config.hover_calibration
+            if math.isfinite(seed) and p.scale_min <= seed <= p.scale_max:
+                scale, self._engage_throttle = seed, u
+            else:
+                self._engage_refused = f"thrust scale {seed:.3f} from the autopilot's throttle {u:.4f}"
+        if scale != self.thrust_model.scale:
+            self.thrust_model = self.thrust_model.with_scale(scale)
 
     def _tell_engage_seed(self, events: list[tuple[LogLevel, str]]) -> None:
         """At the hand-over: what the thrust model flies on until the hover calibration."""

@@ -206,8 +206,8 @@ class FlavourConfig:
                     "FlavourConfig.pilot_handover_s needs start_airborne: the emulated pilot hands over a vehicle "
                     "that is flying"
                 )
-            if not self.position_source:
-                raise ValueError("FlavourConfig.start_airborne needs position_source: the hold mode holds a position")
+        if self.start_airborne and not self.position_source:
+            raise ValueError("FlavourConfig.start_airborne needs position_source: the hold mode holds a position")
         values = self.param_values
         if isinstance(values, Mapping):
             values = tuple(sorted(values.items()))

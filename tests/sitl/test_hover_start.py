@@ -129,11 +129,46 @@ def test_the_px4_pilot_gets_offboard_only_once_the_setpoint_stream_is_up() -> No
             "pilot_handover_s",
         ),
         ({"scenario": {"initial_on_ground": False}, "autopilot": {"start_airborne": 1}}, "true or false"),
+        (
+            {"scenario": {"initial_on_ground": False}, "autopilot": {"start_airborne": True, "position_source": False}},
+            "needs position_source",
+        ),
+        (
+            {
+                "scenario": {"initial_on_ground": False},
+                "autopilot": {"start_airborne": True, "pilot_handover_s": 3600.5},
+            },
+            "pilot_handover_s",
+        ),
     ],
 )
 def test_a_hover_start_config_that_cannot_be_flown_is_refused(raw: dict[str, Any], words: str) -> None:
     with pytest.raises(ValueError, match=words):
         config_from_mapping(raw)
+
+
+def test_a_hover_start_at_the_edge_of_its_ranges() -> None:
+    # the latest hand-over accepted (an hour in) is flown as given; the feet must clear the ground
+    _world, flavour = _hover_start("ardupilot", pilot_handover_s=3600.0)
+    assert flavour._pilot_next_s == 3600.0
+    cfg = config_from_mapping(
+        {
+            "scenario": {"initial_on_ground": False, "initial_pos_ned_m": [0.0, 0.0, -0.15]},
+            "autopilot": {"start_airborne": True},
+        }
+    )
+    with pytest.raises(ValueError, match=r"feet 0\.05 m in the ground"):
+        build_world_and_flavour(cfg)
+    low = config_from_mapping(
+        {
+            "scenario": {"initial_on_ground": False, "initial_pos_ned_m": [0.0, 0.0, -0.3]},
+            "autopilot": {"start_airborne": True},
+        }
+    )
+    world, flavour = build_world_and_flavour(low)  # 0.1 m of clearance: flown, and held off the ground
+    flavour.add_link(0)
+    _run(world, flavour, 2.0)
+    assert flavour.armed and not flavour.land_complete and world.state().pos_ned_m[2] < -0.2
 
 
 def test_servo_output_raw_time_wraps_as_ardupilots_32_bit_micros() -> None:
