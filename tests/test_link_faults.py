@@ -252,7 +252,14 @@ def test_a_lossy_link_both_ways_is_held_through(tmp_path: Path, rehearse_helpers
     assert line.count("lost") == 2, line
 
 
-def test_a_link_outage_in_the_hold_ends_in_the_autopilots_land_mode(tmp_path: Path, rehearse_helpers: Any) -> None:
+@pytest.mark.parametrize(
+    ("start", "outage_start_s"),
+    # from the ground the hold starts at ~34.3 s; from hover (the operator flow, no landing of its own) at ~16.6 s
+    [("ground", 35.3), ("hover", 18.5)],
+)
+def test_a_link_outage_in_the_hold_ends_in_the_autopilots_land_mode(
+    tmp_path: Path, rehearse_helpers: Any, start: str, outage_start_s: float
+) -> None:
     """Nothing either way for 2 s of the hold, with the deployment's GUID_TIMEOUT (0.5 s, deploy/ardupilot.param, as
     every rehearsal's ArduPilot has it): the autopilot flies the last setpoint, then levels and holds its altitude
     (the contact is let go). The companion
@@ -263,13 +270,13 @@ def test_a_link_outage_in_the_hold_ends_in_the_autopilots_land_mode(tmp_path: Pa
     complete). With ArduPilot's default GUID_TIMEOUT of 3 s the vehicle, flying the last setpoint open loop against
     the surface, struck it 1.7 s into the outage: the deployment's value matters (not a test: the SITL's outcome)."""
     h = rehearse_helpers
-    sitl = (
-        "{link_faults: {outage_start_s: 35.3, outage_s: 2.0}}"  # GUID_TIMEOUT 0.5 s: the rehearsal's, the deployment's
-    )
-    code, s = h.rehearse(tmp_path, "--in-process", "--sitl-extra", sitl)
+    # GUID_TIMEOUT 0.5 s: the rehearsal's, the deployment's
+    sitl = f"{{link_faults: {{outage_start_s: {outage_start_s}, outage_s: 2.0}}}}"
+    code, s = h.rehearse(tmp_path, "--in-process", "--start", start, "--sitl-extra", sitl)
     assert (tmp_path / "run" / "sitl.yaml").read_text().count("GUID_TIMEOUT: 0.5") == 1
     assert s["aborts"] and s["aborts"][0]["cause"] == "telemetry_stale", s["aborts"]
-    assert "wall" in s["aborts"][0]["message"] and 35.2 <= s["aborts"][0]["t_s"] <= 35.4, s["aborts"]
+    t_abort = s["aborts"][0]["t_s"]
+    assert "wall" in s["aborts"][0]["message"] and outage_start_s - 0.1 <= t_abort <= outage_start_s + 0.1, s["aborts"]
     phases = [p["phase"] for p in s["phase_log"]]
     assert phases[phases.index("hold") + 1 :] == ["abort", "land", "done"], phases
     land = next(p for p in s["phase_log"] if p["phase"] == "land")  # stamped with the last vehicle time heard
