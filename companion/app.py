@@ -69,6 +69,7 @@ from companion.mavlink.autopilot import (
     make_autopilot,
     wait_for_autopilot,
 )
+from companion.mavlink.echo import SetpointEcho
 from companion.mavlink.link import Frame, MavlinkLink, open_link
 from companion.mavlink.messages import (
     MAV_CMD_DO_PAUSE_CONTINUE,
@@ -94,6 +95,7 @@ log = logging.getLogger(__name__)
 MSG_ATTITUDE, MSG_LOCAL_POSITION_NED, MSG_SYS_STATUS, MSG_SERVO_OUTPUT_RAW = 30, 32, 1, 36
 MSG_ATTITUDE_TARGET = 83  # its throttle before the hand-over seeds the thrust model (`_follow_autopilot_throttle`)
 AUTOPILOT_THROTTLE_MAX_AGE_S = 1.5  # older (wall) says nothing of the hover now: three samples at the 2 Hz status rate
+LOOP_DELAY_MAX_AGE_S = 1.0  # a round trip measured longer ago (wall) is no measurement: ten echoes at 10 Hz
 MSG_EXTENDED_SYS_STATE = 245
 MSG_SYSTEM_TIME = 2
 
@@ -167,6 +169,8 @@ class CompanionApp:
         self._stop = asyncio.Event()
         self._signals = 0
         self._setpoints_since: float | None = None  # monotonic time the setpoint stream started
+        self._echo = SetpointEcho()  # each setpoint's thrust as ATTITUDE_TARGET echoes it: the loop's round trip
+        self._echo_heard_s: float | None = None  # receive time of the last ATTITUDE_TARGET given to it
         self._last_setpoint_s: float | None = None  # monotonic time of the last setpoint sent
         self._last_fc_rx_s: float | None = None  # monotonic time of the last frame from the autopilot
         self._signal_deadline_s: float | None = None  # first signal in flight: stop by then
@@ -413,7 +417,8 @@ class CompanionApp:
                 MSG_SYS_STATUS: a.status_rate_hz,
                 MSG_SERVO_OUTPUT_RAW: a.status_rate_hz,
                 MSG_EXTENDED_SYS_STATE: a.status_rate_hz,  # landed state: the operator flow
-                MSG_ATTITUDE_TARGET: a.status_rate_hz,  # the autopilot's throttle: the operator flow's engage
+                # the autopilot's throttle (the operator flow's engage) and each setpoint's echo (the loop delay)
+                MSG_ATTITUDE_TARGET: a.attitude_target_rate_hz,
             },
         )
 
@@ -566,6 +571,9 @@ class CompanionApp:
         ap_throttle = None
         if target is not None and target_age is not None and target_age.wall_s <= AUTOPILOT_THROTTLE_MAX_AGE_S:
             ap_throttle = target.value.thrust
+        if target is not None and target.t_mono_s != self._echo_heard_s:
+            self._echo_heard_s = target.t_mono_s
+            self._echo.echoed(target.t_mono_s, target.value.thrust)
         ap = self.autopilot
         return Snapshot(
             now_s=now,
@@ -594,6 +602,7 @@ class CompanionApp:
             position_step_m=tel.take_position_step_peak(),
             telemetry_late_s=tel.late_s,
             autopilot_throttle=ap_throttle,
+            loop_delay_s=self._echo.current_s(now, LOOP_DELAY_MAX_AGE_S),
         )
 
     def _cycle(self, fresh: bool) -> bool:
@@ -624,10 +633,13 @@ class CompanionApp:
                     link, sp.time_boot_ms, sp.q_wxyz_frd, sp.throttle, sp.body_rates_frd_rad_s
                 )
             )
+            self._echo.sent(now, sp.throttle)
             if self._setpoints_since is None:
                 self._setpoints_since = now
             self._last_setpoint_s = now
         else:
+            if self._setpoints_since is not None:
+                self._echo.reset()  # a new stream's echoes name its own setpoints only
             self._setpoints_since = self._last_setpoint_s = None
         t_sent = loop.time()
         compute_s = time.perf_counter() - t_compute0

@@ -103,6 +103,14 @@ class AutopilotConfig:
     )
     position_rate_hz: float = param(50.0, unit="Hz", min=5.0, max=200.0, doc="LOCAL_POSITION_NED stream rate")
     status_rate_hz: float = param(2.0, unit="Hz", min=0.5, max=50.0, doc="SYS_STATUS, SERVO_OUTPUT_RAW rate")
+    attitude_target_rate_hz: float = param(
+        10.0,
+        unit="Hz",
+        min=4.0,
+        max=100.0,
+        doc="ATTITUDE_TARGET rate: the autopilot's throttle, and each setpoint's thrust echoed (the loop's round "
+        "trip, safety.loop_delay_max_s; at least 4 Hz, so that a round trip is measured within 1 s)",
+    )
     link_timeout_s: float = param(
         0.0,
         unit="s",

@@ -52,10 +52,10 @@ from companion.control.planner import smoothstep5
 # Mission._start_abort)
 CONTACT_LOST_CAUSE, POSITION_JUMP_CAUSE = "contact_lost", "position_jump"
 FORCE_LIMIT_CAUSE, TILT_LIMIT_CAUSE, TELEMETRY_STALE_CAUSE = "force_limit", "tilt_limit", "telemetry_stale"
-TELEMETRY_LATE_CAUSE = "telemetry_late"
+TELEMETRY_LATE_CAUSE, LOOP_DELAY_CAUSE = "telemetry_late", "loop_delay"
 DROP_FORCE_CAUSES = (
     CONTACT_LOST_CAUSE, POSITION_JUMP_CAUSE, FORCE_LIMIT_CAUSE, TILT_LIMIT_CAUSE, TELEMETRY_STALE_CAUSE,
-    TELEMETRY_LATE_CAUSE,
+    TELEMETRY_LATE_CAUSE, LOOP_DELAY_CAUSE,
 )  # fmt: skip
 
 # a wait's wall-time bound is this many times its vehicle-time bound (a lockstep simulation may run slower than
@@ -92,6 +92,9 @@ class Phase(enum.Enum):
 
 # Phases in which the loop is force-controlled along the normal.
 CONTACT_PHASES = frozenset({Phase.CONTACT, Phase.RAMP, Phase.HOLD, Phase.RELEASE})
+# Phases that lead into or hold a contact: the loop's round trip must be measured there, and within its limit
+# (safety.loop_delay_max_s): a loop too slow for the force loop pushes the tip off the target
+DELAY_CRITICAL_PHASES = frozenset({Phase.APPROACH, Phase.CONTACT, Phase.RAMP, Phase.HOLD})
 # Phases in which the companion flies the vehicle (sends attitude targets it means).
 FLYING_PHASES = frozenset(
     {
@@ -264,11 +267,15 @@ class Geometry:
         """Joint angle that puts the arm along -n at the equilibrium pitch for `force_n` (SPEC section 3)."""
         return equilibrium(force_n, self.normal, self.weight_n).arm_joint_rad
 
-    def tip_offset(self, joint_rad: float, pitch_rad: float) -> Vec3:
-        """Tip minus centre, mission frame, for a joint angle and a pitch (roll and yaw 0): the tip sits at
-        (l cos delta, 0, -d - l sin delta) in body axes, rotated by the pitch about y."""
+    def tip_body(self, joint_rad: float) -> Vec3:
+        """Tip minus centre in body axes (FLU) for a joint angle: (l cos delta, 0, -d - l sin delta)."""
         arm_l, d = self.arm_length_m, self.arm_base_offset_m
-        bx, bz = arm_l * math.cos(joint_rad), -d - arm_l * math.sin(joint_rad)
+        return (arm_l * math.cos(joint_rad), 0.0, -d - arm_l * math.sin(joint_rad))
+
+    def tip_offset(self, joint_rad: float, pitch_rad: float) -> Vec3:
+        """Tip minus centre, mission frame, for a joint angle and a pitch (roll and yaw 0): `tip_body` rotated by
+        the pitch about y."""
+        bx, _, bz = self.tip_body(joint_rad)
         c, s = math.cos(pitch_rad), math.sin(pitch_rad)
         # R_y(theta) with theta > 0 tilting +z_B towards +x: x' = c x + s z, z' = -s x + c z
         return (c * bx + s * bz, 0.0, -s * bx + c * bz)
@@ -553,7 +560,8 @@ class Mission:
         # struck the target); the position jumped (the contact's reference, where the tip touched in the old frame,
         # pulls the vehicle along the surface by the jump: 0.3 m, a rotor struck the target); the force or the tilt
         # limit (pushing on is what endangers: a 1.4 s ramp with the vehicle 20 % heavier reached the 11 N limit
-        # pivoting about the tip, and the 1.5 s release kept it pivoting until a rotor struck the target).
+        # pivoting about the tip, and the 1.5 s release kept it pivoting until a rotor struck the target); the loop
+        # too slow (setpoints 50 ms late: the tip slid off while the loop still pushed).
         lost = cause.startswith(DROP_FORCE_CAUSES)
         self._force_at_phase_n = self._force_ref_n if before in CONTACT_PHASES and not lost else 0.0
         self._enter(Phase.ABORT, inp.t_s)

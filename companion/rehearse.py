@@ -293,6 +293,7 @@ def build_configs(
             "telemetry_stale_wall_s": 0.3 if exact else 5.0,
             "setpoint_gap_max_s": 0.25 if exact else 5.0,
             "telemetry_late_max_s": 0.15 if exact else 5.0,  # the wall clock against the vehicle's
+            "loop_delay_max_s": 0.055 if exact else 5.0,  # the setpoints' round trip, on the wall clock
         },
     }
     if args.start == "hover":

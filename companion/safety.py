@@ -12,7 +12,9 @@ Which checks apply when:
   reads the vehicle's acceleration as force and would abort for nothing;
 - airborne only: telemetry stale (before take-off the companion waits for the link instead), telemetry frozen,
   telemetry late (each ATTITUDE later than the on-time ones by `telemetry_late_max_s` for `telemetry_late_for_s`:
-  a link whose latency jumped, flown on a state that old), a position jump, setpoint gap;
+  a link whose latency jumped, flown on a state that old), a position jump, setpoint gap, loop delay (the
+  setpoints' round trip, each thrust as ATTITUDE_TARGET echoes it, at `loop_delay_max_s` or more for
+  `loop_delay_for_s`; in the phases that lead into or hold a contact, a round trip unmeasured that long too);
 - hold only: contact lost.
 When several fire in one cycle the first in `_PRIORITY` is reported: causes that make other measurements
 untrustworthy come first.
@@ -54,6 +56,7 @@ class AbortCause(enum.Enum):
     NON_FINITE_TELEMETRY = "non_finite_telemetry"
     CONTACT_LOST = "contact_lost"
     SETPOINT_GAP = "setpoint_gap"  # the setpoint stream paused long enough to near the autopilot's timeout
+    LOOP_DELAY = "loop_delay"  # the setpoints' round trip is too long for the force loop (or unmeasured near contact)
     OPERATOR = "operator"
     LINK_LOST = "link_lost"
 
@@ -114,6 +117,18 @@ class SafetyLimits:
         max=1.0,
         doc="in contact, the centre this far past its contact reference along -n = the surface is gone",
     )
+    tip_slip_max_m: float = param(
+        0.025,
+        unit="m",
+        min=0.002,
+        max=1.0,
+        doc="in the ramp and the hold, the tip this far along the surface within tip_slip_window_s = the tip is "
+        "sliding off (rehearsals: 7 mm at most in 0.1 s while held, a wet patch's creep included; a slide off the "
+        "target 3 cm in 0.05 s, 0.4 s before the centre's travel showed it)",
+    )
+    tip_slip_window_s: float = param(
+        0.1, unit="s", min=0.02, max=2.0, doc="the window the tip's slide along the surface is measured over"
+    )
     setpoint_gap_max_s: float = param(
         0.25,
         unit="s",
@@ -121,6 +136,25 @@ class SafetyLimits:
         max=10.0,
         doc="wall time without a setpoint sent while flying (keep it well below the autopilot's setpoint "
         "timeout, GUID_TIMEOUT / COM_OF_LOSS_T; a lockstep simulation may pause: set it longer there)",
+    )
+
+    loop_delay_max_s: float = param(
+        0.055,
+        unit="s",
+        min=0.005,
+        max=10.0,
+        doc="a setpoint echoed by the autopilot (ATTITUDE_TARGET.thrust) this long after it was sent (wall time: "
+        "uplink, the autopilot's loop, downlink) is too late for the force loop (rehearsals: a 50 ms round trip "
+        "held, 60 ms slid the tip off the target; the real ArduPilot's is 17 ms, 22 ms at p90; a lockstep "
+        "simulation over sockets may pause: set it longer there)",
+    )
+    loop_delay_for_s: float = param(
+        1.5,
+        unit="s",
+        min=0.0,
+        max=10.0,
+        doc="a round trip over the limit this long (wall time) while flying, or none measured this long while "
+        "approaching or in contact: an abort",
     )
 
     def __post_init__(self) -> None:
@@ -156,10 +190,13 @@ class SafetyInputs:
     operator_abort: str | None  # reason given by the operator (signal, MAVLink command), None = none
     setpoint_gap_s: float = 0.0  # wall time since the previous setpoint was sent (0 = none sent yet)
     normal_travel_m: float | None = None  # in contact: how far the centre went past its reference along -n
+    tip_slip_m: float | None = None  # ramp and hold: how far the tip moved along the surface in the slip window, m
     link_lost: bool = False  # the transport failed (serial port gone, socket error): added beyond the brief
     telemetry_frozen_s: float = 0.0  # how long (vehicle time) attitude or position values have repeated, s
     position_jump_m: float = 0.0  # the largest position step off its velocity since the last cycle, m
     telemetry_late_s: float = 0.0  # how much later than the on-time ones the newest ATTITUDE arrived, s
+    loop_delay_s: float | None = None  # the setpoints' round trip (companion/mavlink/echo.py), s; None: unmeasured
+    delay_critical: bool = False  # approaching or in contact: an unmeasured round trip counts against the limit
     # the companion's monotonic clock (s; None: t_s), which lateness is timed on: a backlog handed over at once spans
     # vehicle time, not the companion's
     wall_s: float | None = None
@@ -181,6 +218,7 @@ _PRIORITY: tuple[AbortCause, ...] = (
     AbortCause.TELEMETRY_LATE,
     AbortCause.POSITION_JUMP,
     AbortCause.SETPOINT_GAP,
+    AbortCause.LOOP_DELAY,
     AbortCause.FORCE_LIMIT,
     AbortCause.TILT_LIMIT,
     AbortCause.POSITION_ERROR,
@@ -194,7 +232,7 @@ def _nan_fields(inputs: SafetyInputs) -> list[str]:
     names = []
     names_checked = (
         "t_s", "force_estimate_n", "load_cell_force_n", "tilt_rad", "position_error_m", "setpoint_gap_s",
-        "telemetry_late_s",
+        "telemetry_late_s", "loop_delay_s", "tip_slip_m",
     )  # fmt: skip
     for name in (*names_checked, *_AGE_FIELDS):
         v = getattr(inputs, name)
@@ -210,13 +248,14 @@ class SafetySupervisor:
     `tripped_now` is True only on the step that produced it (the caller logs one event).
     """
 
-    __slots__ = ("_below_since_s", "_late_since_s", "_verdict", "limits", "tripped_now")
+    __slots__ = ("_below_since_s", "_delay_since_s", "_late_since_s", "_verdict", "limits", "tripped_now")
 
     def __init__(self, limits: SafetyLimits) -> None:
         self.limits = limits
         self._verdict: SafetyVerdict | None = None
         self._below_since_s: float | None = None
         self._late_since_s: float | None = None
+        self._delay_since_s: float | None = None
         self.tripped_now = False
 
     @property
@@ -226,7 +265,7 @@ class SafetySupervisor:
     def reset(self) -> None:
         """Clear the latch and the debounce state (a new mission)."""
         self._verdict = None
-        self._below_since_s = self._late_since_s = None
+        self._below_since_s = self._late_since_s = self._delay_since_s = None
         self.tripped_now = False
 
     def step(self, inputs: SafetyInputs) -> SafetyVerdict | None:
@@ -292,6 +331,7 @@ class SafetySupervisor:
                     f"vehicle time (limit {lim.telemetry_frozen_s:g} s)"
                 )
             self._update_late(i, found)
+            self._update_loop_delay(i, found)
             if i.position_jump_m >= lim.position_jump_max_m:
                 found[AbortCause.POSITION_JUMP] = (
                     f"position jumped {i.position_jump_m:.3f} m off its velocity in one sample "
@@ -319,17 +359,46 @@ class SafetySupervisor:
                 f"{lim.telemetry_late_for_s:g} s)"
             )
 
+    def _update_loop_delay(self, i: SafetyInputs, found: dict[AbortCause, str]) -> None:
+        lim = self.limits
+        now = i.t_s if i.wall_s is None else i.wall_s
+        delay = i.loop_delay_s
+        over = delay is not None and delay >= lim.loop_delay_max_s
+        if not over and not (delay is None and i.delay_critical):
+            self._delay_since_s = None
+            return
+        if self._delay_since_s is None:
+            self._delay_since_s = now
+        held_s = now - self._delay_since_s
+        if held_s < lim.loop_delay_for_s - _TIME_EPS_S:
+            return
+        if delay is None:
+            found[AbortCause.LOOP_DELAY] = (
+                f"loop delay unmeasured for {held_s:.3f} s near the contact: no setpoint's thrust echoed by the "
+                f"autopilot (ATTITUDE_TARGET), so the setpoints' round trip cannot be checked against "
+                f"{lim.loop_delay_max_s:g} s (limit {lim.loop_delay_for_s:g} s)"
+            )
+        else:
+            found[AbortCause.LOOP_DELAY] = (
+                f"loop delay: setpoints echoed by the autopilot {delay:.3f} s after they were sent, for "
+                f"{held_s:.3f} s (limits {lim.loop_delay_max_s:g} s, {lim.loop_delay_for_s:g} s): too slow a loop "
+                "to press on the target"
+            )
+
     def _update_contact(self, i: SafetyInputs, force: float | None, found: dict[AbortCause, str]) -> None:
         lim = self.limits
         # A surface that gives way is invisible to a quasi-static force estimate (the thrust still says 10 N); the
         # vehicle then moves through where the surface was, which a stiff contact never allows.
-        travel = i.normal_travel_m
-        if i.in_contact_phase and travel is not None and travel >= lim.contact_loss_travel_m:
-            found[AbortCause.CONTACT_LOST] = (
-                f"contact lost: the vehicle moved {travel:.3f} m past the surface along -n "
-                f"(limit {lim.contact_loss_travel_m:g} m)"
-            )
-            return
+        # A tip sliding off the target shows as its slide along the surface long before the centre's travel.
+        slid = f"the tip slid {{:.3f}} m along the surface within {lim.tip_slip_window_s:g} s"
+        moved = (
+            (i.normal_travel_m, lim.contact_loss_travel_m, "the vehicle moved {:.3f} m past the surface along -n"),
+            (i.tip_slip_m, lim.tip_slip_max_m, slid),
+        )
+        for value, limit, what in moved:
+            if i.in_contact_phase and value is not None and value >= limit:
+                found[AbortCause.CONTACT_LOST] = f"contact lost: {what.format(value)} (limit {limit:g} m)"
+                return
         if not i.in_hold or math.isnan(i.t_s):
             self._below_since_s = None
             return

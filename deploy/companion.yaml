@@ -15,6 +15,7 @@ autopilot:
   attitude_rate_hz: 100.0         # ATTITUDE stream; the loop runs on each sample
   position_rate_hz: 50.0          # LOCAL_POSITION_NED (motion capture or other external position)
   status_rate_hz: 2.0
+  attitude_target_rate_hz: 10.0   # ATTITUDE_TARGET: its thrust echoes each setpoint's (the loop delay, below)
   link_timeout_s: 0.0             # 0: wait for the first HEARTBEAT for ever (one log line a minute); > 0: exit 5 then
 
 vehicle:                          # weigh and measure: the force is only as right as the mass (SPEC section 5)
@@ -100,6 +101,11 @@ safety:
   position_jump_max_m: 0.1        # one position sample this far off its predecessor's velocity: an estimator reset
   contact_loss_s: 0.2
   contact_loss_force_n: 2.0
+  contact_loss_travel_m: 0.05     # the centre this far past where it touched, along -n: the surface gave way
+  tip_slip_max_m: 0.025           # the tip this far along the surface within tip_slip_window_s: sliding off
+  tip_slip_window_s: 0.1
+  loop_delay_max_s: 0.055         # setpoint sent to its thrust echoed back (ATTITUDE_TARGET): the loop's round trip
+  loop_delay_for_s: 1.5           # ... this long over (or unmeasured near the contact): an abort before pressing
   setpoint_gap_max_s: 0.25        # wall time without a setpoint while flying; keep below GUID_TIMEOUT / COM_OF_LOSS_T
 
 log:

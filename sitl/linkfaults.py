@@ -16,8 +16,10 @@ What each fault does to a flight, each shown by a test in tests/test_link_faults
 - latency (telemetry 30 ms with 20 ms of jitter throughout and 0.1 s more for 1 s of the hold; setpoints 20 ms
   with 5 ms of jitter): the companion keeps holding. A 0.3 s telemetry spike in the hold (held on, 1.2 N of force
   error) is the abort sequence: each ATTITUDE's lateness against the on-time ones (companion/mavlink/telemetry.py,
-  `Lateness`) trips the supervisor's `telemetry_late`. Setpoints 30-50 ms late are not held (the hover wanders past
-  the standoff's arrival check): the mission aborts, returns and lands.
+  `Lateness`) trips the supervisor's `telemetry_late`. Setpoints 50 ms late (a 60 ms round trip; 50 ms held) slid
+  the tip off the target at the end of the ramp, and the body struck it: the companion now times each setpoint to
+  its thrust's echo in ATTITUDE_TARGET (companion/mavlink/echo.py) and aborts on a round trip of 55 ms or more for
+  1.5 s (`loop_delay`), before the approach; a tip that slides all the same is a lost contact at once.
 - an outage (nothing in either direction for `outage_s` from `outage_start_s` of simulation time): the autopilot
   flies the last setpoint for its GUID_TIMEOUT, then levels and holds altitude; the companion, on the vehicle's
   wall-time limits, aborts 0.3 s in (stale), hands the vehicle to the autopilot's land mode once blind for 1 s, and

@@ -593,7 +593,9 @@ def test_sigint_mid_hold_aborts_and_exits_within_5_s(tmp_path: Path) -> None:
 def test_excess_force_on_the_load_cell_aborts(tmp_path: Path) -> None:
     """The real mass is 20 % above the configured one and the load cell is on: until the fusion has learned the
     ratio the vehicle pushes 1.2 x what it estimates. A 1.4 s ramp to 10 N (about the fastest the feasibility check
-    accepts here) outruns the fusion (1.5 s time constant), so the cell reads more than an 11 N limit."""
+    accepts here) outruns the fusion (1.5 s time constant), so the cell reads more than an 11 N limit. (The vehicle
+    pivots about the tip as it overshoots, and the tip slides: with the slip check on, that lost contact is caught
+    first, 3 cm along the surface at 8.7 N; lifted here, so that the load cell's limit is what is shown.)"""
     out = tmp_path / "run"
     summary, code = _rehearse(
         out,
@@ -603,7 +605,7 @@ def test_excess_force_on_the_load_cell_aborts(tmp_path: Path) -> None:
         "--ramp-s",
         "1.4",
         "--companion-extra",
-        "{safety: {force_max_n: 11.0}}",
+        "{safety: {force_max_n: 11.0, tip_slip_max_m: 1.0}}",
     )
     records, _ = _records(out / "flight.mcap")
     events = _topic(records, SAFETY_EVENT)

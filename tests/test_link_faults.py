@@ -348,8 +348,8 @@ def test_setpoint_delays_reach_the_sitl_in_order_when_released_between_periods()
 def test_link_latency_and_a_latency_spike_are_held_through(tmp_path: Path, rehearse_helpers: Any) -> None:
     """Every datagram to the companion 30-50 ms late (30 ms and up to 20 ms of jitter, the order kept), every one
     from it (the setpoints) 20-25 ms late, and a telemetry spike of 0.1 s more for 1 s of the hold: the companion
-    keeps holding (written outcome; seen 0.20 N at most). (Setpoints 30-50 ms late are not held: the hover wanders
-    past the standoff's arrival check and the mission aborts safely, open in issue 15's notes.)"""
+    keeps holding (written outcome; seen 0.20 N at most). (Setpoints 50 ms late are too late for the force loop:
+    test_setpoints_too_late_for_the_force_loop_end_in_an_abort_before_the_contact.)"""
     h = rehearse_helpers
     # the steady latencies from hover (the task alone, handed over and back); the spike, timed into the hold at
     # 35.3 s, on the whole mission from the ground
@@ -381,3 +381,42 @@ def test_a_latency_spike_too_long_to_hold_ends_in_the_abort_sequence(tmp_path: P
     code, s = h.rehearse(tmp_path, "--in-process", "--sitl-extra", spike)
     _assert_the_hold_aborted(code, s, "telemetry_late", "later than the on-time samples", (35.4, 35.7))
     assert s["phases"]["hold"]["force_error_max_n"] <= 0.5, s["phases"]["hold"]  # up to the abort
+
+
+def _assert_handed_back_after_abort(code: int, s: dict[str, Any], cause: str, says: str, phase: str) -> None:
+    """From hover: the abort (`cause`, its message saying `says`) in `phase`, then backed off and given back to the
+    pilot (the operator flow's safe end: the companion's exit 3, the rehearsal's 1); no crash, the log complete."""
+    assert s["aborts"] and s["aborts"][0]["cause"] == cause and says in s["aborts"][0]["message"], s["aborts"]
+    phases = [p["phase"] for p in s["phase_log"]]
+    assert phases[phases.index(phase) + 1] == "abort" and phases[-1] == "pilot", phases
+    assert s["crash"] is None and s["log_truncated"] is False and s["passed"] is False and code == 1, s["failures"]
+    assert s["exit_code"] == 3
+
+
+def test_setpoints_too_late_for_the_force_loop_end_in_an_abort_before_the_contact(
+    tmp_path: Path, rehearse_helpers: Any
+) -> None:
+    """Every setpoint 50 ms late on its way to the autopilot (the round trip 60 ms in lockstep, 50 ms held): held on,
+    the force loop slid the tip off the target at the end of the ramp, and the body struck it 0.7 s later (the
+    centre's travel past the surface tripped the abort 0.4 s after the slide began: too late). The companion
+    measures the round trip from ATTITUDE_TARGET's echo of each setpoint's thrust (companion/mavlink/echo.py) and
+    aborts once it has been 55 ms or more for 1.5 s (written outcome): in the calibration, long before the approach,
+    backed off and handed back to the pilot; never in contact, no crash."""
+    late = "{link_faults: {latency_s: 0.05, direction: to_sitl}}"
+    code, s = rehearse_helpers.rehearse(tmp_path, "--in-process", "--start", "hover", "--sitl-extra", late)
+    _assert_handed_back_after_abort(code, s, "loop_delay", "echoed by the autopilot 0.060 s after", "calibrate")
+    assert "contact" not in [p["phase"] for p in s["phase_log"]] and s["max_tilt_deg"] < 10.0
+
+
+def test_a_tip_sliding_off_the_target_is_an_abort_at_once(tmp_path: Path, rehearse_helpers: Any) -> None:
+    """The same late setpoints with the loop-delay limit lifted (0.2 s): the tip starts to slide off the target as
+    the hold begins. The tip's slide along the surface (2.5 cm within 0.1 s, the tip where the measured attitude and
+    the commanded joint put it) is a lost contact (written outcome): the force dropped at once, backed off, handed
+    back; no crash (before it, the centre's travel past the surface tripped 0.3 s later and the body struck the
+    target)."""
+    late = "{link_faults: {latency_s: 0.05, direction: to_sitl}}"
+    lifted = "{safety: {loop_delay_max_s: 0.2}}"
+    code, s = rehearse_helpers.rehearse(
+        tmp_path, "--in-process", "--start", "hover", "--sitl-extra", late, "--companion-extra", lifted
+    )
+    _assert_handed_back_after_abort(code, s, "contact_lost", "the tip slid", "hold")

@@ -255,3 +255,52 @@ def test_frozen_telemetry_and_a_position_jump_abort_in_the_air_only():
     assert step(position_jump_m=0.099) is None
     ground = dict(airborne=False, in_contact_phase=False, in_hold=False)
     assert step(telemetry_frozen_s=5.0, **ground) is None and step(position_jump_m=3.0, **ground) is None
+
+
+def test_a_slow_loop_aborts_once_it_has_lasted_in_the_air_only():
+    """The setpoints' round trip (companion/mavlink/echo.py) at the limit for loop_delay_for_s: LOOP_DELAY; below it,
+    or on the ground, never; a run broken by one round trip under the limit starts again."""
+    lim = SafetyLimits()
+    assert (lim.loop_delay_max_s, lim.loop_delay_for_s) == (0.055, 1.5)
+    sup = SafetySupervisor(lim)
+    assert all(sup.step(ok(t_s=1.0 + 0.01 * k, loop_delay_s=0.054)) is None for k in range(300))
+    sup = SafetySupervisor(lim)
+    assert sup.step(ok(t_s=1.0, loop_delay_s=0.055)) is None  # over from here
+    assert sup.step(ok(t_s=2.49, loop_delay_s=0.06)) is None
+    v = sup.step(ok(t_s=2.5, loop_delay_s=0.06))
+    assert v is not None and v.cause == AbortCause.LOOP_DELAY
+    assert "echoed by the autopilot 0.060 s after they were sent, for 1.500 s" in v.message
+    sup = SafetySupervisor(lim)
+    for k in range(240):  # over, then one under, then over again: each run counted from its own start
+        assert sup.step(ok(t_s=1.0 + 0.01 * k, loop_delay_s=0.01 if k == 100 else 0.07)) is None
+    ground = dict(airborne=False, in_contact_phase=False, in_hold=False)
+    sup = SafetySupervisor(lim)
+    assert all(sup.step(ok(t_s=1.0 + 0.01 * k, loop_delay_s=1.0, **ground)) is None for k in range(300))
+    v = step(loop_delay_s=math.nan)
+    assert v is not None and v.cause == AbortCause.NON_FINITE_TELEMETRY
+
+
+def test_an_unmeasured_loop_near_the_contact_is_an_abort_elsewhere_not():
+    """Approaching or in contact (delay_critical) a round trip must be measured: none for loop_delay_for_s is an
+    abort (an autopilot that does not echo, or ignores, the setpoints); in the other phases it is no fault."""
+    sup = SafetySupervisor(SafetyLimits())
+    assert all(sup.step(ok(t_s=1.0 + 0.01 * k, loop_delay_s=None)) is None for k in range(300))
+    sup = SafetySupervisor(SafetyLimits())
+    assert sup.step(ok(t_s=1.0, loop_delay_s=None, delay_critical=True)) is None
+    assert sup.step(ok(t_s=2.49, loop_delay_s=None, delay_critical=True)) is None
+    v = sup.step(ok(t_s=2.5, loop_delay_s=None, delay_critical=True))
+    assert v is not None and v.cause == AbortCause.LOOP_DELAY and "loop delay unmeasured for 1.500 s" in v.message
+    sup = SafetySupervisor(SafetyLimits())
+    for k in range(300):  # measured and within the limit near the contact: no fault
+        assert sup.step(ok(t_s=1.0 + 0.01 * k, loop_delay_s=0.02, delay_critical=True)) is None
+
+
+def test_contact_loss_by_the_tip_sliding_along_the_surface():
+    """The tip's slide along the surface within the slip window at the limit: CONTACT_LOST, in contact phases."""
+    assert step(tip_slip_m=0.0249) is None
+    v = step(tip_slip_m=0.025)
+    assert v is not None and v.cause == AbortCause.CONTACT_LOST
+    assert "the tip slid 0.025 m along the surface" in v.message
+    assert step(in_contact_phase=False, in_hold=False, tip_slip_m=0.5) is None
+    v = step(tip_slip_m=math.nan)
+    assert v is not None and v.cause == AbortCause.NON_FINITE_TELEMETRY

@@ -23,6 +23,7 @@ One cycle, in order:
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import math
 from collections.abc import Sequence
@@ -50,9 +51,11 @@ from companion.log.topics import (
 )
 from companion.mission import (
     CONTACT_PHASES,
+    DELAY_CRITICAL_PHASES,
     END_PHASES,
     FLYING_PHASES,
     LIFTOFF_HEIGHT_M,
+    TIME_EPS_S,
     Geometry,
     Mission,
     MissionInputs,
@@ -110,6 +113,8 @@ class Snapshot:
     telemetry_late_s: float = 0.0  # how much later than the on-time ones the newest ATTITUDE arrived (s)
     position_step_m: float = 0.0  # the largest position step off its velocity since the last cycle, m
     autopilot_throttle: float | None = None  # the autopilot's own collective throttle (ATTITUDE_TARGET), if fresh
+    # the setpoints' round trip, sent to echoed (companion/mavlink/echo.py); None: unmeasured
+    loop_delay_s: float | None = None
 
 
 @dataclasses.dataclass(frozen=True, slots=True)
@@ -207,6 +212,7 @@ class ControlCycle:
         self._last_cycle_t: float | None = None
         self._last_output: FlightOutput | None = None
         self._last_reference: FlightReference | None = None
+        self._tip_track: collections.deque[tuple[float, frames.Vec3]] = collections.deque()  # (t_s, tip on the plane)
         self._rejected_seen = 0
         self._contact_seen = False
         self._tare_samples: list[float] = []
@@ -286,6 +292,7 @@ class ControlCycle:
             "arm_target_rad": mo.arm_joint_rad,
             "setpoint_sent": bool(mo.stream and snap.autopilot_known),
             "load_cell_tare_n": self.tare_n,
+            "loop_delay_s": snap.loop_delay_s,
         }
         if state is not None:
             cycle.update(pos_m=state.pos_m, vel_m_s=state.vel_m_s, euler_rad=state.euler_rad)
@@ -635,9 +642,12 @@ class ControlCycle:
                 operator_abort=snap.operator_abort,
                 setpoint_gap_s=snap.setpoint_gap_s,
                 normal_travel_m=self._normal_travel(state, phase),
+                tip_slip_m=self._tip_slip(state, phase, t_s),
                 telemetry_frozen_s=snap.telemetry_frozen_s,
                 position_jump_m=snap.position_step_m,
                 telemetry_late_s=snap.telemetry_late_s,
+                loop_delay_s=snap.loop_delay_s,
+                delay_critical=phase in DELAY_CRITICAL_PHASES,
                 wall_s=snap.now_s,
             )
         )
@@ -805,6 +815,26 @@ class ControlCycle:
             return None
         n = self.normal
         return -sum((state.pos_m[i] - ref.pos_m[i]) * n[i] for i in range(3))
+
+    def _tip_slip(self, state: VehicleState | None, phase: Phase, t_s: float) -> float | None:
+        """In the ramp and the hold: how far the tip moved along the surface (m) over the last
+        `safety.tip_slip_window_s`, the tip where the measured attitude and the commanded joint put it."""
+        track = self._tip_track
+        if state is None or phase not in (Phase.RAMP, Phase.HOLD) or self.servo_angle_rad is None:
+            track.clear()
+            return None
+        r = frames.rotation_from_euler(state.euler_rad)
+        b = self.geometry.tip_body(self.servo_angle_rad)
+        p, n = state.pos_m, self.normal
+        tip = [p[i] + r[i][0] * b[0] + r[i][1] * b[1] + r[i][2] * b[2] for i in range(3)]
+        along_n = tip[0] * n[0] + tip[1] * n[1] + tip[2] * n[2]
+        here = (tip[0] - along_n * n[0], tip[1] - along_n * n[1], tip[2] - along_n * n[2])  # on the surface's plane
+        track.append((t_s, here))
+        window = self.config.safety.tip_slip_window_s
+        while track[0][0] < t_s - window - TIME_EPS_S:
+            track.popleft()
+        first = track[0][1]
+        return math.dist(first, here)
 
     def _scene(
         self, state: VehicleState, pos_ned_m: Sequence[float], force_ref_n: float, force_n: float | None

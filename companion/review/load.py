@@ -66,6 +66,7 @@ class Cycles:
     tilt_limited: np.ndarray  # bool
     thrust_limited: np.ndarray  # bool
     setpoint_sent: np.ndarray  # bool
+    loop_delay_s: np.ndarray  # the setpoints' round trip as the cycle saw it (companion/mavlink/echo.py), NaN: none
 
     def __len__(self) -> int:
         return len(self.t_s)
@@ -140,11 +141,12 @@ def _cycle_row(p: Mapping[str, Any], ignore_truth: bool) -> tuple[Any, ...]:
         bool(p.get("tilt_limited")),
         bool(p.get("thrust_limited")),
         bool(p.get("setpoint_sent", True)),  # logs from before the field: every cycle sent one
+        _f(p.get("loop_delay_s")),  # NaN: unmeasured, or a log from before the field
     )
 
 
 def _cycles(rows: list[tuple[Any, ...]]) -> Cycles:
-    cols = list(zip(*rows, strict=True)) if rows else [()] * 18
+    cols = list(zip(*rows, strict=True)) if rows else [()] * 19
 
     def num(i: int) -> np.ndarray:
         return np.asarray(cols[i], dtype=float)
@@ -171,6 +173,7 @@ def _cycles(rows: list[tuple[Any, ...]]) -> Cycles:
         tilt_limited=np.asarray(cols[15], dtype=bool),
         thrust_limited=np.asarray(cols[16], dtype=bool),
         setpoint_sent=np.asarray(cols[17], dtype=bool),
+        loop_delay_s=num(18),
     )
 
 

@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from companion.review.load import Flight
+from companion.review.load import Cycles, Flight
 
 CONTACT_PHASES = ("contact", "ramp", "hold", "release")
 SCORED_PHASES = ("ramp", "hold", "release")  # the phases `uam rehearse` scores against the truth
@@ -286,6 +286,19 @@ def _timing(flight: Flight) -> dict[str, Any]:
         "latency_p50_ms": ms(percentile(latency.tolist(), 50)),
         "latency_p99_ms": ms(percentile(latency.tolist(), 99)),
         "overruns": int(np.nanmax(tm[:, 3])) if np.isfinite(tm[:, 3]).any() else 0,
+        **_loop_delay(c),
+    }
+
+
+def _loop_delay(c: Cycles) -> dict[str, Any]:
+    """The setpoints' round trip while the loop streamed (ms): its median, 99th percentile and largest; None where
+    the flight measured none (an older log, no echo)."""
+    d = sorted(_finite(c.loop_delay_s[c.setpoint_sent]).tolist()) if len(c) else []
+    p50, p99 = percentile(d, 50), percentile(d, 99)
+    return {
+        "loop_delay_p50_ms": None if p50 is None else round(1e3 * p50, 3),
+        "loop_delay_p99_ms": None if p99 is None else round(1e3 * p99, 3),
+        "loop_delay_max_ms": round(1e3 * d[-1], 3) if d else None,
     }
 
 

@@ -86,7 +86,8 @@ def summary_lines(m: Mapping[str, Any]) -> list[str]:
         f"  timing: period {m.get('period_nominal_ms')} ms jitter {m.get('period_jitter_ms')} ms (wall p50/p99 "
         f"{m.get('period_wall_p50_ms')}/{m.get('period_wall_p99_ms')} ms), compute p50/p99 "
         f"{m.get('compute_p50_ms')}/{m.get('compute_p99_ms')} ms, latency p50/p99 {m.get('latency_p50_ms')}/"
-        f"{m.get('latency_p99_ms')} ms, overruns {m.get('overruns')}"
+        f"{m.get('latency_p99_ms')} ms, overruns {m.get('overruns')}, loop delay p50/p99/max "
+        f"{m.get('loop_delay_p50_ms')}/{m.get('loop_delay_p99_ms')}/{m.get('loop_delay_max_ms')} ms"
     )
     lines.append(
         f"  link: {m['link_frames_received']} frames, {m['link_frames_lost']} lost ({m['link_loss_pct']} %), "
