@@ -188,6 +188,7 @@ class ArduPilotFlavour(Flavour):
         self._saved_flight_time = 0
         # position modes: the NE hold, the altitude target (NED down, m), the held yaw, a NAV_TAKEOFF's target
         self._hold = PositionHold()
+        self._hold_gains: tuple[Mapping[str, float], PositionHoldGains] | None = None  # see _position_hold_gains
         self._alt_target_down_m = 0.0
         self._hold_yaw_rad = 0.0
         self._takeoff_down_m: float | None = None
@@ -560,18 +561,29 @@ class ArduPilotFlavour(Flavour):
             self._hold.reset((n, e))  # no lean on the ground
             roll = pitch = 0.0
         else:
-            gains = PositionHoldGains(
-                pv["PSC_POSXY_P"],
-                pv["PSC_VELXY_P"],
-                pv["PSC_VELXY_I"],
-                10.0,
-                pv["WPNAV_SPEED"] / 100.0,
-                pv["WPNAV_ACCEL"] / 100.0,
-            )
+            gains = self._position_hold_gains(pv)
             lean_max = math.radians(pv["ANGLE_MAX"] / 100.0) * 2.0 / 3.0  # LOIT_ANG_MAX 0: 2/3 of ANGLE_MAX
             roll, pitch = self._hold.update(dt_s, gains, (n, e), (vn, ve), self._hold_yaw_rad, lean_max)
         q = quat_from_euler((roll, pitch, self._hold_yaw_rad))
         return new_attitude_demand(q, None, self._boost(throttle, pv)), throttle
+
+    def _position_hold_gains(self, pv: Mapping[str, float]) -> PositionHoldGains:
+        """The position hold's gains from PSC_POSXY_P, PSC_VELXY_P/I, WPNAV_SPEED and WPNAV_ACCEL in `pv`: built
+        (and validated) once per parameter snapshot (`ParamProtocol.values` returns the same dict until the table
+        changes), not on every 400 Hz run."""
+        cached = self._hold_gains
+        if cached is not None and cached[0] is pv:
+            return cached[1]
+        gains = PositionHoldGains(
+            pv["PSC_POSXY_P"],
+            pv["PSC_VELXY_P"],
+            pv["PSC_VELXY_I"],
+            10.0,
+            pv["WPNAV_SPEED"] / 100.0,
+            pv["WPNAV_ACCEL"] / 100.0,
+        )
+        self._hold_gains = (pv, gains)  # only once validated: a bad value raises again on every run
+        return gains
 
     def _start_in_air(self, out: list[Outgoing]) -> None:
         """The hover start: booted long ago (no banner), armed, spooled up and holding in LOITER where it is."""
