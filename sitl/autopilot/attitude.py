@@ -37,6 +37,11 @@ from companion.control.sliding_mode import SlidingModeChannel
 from sitl.autopilot.types import AttitudeDemand, AxisDemands, MixerOutput, new_axis_demands
 from sitl.physics.types import AttitudeSample, Quat, Vec3
 
+try:  # the compiled attitude-loop geometry (`_kernel.c`), built with the physics kernel where a C compiler is there
+    from sitl.physics import _kernel as _compiled
+except ImportError:  # not built: the Python functions below, same results
+    _compiled = None
+
 DT_MIN_S = 1e-4
 DT_MAX_S = 0.05  # a longer gap is clamped: the integrators and the shaper must not jump
 UNIT_QUAT_TOLERANCE = 1e-3  # |q| may differ from 1 by this much (then it is normalised)
@@ -385,6 +390,57 @@ class ArduAttitudeParams:
 # --- shared pieces -------------------------------------------------------------------------------------
 
 
+def _shaped_rates(
+    q: Quat,
+    desired_q: Quat,
+    rates_in: Vec3,
+    rate_max: Vec3,
+    rate_limited: bool,
+    cur: Vec3,
+    accel: Vec3,
+    p: float,
+    dt_s: float,
+) -> Vec3:
+    """InputShaper.shape's new target rates: the shaped target at `q` turning at `cur` moved towards `desired_q` and
+    `rates_in` (its own body frame; `rate_max` per axis, applied when `rate_limited`; `accel` the acceleration
+    limits, `p` the sqrt controller's gain)."""
+    err_q = quat_mul(quat_conj(q), desired_q)
+    err = quat_to_rotation_vector(err_q)
+    vx, vy, vz = rates_in
+    if rate_limited:
+        vx, vy, vz = _ang_vel_limit(vx, rate_max[0]), _ang_vel_limit(vy, rate_max[1]), _ang_vel_limit(vz, rate_max[2])
+    ff = quat_rotate(err_q, (vx, vy, vz))  # desired frame -> target frame
+    return (
+        _shaped_rate(err[0], p, accel[0], cur[0], ff[0], rate_max[0], dt_s),
+        _shaped_rate(err[1], p, accel[1], cur[1], ff[1], rate_max[1], dt_s),
+        _shaped_rate(err[2], p, accel[2], cur[2], ff[2], rate_max[2], dt_s),
+    )
+
+
+def _ang_vel_limit(v: float, m: float) -> float:
+    """ang_vel_limit on one axis: max(-m, min(m, v)) as comparisons where m > 0, else v."""
+    if m > 0.0:
+        v = v if v < m else m
+        v = v if v > -m else -m
+    return v
+
+
+def _advanced_attitude(q: Quat, rates: Vec3, dt_s: float) -> Quat:
+    """InputShaper.advance's new target: `q` turned by the body `rates` over `dt_s`, normalised."""
+    return quat_normalize(quat_mul(q, quat_from_rotation_vector((rates[0] * dt_s, rates[1] * dt_s, rates[2] * dt_s))))
+
+
+# The compiled versions where the package built the kernel (sitl/physics/_kernel.c: the same arithmetic, bit for bit
+# for finite inputs, tests/sitl/test_kernel.py); the Python ones stay as the fallback and under _python_*.
+_python_thrust_heading_rotation_angles = thrust_heading_rotation_angles
+_python_shaped_rates = _shaped_rates
+_python_advanced_attitude = _advanced_attitude
+if _compiled is not None:
+    thrust_heading_rotation_angles = _compiled.thrust_heading_rotation_angles
+    _shaped_rates = _compiled.shaped_rates
+    _advanced_attitude = _compiled.advanced_attitude
+
+
 class InputShaper:
     """ArduPilot's shaped attitude target (what ATTITUDE_TARGET reports), body FRD -> NED."""
 
@@ -411,68 +467,22 @@ class InputShaper:
             self.q_wxyz = desired_q
             self.rates_frd_rad_s = rates_in
             return
-        # err_q = quat_conj(q) * desired_q, then its rotation vector (quat_to_rotation_vector), inlined.
-        aw, ax, ay, az = self.q_wxyz
-        ax, ay, az = -ax, -ay, -az
-        bw, bx, by, bz = desired_q
-        ew = aw * bw - ax * bx - ay * by - az * bz
-        ex = aw * bx + ax * bw + ay * bz - az * by
-        ey = aw * by - ax * bz + ay * bw + az * bx
-        ez = aw * bz + ax * by - ay * bx + az * bw
-        w, x, y, z = (-ew, -ex, -ey, -ez) if ew < 0.0 else (ew, ex, ey, ez)
-        sin_half = math.sqrt(x * x + y * y + z * z)
-        if sin_half < 1e-12:
-            err0, err1, err2 = 2.0 * x, 2.0 * y, 2.0 * z
-        else:
-            k = 2.0 * math.atan2(sin_half, w) / sin_half
-            err0, err1, err2 = x * k, y * k, z * k
-        rmax = self._rate_max
-        vx, vy, vz = rates_in
-        if self._rate_limited:  # ang_vel_limit: max(-m, min(m, r)) where m > 0
-            m = rmax[0]
-            if m > 0.0:
-                vx = vx if vx < m else m
-                vx = vx if vx > -m else -m
-            m = rmax[1]
-            if m > 0.0:
-                vy = vy if vy < m else m
-                vy = vy if vy > -m else -m
-            m = rmax[2]
-            if m > 0.0:
-                vz = vz if vz < m else m
-                vz = vz if vz > -m else -m
-        # ff = quat_rotate(err_q, rates_in): desired frame -> target frame
-        tx = 2.0 * (ey * vz - ez * vy)
-        ty = 2.0 * (ez * vx - ex * vz)
-        tz = 2.0 * (ex * vy - ey * vx)
-        cur = self.rates_frd_rad_s
-        accel = self._accel
-        p = self._p
-        self.rates_frd_rad_s = (
-            _shaped_rate(err0, p, accel[0], cur[0], vx + ew * tx + (ey * tz - ez * ty), rmax[0], dt_s),
-            _shaped_rate(err1, p, accel[1], cur[1], vy + ew * ty + (ez * tx - ex * tz), rmax[1], dt_s),
-            _shaped_rate(err2, p, accel[2], cur[2], vz + ew * tz + (ex * ty - ey * tx), rmax[2], dt_s),
+        self.rates_frd_rad_s = _shaped_rates(
+            self.q_wxyz,
+            desired_q,
+            rates_in,
+            self._rate_max,
+            self._rate_limited,
+            self.rates_frd_rad_s,
+            self._accel,
+            self._p,
+            dt_s,
         )
 
     def advance(self, dt_s: float) -> None:
         if not self._enabled:
             return
-        r = self.rates_frd_rad_s
-        # quat_normalize(q * quat_from_rotation_vector(rates * dt)), inlined
-        v0, v1, v2 = r[0] * dt_s, r[1] * dt_s, r[2] * dt_s
-        angle = math.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
-        if angle < 1e-12:
-            bw, bx, by, bz = 1.0, 0.5 * v0, 0.5 * v1, 0.5 * v2
-        else:
-            s = math.sin(0.5 * angle) / angle
-            bw, bx, by, bz = math.cos(0.5 * angle), v0 * s, v1 * s, v2 * s
-        aw, ax, ay, az = self.q_wxyz
-        w = aw * bw - ax * bx - ay * by - az * bz
-        x = aw * bx + ax * bw + ay * bz - az * by
-        y = aw * by - ax * bz + ay * bw + az * bx
-        z = aw * bz + ax * by - ay * bx + az * bw
-        n = math.sqrt(w * w + x * x + y * y + z * z)
-        self.q_wxyz = (w / n, x / n, y / n, z / n)
+        self.q_wxyz = _advanced_attitude(self.q_wxyz, self.rates_frd_rad_s, dt_s)
 
 
 class RatePid:

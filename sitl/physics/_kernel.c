@@ -54,8 +54,9 @@ static int get_tuple(PyObject *t, Py_ssize_t size, Py_ssize_t n, double *out, in
     return 0;
 }
 
-static PyObject *list_of(const double *v, int n) {
-    PyObject *out = PyList_New(n);
+/* a list (as_tuple 0) or a tuple (1) of the n doubles v */
+static PyObject *floats_of(const double *v, int n, int as_tuple) {
+    PyObject *out = as_tuple ? PyTuple_New(n) : PyList_New(n);
     if (out == NULL) return NULL;
     for (int i = 0; i < n; i++) {
         PyObject *f = PyFloat_FromDouble(v[i]);
@@ -63,7 +64,10 @@ static PyObject *list_of(const double *v, int n) {
             Py_DECREF(out);
             return NULL;
         }
-        PyList_SET_ITEM(out, i, f);
+        if (as_tuple)
+            PyTuple_SET_ITEM(out, i, f);
+        else
+            PyList_SET_ITEM(out, i, f);
     }
     return out;
 }
@@ -269,7 +273,7 @@ static PyObject *rk4(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
             memcpy(kd, deriv, sizeof deriv);
             break;
         }
-        if (stage == 0 && first_only) return list_of(deriv, 13);
+        if (stage == 0 && first_only) return floats_of(deriv, 13, 0);
         memcpy(stage == 0 ? ka : stage == 1 ? kb : kc, deriv, sizeof deriv);
         const double h = stage == 2 ? dt_s : h2;
         for (int i = 0; i < 13; i++) x[i] = s[i] + h * deriv[i];
@@ -286,18 +290,204 @@ static PyObject *rk4(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
         out[8] = qy * inv;
         out[9] = qz * inv;
     }
-    return list_of(out, 13);
+    return floats_of(out, 13, 0);
+}
+
+/* ---- the emulated autopilot's attitude loop (sitl/autopilot/attitude.py), the same arithmetic in the same order:
+ * thrust_heading_rotation_angles(target, body), shaped_rates(q, desired_q, rates_in, rate_max, rate_limited, cur,
+ * accel, p, dt_s) and advanced_attitude(q, rates, dt_s), each bit for bit its Python namesake for finite inputs
+ * (tests/sitl/test_kernel.py) */
+
+/* Python's `x ** 2` calls the C library's pow; through a pointer, so that the compiler does not make it x * x */
+static double (*volatile py_pow)(double, double) = pow;
+
+/* whether a function `name` taking n arguments got nargs (else a TypeError is set) */
+static int nargs_is(Py_ssize_t nargs, Py_ssize_t n, const char *name) {
+    if (nargs == n) return 1;
+    PyErr_Format(PyExc_TypeError, "%s takes %zd arguments", name, n);
+    return 0;
+}
+
+/* quat_mul, quat_rotate, quat_to_rotation_vector and quat_from_rotation_vector in attitude.py: out = a b, q v q*,
+ * q's axis * angle and its inverse */
+static void quat_mul(const double a[4], const double b[4], double out[4]) {
+    out[0] = a[0] * b[0] - a[1] * b[1] - a[2] * b[2] - a[3] * b[3];
+    out[1] = a[0] * b[1] + a[1] * b[0] + a[2] * b[3] - a[3] * b[2];
+    out[2] = a[0] * b[2] - a[1] * b[3] + a[2] * b[0] + a[3] * b[1];
+    out[3] = a[0] * b[3] + a[1] * b[2] - a[2] * b[1] + a[3] * b[0];
+}
+
+static void quat_rotate(const double q[4], const double v[3], double out[3]) {
+    const double w = q[0], x = q[1], y = q[2], z = q[3];
+    const double tx = 2.0 * (y * v[2] - z * v[1]), ty = 2.0 * (z * v[0] - x * v[2]), tz = 2.0 * (x * v[1] - y * v[0]);
+    out[0] = v[0] + w * tx + (y * tz - z * ty);
+    out[1] = v[1] + w * ty + (z * tx - x * tz);
+    out[2] = v[2] + w * tz + (x * ty - y * tx);
+}
+
+static void rotation_vector(const double q[4], double out[3]) {
+    double w = q[0], x = q[1], y = q[2], z = q[3];
+    if (w < 0.0) w = -w, x = -x, y = -y, z = -z;
+    const double sin_half = sqrt(x * x + y * y + z * z);
+    if (sin_half < 1e-12) {
+        out[0] = 2.0 * x, out[1] = 2.0 * y, out[2] = 2.0 * z;
+        return;
+    }
+    const double k = 2.0 * atan2(sin_half, w) / sin_half;
+    out[0] = x * k, out[1] = y * k, out[2] = z * k;
+}
+
+static void quat_from_rotation_vector(const double v[3], double out[4]) {
+    const double angle = sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2]);
+    if (angle < 1e-12) {
+        out[0] = 1.0, out[1] = 0.5 * v[0], out[2] = 0.5 * v[1], out[3] = 0.5 * v[2];
+        return;
+    }
+    const double s = sin(0.5 * angle) / angle;
+    out[0] = cos(0.5 * angle), out[1] = v[0] * s, out[2] = v[1] * s, out[3] = v[2] * s;
+}
+
+/* thrust_heading_rotation_angles in attitude.py: ((x, y, z) error, thrust error angle) */
+static PyObject *thrust_heading_rotation_angles(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    (void)self;
+    double target[4], body[4];
+    if (!nargs_is(nargs, 2, "thrust_heading_rotation_angles") || get_doubles(args[0], target, 4, "target") < 0 ||
+        get_doubles(args[1], body, 4, "body") < 0)
+        return NULL;
+    static const double up[3] = {0.0, 0.0, -1.0};
+    double t[3], b[3];
+    quat_rotate(target, up, t);
+    quat_rotate(body, up, b);
+    const double c0 = b[1] * t[2] - b[2] * t[1], c1 = b[2] * t[0] - b[0] * t[2], c2 = b[0] * t[1] - b[1] * t[0];
+    double dot = b[0] * t[0] + b[1] * t[1] + b[2] * t[2];
+    dot = dot < 1.0 ? dot : 1.0;
+    const double thrust_error = acos(dot > -1.0 ? dot : -1.0);
+    const double length = sqrt(py_pow(c0, 2.0) + py_pow(c1, 2.0) + py_pow(c2, 2.0));
+    double axis[3] = {0.0, 0.0, -1.0};
+    if (!(length < 1e-12 || thrust_error == 0.0)) axis[0] = c0 / length, axis[1] = c1 / length, axis[2] = c2 / length;
+    const double body_conj[4] = {body[0], -body[1], -body[2], -body[3]};
+    double v[3], correction[4], r[3], rz[3], heading[4], h[4];
+    quat_rotate(body_conj, axis, v);
+    v[0] *= thrust_error, v[1] *= thrust_error, v[2] *= thrust_error;
+    quat_from_rotation_vector(v, correction);
+    rotation_vector(correction, r);
+    const double correction_conj[4] = {correction[0], -correction[1], -correction[2], -correction[3]};
+    quat_mul(correction_conj, body_conj, h);
+    quat_mul(h, target, heading);
+    rotation_vector(heading, rz);
+    const double err[3] = {r[0], r[1], rz[2]};
+    PyObject *e = floats_of(err, 3, 1);
+    if (e == NULL) return NULL;
+    PyObject *angle_obj = PyFloat_FromDouble(thrust_error);
+    if (angle_obj == NULL) {
+        Py_DECREF(e);
+        return NULL;
+    }
+    PyObject *out = PyTuple_Pack(2, e, angle_obj);
+    Py_DECREF(e);
+    Py_DECREF(angle_obj);
+    return out;
+}
+
+/* sqrt_controller in attitude.py */
+static double sqrt_controller(double error, double p, double second_ord_lim, double dt_s) {
+    double rate;
+    if (second_ord_lim <= 0.0) {
+        rate = error * p;
+    } else if (p == 0.0) {
+        rate = copysign(sqrt(2.0 * second_ord_lim * fabs(error)), error);
+    } else {
+        const double linear_dist = second_ord_lim / (p * p);
+        if (error > linear_dist) {
+            rate = sqrt(2.0 * second_ord_lim * (error - linear_dist / 2.0));
+        } else if (error < -linear_dist) {
+            rate = -sqrt(2.0 * second_ord_lim * (-error - linear_dist / 2.0));
+        } else {
+            rate = error * p;
+        }
+    }
+    const double bound = fabs(error) / dt_s;
+    rate = rate < bound ? rate : bound;
+    return rate > -bound ? rate : -bound;
+}
+
+/* _shaped_rate in attitude.py */
+static double shaped_rate(double error, double p, double accel_max, double target_rate, double desired_rate,
+                          double rate_max, double dt_s) {
+    double rate = desired_rate + sqrt_controller(error, p, accel_max, dt_s);
+    if (rate_max > 0.0) {
+        rate = rate < rate_max ? rate : rate_max;
+        rate = rate > -rate_max ? rate : -rate_max;
+    }
+    if (accel_max > 0.0) {
+        const double delta = accel_max * dt_s, hi = target_rate + delta, lo = target_rate - delta;
+        rate = rate < hi ? rate : hi;
+        rate = rate > lo ? rate : lo;
+    }
+    return rate;
+}
+
+/* limit v to +-m where m > 0 (ang_vel_limit) */
+static double rate_limit(double v, double m) {
+    if (!(m > 0.0)) return v;
+    v = v < m ? v : m;
+    return v > -m ? v : -m;
+}
+
+/* _shaped_rates in attitude.py: the shaped target's new body rates */
+static PyObject *shaped_rates(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    (void)self;
+    double q[4], desired[4], v[3], rmax[3], cur[3], accel[3];
+    if (!nargs_is(nargs, 9, "shaped_rates") || get_doubles(args[0], q, 4, "q") < 0 ||
+        get_doubles(args[1], desired, 4, "desired_q") < 0 || get_doubles(args[2], v, 3, "rates_in") < 0 ||
+        get_doubles(args[3], rmax, 3, "rate_max") < 0 || get_doubles(args[5], cur, 3, "cur") < 0 ||
+        get_doubles(args[6], accel, 3, "accel") < 0)
+        return NULL;
+    const int limited = PyObject_IsTrue(args[4]);
+    const double p = PyFloat_AsDouble(args[7]), dt_s = PyFloat_AsDouble(args[8]);
+    if (limited < 0 || PyErr_Occurred()) return NULL;
+    const double q_conj[4] = {q[0], -q[1], -q[2], -q[3]};
+    double err_q[4], err[3], ff[3], out[3];
+    quat_mul(q_conj, desired, err_q);
+    rotation_vector(err_q, err);
+    if (limited)
+        for (int i = 0; i < 3; i++) v[i] = rate_limit(v[i], rmax[i]);
+    quat_rotate(err_q, v, ff);
+    for (int i = 0; i < 3; i++) out[i] = shaped_rate(err[i], p, accel[i], cur[i], ff[i], rmax[i], dt_s);
+    return floats_of(out, 3, 1);
+}
+
+/* _advanced_attitude in attitude.py: q turned by the body rates over dt_s, normalised */
+static PyObject *advanced_attitude(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    (void)self;
+    double q[4], r[3], turn[4], m[4];
+    if (!nargs_is(nargs, 3, "advanced_attitude") || get_doubles(args[0], q, 4, "q") < 0 ||
+        get_doubles(args[1], r, 3, "rates") < 0)
+        return NULL;
+    const double dt_s = PyFloat_AsDouble(args[2]);
+    if (dt_s == -1.0 && PyErr_Occurred()) return NULL;
+    const double v[3] = {r[0] * dt_s, r[1] * dt_s, r[2] * dt_s};
+    quat_from_rotation_vector(v, turn);
+    quat_mul(q, turn, m);
+    const double n = sqrt(m[0] * m[0] + m[1] * m[1] + m[2] * m[2] + m[3] * m[3]);
+    const double out[4] = {m[0] / n, m[1] / n, m[2] / n, m[3] / n};
+    return floats_of(out, 4, 1);
 }
 
 static PyMethodDef methods[] = {
     {"rk4", (PyCFunction)(void (*)(void))rk4, METH_FASTCALL, "World._rk4 in C (see the module's source)."},
+    {"thrust_heading_rotation_angles", (PyCFunction)(void (*)(void))thrust_heading_rotation_angles, METH_FASTCALL,
+     "attitude.thrust_heading_rotation_angles in C."},
+    {"shaped_rates", (PyCFunction)(void (*)(void))shaped_rates, METH_FASTCALL, "attitude._shaped_rates in C."},
+    {"advanced_attitude", (PyCFunction)(void (*)(void))advanced_attitude, METH_FASTCALL,
+     "attitude._advanced_attitude in C."},
     {NULL, NULL, 0, NULL},
 };
 
 static struct PyModuleDef module = {
     PyModuleDef_HEAD_INIT,
     .m_name = "_kernel",
-    .m_doc = "World._rk4 in C.",
+    .m_doc = "World._rk4 and the autopilot's attitude-loop geometry in C.",
     .m_size = -1,
     .m_methods = methods,
 };

@@ -7,11 +7,13 @@ the same sums: the kernel sums each RK4 stage as a (b + c) + d, the readable mod
 from __future__ import annotations
 
 import math
+import random
 from collections.abc import Callable
 
 import pytest
 
 from companion.control.frames import euler_from_quat, mission_attitude_to_frd_quat, mission_to_ned, rotation_from_quat
+from sitl.autopilot import attitude as attitude_module
 from sitl.physics import world as world_module
 from sitl.physics.arm import tip_position_frd
 from sitl.physics.contact import TargetParams
@@ -200,3 +202,46 @@ def test_without_the_compiled_kernel_the_world_steps_the_python_kernel(monkeypat
     for k in range(500):
         fallback.step(*inputs(k))
         assert fallback._s == states[k], f"step {k}"
+
+
+def _random_quat(rng: random.Random, near: tuple[float, ...] | None = None, spread: float = 1.0) -> tuple[float, ...]:
+    """A unit quaternion: uniform, or `near` moved by up to `spread` per component (then normalised)."""
+    base = near or (0.0, 0.0, 0.0, 0.0)
+    q = [b + rng.uniform(-spread, spread) for b in base]
+    n = math.sqrt(sum(c * c for c in q))
+    return tuple(c / n for c in q)
+
+
+def _attitude_cases(seed: int) -> list[tuple[tuple[float, ...], tuple[float, ...]]]:
+    """(target, body) pairs: far apart, close, a few ulps apart, identical, and opposite hemispheres."""
+    rng = random.Random(seed)
+    cases = []
+    for k in range(3000):
+        body = _random_quat(rng)
+        spread = (1.0, 0.1, 1e-4, 1e-9, 1e-15, 0.0)[k % 6]
+        target = body if spread == 0.0 else _random_quat(rng, body, spread)
+        cases.append((target, body if k % 7 else tuple(-c for c in body)))
+    cases.append(((1.0, 0.0, 0.0, 0.0), (1.0, 0.0, 0.0, 0.0)))
+    return cases
+
+
+@pytest.mark.skipif(attitude_module._compiled is None, reason="the C kernel was not built (no C compiler at install)")
+def test_the_compiled_attitude_geometry_is_the_python_one_bit_for_bit() -> None:
+    """thrust_heading_rotation_angles, _shaped_rates and _advanced_attitude in C (`_kernel.c`) give the Python
+    functions' results exactly, over far, close and equal attitudes, limited and unlimited rates."""
+    rng = random.Random(5)
+    for target, body in _attitude_cases(4):
+        assert attitude_module.thrust_heading_rotation_angles(target, body) == (
+            attitude_module._python_thrust_heading_rotation_angles(target, body)
+        )
+        rates = tuple(rng.uniform(-3.0, 3.0) for _ in range(3))
+        cur = tuple(rng.uniform(-3.0, 3.0) for _ in range(3))
+        rate_max = (rng.choice((0.0, 1.0, 5.0)), rng.choice((0.0, 2.0)), rng.choice((0.0, 0.5)))
+        accel = (rng.choice((0.0, 19.2)), rng.choice((0.0, 19.2, 1.0)), rng.choice((0.0, 4.7)))
+        p, dt = rng.choice((0.0, 1.0 / 0.15, 100.0)), rng.choice((0.0025, 0.003, 1e-4))
+        args = (body, target, rates, rate_max, any(m > 0.0 for m in rate_max), cur, accel, p, dt)
+        assert attitude_module._shaped_rates(*args) == attitude_module._python_shaped_rates(*args)
+        for r in (rates, (0.0, 0.0, 0.0), (1e-10, 0.0, -1e-10)):
+            assert attitude_module._advanced_attitude(body, r, dt) == (
+                attitude_module._python_advanced_attitude(body, r, dt)
+            )
