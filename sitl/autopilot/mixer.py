@@ -114,15 +114,23 @@ class QuadXMixer:
     def _compensated_output(
         self, mixed: tuple[float, float, float, float], lift_max: float, v_filt: float, limits: tuple[bool, ...]
     ) -> MixerOutput:
-        """thrust_to_actuator with the voltage scaling: thrust = lift_max * mixed, x = curve^-1(thrust) / v_filt."""
+        """thrust_to_actuator with the voltage scaling: thrust = lift_max * mixed, x = curve^-1(thrust) / v_filt
+        (inverse_thrust_curve and actuator_to_pwm written out, the same arithmetic: this runs at 400 Hz)."""
         p = self.params
-        thrust = tuple(lift_max * f for f in mixed)
-        span = p.spin_max - p.spin_min
-        pwm = tuple(
-            self.actuator_to_pwm(p.spin_min + span * min(inverse_thrust_curve(t, p.thst_expo) / v_filt, 1.0))
-            for t in thrust
-        )
-        return new_mixer_output(pwm, thrust, *limits)
+        expo, spin_min = p.thst_expo, p.spin_min
+        span = p.spin_max - spin_min
+        pwm_min, pwm_span = p.pwm_min, p.pwm_max - p.pwm_min
+        a = 1.0 - expo
+        aa, e4, e2 = a * a, 4.0 * expo, 2.0 * expo
+        thrust = (lift_max * mixed[0], lift_max * mixed[1], lift_max * mixed[2], lift_max * mixed[3])
+        pwm = []
+        for t in thrust:
+            t = 0.0 if t < 0.0 else 1.0 if t > 1.0 else t
+            if expo != 0.0:
+                t = (-a + math.sqrt(aa + e4 * t)) / e2
+            x = t / v_filt
+            pwm.append(pwm_min + pwm_span * (spin_min + span * (1.0 if 1.0 < x else x)))  # min(x, 1.0)
+        return new_mixer_output((pwm[0], pwm[1], pwm[2], pwm[3]), thrust, *limits)
 
     def idle(self, spin_up_ratio: float) -> MixerOutput:
         """Armed but not spooled: every motor at spin_up_ratio * MOT_SPIN_ARM (0 gives MOT_PWM_MIN)."""

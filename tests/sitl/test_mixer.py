@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import itertools
 import math
+import random
 
 import numpy as np
 import pytest
@@ -203,3 +204,25 @@ def test_cross_field_checks():
 def test_ardupilot_names():
     names = MixerParams().ardupilot_params()
     assert names["MOT_SPIN_MIN"] == 0.15 and names["MOT_THST_EXPO"] == 0.65 and names["MOT_YAW_HEADROOM"] == 200.0
+
+
+def test_the_voltage_compensated_output_is_the_thrust_curve_composition_bit_for_bit() -> None:
+    """`_compensated_output` (written out for speed) is actuator_to_pwm(spin_min + span * min(inverse_thrust_curve(
+    lift_max * f) / v_filt, 1)) per motor, exactly, the thrust clamped into 0..1 first; expo 0 too."""
+    rng = random.Random(11)
+    for expo in (0.65, 0.0, 1.0):
+        mixer = QuadXMixer(MixerParams(thst_expo=expo))
+        p = mixer.params
+        for _ in range(2000):
+            mixed = tuple(rng.uniform(-0.1, 1.1) for _ in range(4))
+            lift_max, v_filt = rng.uniform(0.5, 1.2), rng.uniform(0.5, 1.2)
+            out = mixer._compensated_output(mixed, lift_max, v_filt, (False, True, False, True))
+            thrust = tuple(lift_max * f for f in mixed)
+            span = p.spin_max - p.spin_min
+            expected = tuple(
+                mixer.actuator_to_pwm(p.spin_min + span * min(inverse_thrust_curve(t, p.thst_expo) / v_filt, 1.0))
+                for t in thrust
+            )
+            assert out.pwm_us == expected
+            assert out.thrust_fraction == thrust
+            assert (out.limit_roll_pitch, out.limit_yaw, out.limit_throttle_lower) == (False, True, False)
