@@ -430,17 +430,6 @@ def _advanced_attitude(q: Quat, rates: Vec3, dt_s: float) -> Quat:
     return quat_normalize(quat_mul(q, quat_from_rotation_vector((rates[0] * dt_s, rates[1] * dt_s, rates[2] * dt_s))))
 
 
-# The compiled versions where the package built the kernel (sitl/physics/_kernel.c: the same arithmetic, bit for bit
-# for finite inputs, tests/sitl/test_kernel.py); the Python ones stay as the fallback and under _python_*.
-_python_thrust_heading_rotation_angles = thrust_heading_rotation_angles
-_python_shaped_rates = _shaped_rates
-_python_advanced_attitude = _advanced_attitude
-if _compiled is not None:
-    thrust_heading_rotation_angles = _compiled.thrust_heading_rotation_angles
-    _shaped_rates = _compiled.shaped_rates
-    _advanced_attitude = _compiled.advanced_attitude
-
-
 class InputShaper:
     """ArduPilot's shaped attitude target (what ATTITUDE_TARGET reports), body FRD -> NED."""
 
@@ -610,6 +599,49 @@ class _Base:
         raise NotImplementedError
 
 
+def _rate_targets(
+    target_q: Quat,
+    body: Quat,
+    target_rates: Vec3,
+    angle_p: Vec3,
+    angle_accel: Vec3,
+    rate_max: Vec3,
+    gyro_z: float,
+    dt: float,
+) -> tuple[Vec3, Vec3]:
+    """ArduAttitudeController's (attitude error, body rate targets): the angle P loop on the error from the body to
+    the shaped target (sqrt controllers at `angle_accel`, limited to `rate_max` where > 0), plus the target's own
+    `target_rates` in the body frame; yaw handed back to the gyro's `gyro_z` on large tilt errors."""
+    err, thrust_err = thrust_heading_rotation_angles(target_q, body)
+    # update_ang_vel_target_from_att_error
+    t0 = sqrt_controller(err[0], angle_p[0], angle_accel[0], dt)
+    t1 = sqrt_controller(err[1], angle_p[1], angle_accel[1], dt)
+    t2 = sqrt_controller(err[2], angle_p[2], angle_accel[2], dt)
+    t0, t1, t2 = _ang_vel_limit(t0, rate_max[0]), _ang_vel_limit(t1, rate_max[1]), _ang_vel_limit(t2, rate_max[2])
+    ff = quat_rotate(quat_mul(quat_conj(body), target_q), target_rates)  # the target's rates in the body frame
+    t0, t1, t2 = t0 + ff[0], t1 + ff[1], t2 + ff[2]
+    # Large tilt errors: hand yaw back to the gyro so the thrust vector is corrected first.
+    if thrust_err > 2.0 * THRUST_ERROR_ANGLE_RAD:
+        t2 = gyro_z
+    elif thrust_err > THRUST_ERROR_ANGLE_RAD:
+        k = 1.0 - (thrust_err - THRUST_ERROR_ANGLE_RAD) / THRUST_ERROR_ANGLE_RAD
+        t2 = gyro_z * (1.0 - k) + t2 * k
+    return err, (t0, t1, t2)
+
+
+# The compiled versions where the package built the kernel (sitl/physics/_kernel.c: the same arithmetic, bit for bit
+# for finite inputs, tests/sitl/test_kernel.py); the Python ones stay as the fallback and under _python_*.
+_python_thrust_heading_rotation_angles = thrust_heading_rotation_angles
+_python_shaped_rates = _shaped_rates
+_python_advanced_attitude = _advanced_attitude
+_python_rate_targets = _rate_targets
+if _compiled is not None:
+    thrust_heading_rotation_angles = _compiled.thrust_heading_rotation_angles
+    _shaped_rates = _compiled.shaped_rates
+    _advanced_attitude = _compiled.advanced_attitude
+    _rate_targets = _compiled.rate_targets
+
+
 class ArduAttitudeController(_Base):
     """ArduPilot's quaternion attitude controller with shaped input and rate PIDs."""
 
@@ -655,50 +687,13 @@ class ArduAttitudeController(_Base):
         shaper = self._shaper
         shaper.shape(q_des, rates, dt)
         target_q = shaper.q_wxyz
-        err, thrust_err = thrust_heading_rotation_angles(target_q, body)
-        angle_p = self._angle_p
-        angle_accel = self._angle_accel
-        # update_ang_vel_target_from_att_error
-        t0 = sqrt_controller(err[0], angle_p[0], angle_accel[0], dt)
-        t1 = sqrt_controller(err[1], angle_p[1], angle_accel[1], dt)
-        t2 = sqrt_controller(err[2], angle_p[2], angle_accel[2], dt)
-        rate_max = self._rate_max
-        m = rate_max[0]
-        if m > 0.0:  # max(-m, min(m, t)) as comparisons
-            t0 = t0 if t0 < m else m
-            t0 = t0 if t0 > -m else -m
-        m = rate_max[1]
-        if m > 0.0:
-            t1 = t1 if t1 < m else m
-            t1 = t1 if t1 > -m else -m
-        m = rate_max[2]
-        if m > 0.0:
-            t2 = t2 if t2 < m else m
-            t2 = t2 if t2 > -m else -m
-        # ff = quat_rotate(quat_conj(body) * target_q, target rates), inlined
-        aw, ax, ay, az = body
-        ax, ay, az = -ax, -ay, -az
-        bw, bx, by, bz = target_q
-        w = aw * bw - ax * bx - ay * by - az * bz
-        x = aw * bx + ax * bw + ay * bz - az * by
-        y = aw * by - ax * bz + ay * bw + az * bx
-        z = aw * bz + ax * by - ay * bx + az * bw
-        vx, vy, vz = shaper.rates_frd_rad_s
-        ux = 2.0 * (y * vz - z * vy)
-        uy = 2.0 * (z * vx - x * vz)
-        uz = 2.0 * (x * vy - y * vx)
-        t0 = t0 + (vx + w * ux + (y * uz - z * uy))
-        t1 = t1 + (vy + w * uy + (z * ux - x * uz))
-        t2 = t2 + (vz + w * uz + (x * uy - y * ux))
-        # Large tilt errors: hand yaw back to the gyro so the thrust vector is corrected first.
-        if thrust_err > 2.0 * THRUST_ERROR_ANGLE_RAD:
-            t2 = gyro[2]
-        elif thrust_err > THRUST_ERROR_ANGLE_RAD:
-            k = 1.0 - (thrust_err - THRUST_ERROR_ANGLE_RAD) / THRUST_ERROR_ANGLE_RAD
-            t2 = gyro[2] * (1.0 - k) + t2 * k
+        err, targets = _rate_targets(
+            target_q, body, shaper.rates_frd_rad_s, self._angle_p, self._angle_accel, self._rate_max, gyro[2], dt
+        )
+        t0, t1, t2 = targets
         shaper.advance(dt)
         self.attitude_error_rad = err
-        self.rate_targets_frd_rad_s = (t0, t1, t2)
+        self.rate_targets_frd_rad_s = targets
         pids = self._pids
         roll = pids[0].update(t0, gyro[0], dt, self._limit_rp)
         pitch = pids[1].update(t1, gyro[1], dt, self._limit_rp)

@@ -294,8 +294,9 @@ static PyObject *rk4(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
 }
 
 /* ---- the emulated autopilot's attitude loop (sitl/autopilot/attitude.py), the same arithmetic in the same order:
- * thrust_heading_rotation_angles(target, body), shaped_rates(q, desired_q, rates_in, rate_max, rate_limited, cur,
- * accel, p, dt_s) and advanced_attitude(q, rates, dt_s), each bit for bit its Python namesake for finite inputs
+ * thrust_heading_rotation_angles(target, body), rate_targets(target_q, body, target_rates, angle_p, angle_accel,
+ * rate_max, gyro_z, dt), shaped_rates(q, desired_q, rates_in, rate_max, rate_limited, cur, accel, p, dt_s) and
+ * advanced_attitude(q, rates, dt_s), each bit for bit its Python namesake (`_rate_targets`, ...) for finite inputs
  * (tests/sitl/test_kernel.py) */
 
 /* Python's `x ** 2` calls the C library's pow; through a pointer, so that the compiler does not make it x * x */
@@ -347,13 +348,8 @@ static void quat_from_rotation_vector(const double v[3], double out[4]) {
     out[0] = cos(0.5 * angle), out[1] = v[0] * s, out[2] = v[1] * s, out[3] = v[2] * s;
 }
 
-/* thrust_heading_rotation_angles in attitude.py: ((x, y, z) error, thrust error angle) */
-static PyObject *thrust_heading_rotation_angles(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
-    (void)self;
-    double target[4], body[4];
-    if (!nargs_is(nargs, 2, "thrust_heading_rotation_angles") || get_doubles(args[0], target, 4, "target") < 0 ||
-        get_doubles(args[1], body, 4, "body") < 0)
-        return NULL;
+/* thrust_heading_rotation_angles in attitude.py: the error into err, the thrust error angle returned */
+static double thrust_heading(const double target[4], const double body[4], double err[3]) {
     static const double up[3] = {0.0, 0.0, -1.0};
     double t[3], b[3];
     quat_rotate(target, up, t);
@@ -375,18 +371,27 @@ static PyObject *thrust_heading_rotation_angles(PyObject *self, PyObject *const 
     quat_mul(correction_conj, body_conj, h);
     quat_mul(h, target, heading);
     rotation_vector(heading, rz);
-    const double err[3] = {r[0], r[1], rz[2]};
-    PyObject *e = floats_of(err, 3, 1);
-    if (e == NULL) return NULL;
-    PyObject *angle_obj = PyFloat_FromDouble(thrust_error);
-    if (angle_obj == NULL) {
-        Py_DECREF(e);
-        return NULL;
-    }
-    PyObject *out = PyTuple_Pack(2, e, angle_obj);
-    Py_DECREF(e);
-    Py_DECREF(angle_obj);
+    err[0] = r[0], err[1] = r[1], err[2] = rz[2];
+    return thrust_error;
+}
+
+/* the pair (a, b) of two new references (either NULL: an error is set), which it takes over */
+static PyObject *pair_of(PyObject *a, PyObject *b) {
+    PyObject *out = a != NULL && b != NULL ? PyTuple_Pack(2, a, b) : NULL;
+    Py_XDECREF(a);
+    Py_XDECREF(b);
     return out;
+}
+
+/* thrust_heading_rotation_angles in attitude.py: ((x, y, z) error, thrust error angle) */
+static PyObject *thrust_heading_rotation_angles(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    (void)self;
+    double target[4], body[4], err[3];
+    if (!nargs_is(nargs, 2, "thrust_heading_rotation_angles") || get_doubles(args[0], target, 4, "target") < 0 ||
+        get_doubles(args[1], body, 4, "body") < 0)
+        return NULL;
+    const double angle = thrust_heading(target, body, err);
+    return pair_of(floats_of(err, 3, 1), PyFloat_FromDouble(angle));
 }
 
 /* sqrt_controller in attitude.py */
@@ -474,11 +479,39 @@ static PyObject *advanced_attitude(PyObject *self, PyObject *const *args, Py_ssi
     return floats_of(out, 4, 1);
 }
 
+/* _rate_targets in attitude.py: ((x, y, z) attitude error, (x, y, z) body rate targets) */
+static PyObject *rate_targets(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    (void)self;
+    double target[4], body[4], rates[3], angle_p[3], angle_accel[3], rmax[3], err[3], ff[3], t[3], m[4];
+    if (!nargs_is(nargs, 8, "rate_targets") || get_doubles(args[0], target, 4, "target_q") < 0 ||
+        get_doubles(args[1], body, 4, "body") < 0 || get_doubles(args[2], rates, 3, "target_rates") < 0 ||
+        get_doubles(args[3], angle_p, 3, "angle_p") < 0 || get_doubles(args[4], angle_accel, 3, "angle_accel") < 0 ||
+        get_doubles(args[5], rmax, 3, "rate_max") < 0)
+        return NULL;
+    const double gyro_z = PyFloat_AsDouble(args[6]), dt = PyFloat_AsDouble(args[7]);
+    if (PyErr_Occurred()) return NULL;
+    const double thrust_err = thrust_heading(target, body, err);
+    for (int i = 0; i < 3; i++) t[i] = rate_limit(sqrt_controller(err[i], angle_p[i], angle_accel[i], dt), rmax[i]);
+    const double body_conj[4] = {body[0], -body[1], -body[2], -body[3]};
+    quat_mul(body_conj, target, m);
+    quat_rotate(m, rates, ff);
+    for (int i = 0; i < 3; i++) t[i] = t[i] + ff[i];
+    const double limit = 30.0 * (Py_MATH_PI / 180.0); /* THRUST_ERROR_ANGLE_RAD: math.radians(30.0) */
+    if (thrust_err > 2.0 * limit) {
+        t[2] = gyro_z;
+    } else if (thrust_err > limit) {
+        const double k = 1.0 - (thrust_err - limit) / limit;
+        t[2] = gyro_z * (1.0 - k) + t[2] * k;
+    }
+    return pair_of(floats_of(err, 3, 1), floats_of(t, 3, 1));
+}
+
 static PyMethodDef methods[] = {
     {"rk4", (PyCFunction)(void (*)(void))rk4, METH_FASTCALL, "World._rk4 in C (see the module's source)."},
     {"thrust_heading_rotation_angles", (PyCFunction)(void (*)(void))thrust_heading_rotation_angles, METH_FASTCALL,
      "attitude.thrust_heading_rotation_angles in C."},
     {"shaped_rates", (PyCFunction)(void (*)(void))shaped_rates, METH_FASTCALL, "attitude._shaped_rates in C."},
+    {"rate_targets", (PyCFunction)(void (*)(void))rate_targets, METH_FASTCALL, "attitude._rate_targets in C."},
     {"advanced_attitude", (PyCFunction)(void (*)(void))advanced_attitude, METH_FASTCALL,
      "attitude._advanced_attitude in C."},
     {NULL, NULL, 0, NULL},

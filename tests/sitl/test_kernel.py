@@ -227,8 +227,9 @@ def _attitude_cases(seed: int) -> list[tuple[tuple[float, ...], tuple[float, ...
 
 @pytest.mark.skipif(attitude_module._compiled is None, reason="the C kernel was not built (no C compiler at install)")
 def test_the_compiled_attitude_geometry_is_the_python_one_bit_for_bit() -> None:
-    """thrust_heading_rotation_angles, _shaped_rates and _advanced_attitude in C (`_kernel.c`) give the Python
-    functions' results exactly, over far, close and equal attitudes, limited and unlimited rates."""
+    """thrust_heading_rotation_angles, _rate_targets, _shaped_rates and _advanced_attitude in C (`_kernel.c`) give
+    the Python functions' results exactly, over far, close and equal attitudes (tilt errors past the yaw hand-back
+    too), limited and unlimited rates."""
     rng = random.Random(5)
     for target, body in _attitude_cases(4):
         assert attitude_module.thrust_heading_rotation_angles(target, body) == (
@@ -241,6 +242,9 @@ def test_the_compiled_attitude_geometry_is_the_python_one_bit_for_bit() -> None:
         p, dt = rng.choice((0.0, 1.0 / 0.15, 100.0)), rng.choice((0.0025, 0.003, 1e-4))
         args = (body, target, rates, rate_max, any(m > 0.0 for m in rate_max), cur, accel, p, dt)
         assert attitude_module._shaped_rates(*args) == attitude_module._python_shaped_rates(*args)
+        angle_p, angle_accel = (4.5, 4.5, rng.choice((0.0, 4.5))), (rng.choice((0.0, 9.6)), 9.6, 2.4)
+        targets = (target, body, rates, angle_p, angle_accel, rate_max, rng.uniform(-1.0, 1.0), dt)
+        assert attitude_module._rate_targets(*targets) == attitude_module._python_rate_targets(*targets)
         for r in (rates, (0.0, 0.0, 0.0), (1e-10, 0.0, -1e-10)):
             assert attitude_module._advanced_attitude(body, r, dt) == (
                 attitude_module._python_advanced_attitude(body, r, dt)
