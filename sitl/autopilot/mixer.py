@@ -96,10 +96,12 @@ def _clamp(v: float, lo: float, hi: float) -> float:
 class QuadXMixer:
     """Axis demands -> four motor PWMs (pure: no state besides the parameters)."""
 
-    __slots__ = ("params",)
+    __slots__ = ("_consts", "_consts_for", "params")
 
     def __init__(self, params: MixerParams) -> None:
         self.params = params
+        self._consts_for: MixerParams | None = None  # the params `_consts` (`_mix_constants`) were taken from
+        self._consts: tuple[float, ...] = ()
 
     def thrust_to_pwm(self, thrust_fraction: float) -> float:
         """One motor's thrust fraction (0..1 of its maximum) -> PWM in microseconds."""
@@ -110,27 +112,6 @@ class QuadXMixer:
     def actuator_to_pwm(self, actuator: float) -> float:
         p = self.params
         return p.pwm_min + (p.pwm_max - p.pwm_min) * actuator
-
-    def _compensated_output(
-        self, mixed: tuple[float, float, float, float], lift_max: float, v_filt: float, limits: tuple[bool, ...]
-    ) -> MixerOutput:
-        """thrust_to_actuator with the voltage scaling: thrust = lift_max * mixed, x = curve^-1(thrust) / v_filt
-        (inverse_thrust_curve and actuator_to_pwm written out, the same arithmetic: this runs at 400 Hz)."""
-        p = self.params
-        expo, spin_min = p.thst_expo, p.spin_min
-        span = p.spin_max - spin_min
-        pwm_min, pwm_span = p.pwm_min, p.pwm_max - p.pwm_min
-        a = 1.0 - expo
-        aa, e4, e2 = a * a, 4.0 * expo, 2.0 * expo
-        thrust = (lift_max * mixed[0], lift_max * mixed[1], lift_max * mixed[2], lift_max * mixed[3])
-        pwm = []
-        for t in thrust:
-            t = 0.0 if t < 0.0 else 1.0 if t > 1.0 else t
-            if expo != 0.0:
-                t = (-a + math.sqrt(aa + e4 * t)) / e2
-            x = t / v_filt
-            pwm.append(pwm_min + pwm_span * (spin_min + span * (1.0 if 1.0 < x else x)))  # min(x, 1.0)
-        return new_mixer_output((pwm[0], pwm[1], pwm[2], pwm[3]), thrust, *limits)
 
     def idle(self, spin_up_ratio: float) -> MixerOutput:
         """Armed but not spooled: every motor at spin_up_ratio * MOT_SPIN_ARM (0 gives MOT_PWM_MIN)."""
@@ -167,86 +148,131 @@ class QuadXMixer:
             return MixerOutput((pwm, pwm, pwm, pwm), (0.0, 0.0, 0.0, 0.0), False, False, False, False)
         if spool == 0.0:
             return self.idle(1.0)
-
-        # _clamp(v, -1, 1) on each axis; every max/min below is written as the comparison it makes.
-        roll, pitch, yaw, throttle = demands.roll, demands.pitch, demands.yaw, demands.throttle
-        roll = -1.0 if roll < -1.0 else 1.0 if roll > 1.0 else roll
-        pitch = -1.0 if pitch < -1.0 else 1.0 if pitch > 1.0 else pitch
-        yaw = -1.0 if yaw < -1.0 else 1.0 if yaw > 1.0 else yaw
-        throttle_max = spool  # ArduPilot's _throttle_thrust_max, ramped while spooling up
         compensated = lift_max != 1.0 or v_filt != 1.0
+        avg_max = 1.0 if throttle_avg_max is None else throttle_avg_max
         if compensated:
             if not (math.isfinite(lift_max) and math.isfinite(v_filt) and lift_max > 0.0 and v_filt > 0.0):
                 raise ValueError(f"QuadXMixer.mix: lift_max = {lift_max!r}, v_filt = {v_filt!r} must be positive")
-            gain = 1.0 / lift_max
-            roll, pitch, yaw = roll * gain, pitch * gain, yaw * gain
-            throttle, throttle_max = throttle * gain, spool * gain
             if throttle_avg_max is not None:
-                throttle_avg_max *= gain
-        lim_rp = lim_yaw = lim_lo = lim_hi = False
-        if throttle <= 0.0:
-            throttle, lim_lo = 0.0, True
-        if throttle >= throttle_max:
-            throttle, lim_hi = throttle_max, True
-        avg_max = 1.0 if throttle_avg_max is None else throttle_avg_max
+                avg_max = throttle_avg_max * (1.0 / lift_max)
         if not math.isfinite(avg_max):
             raise ValueError(f"QuadXMixer.mix: throttle_avg_max = {avg_max!r} is not finite")
-        avg_max = throttle if avg_max < throttle else throttle_max if avg_max > throttle_max else avg_max
-        best_rpy = avg_max if avg_max < 0.5 else 0.5
-
-        # Roll and pitch first; the yaw each motor can still take around the best collective.
-        (r1, p1, y1), (r2, p2, y2), (r3, p3, y3), (r4, p4, y4) = QUAD_X_FACTORS
-        rp = (roll * r1 + pitch * p1, roll * r2 + pitch * p2, roll * r3 + pitch * p3, roll * r4 + pitch * p4)
-        yaw_allowed = _yaw_allowed(yaw, best_rpy, rp, p.yaw_headroom * 0.001)
-        if abs(yaw) > yaw_allowed:
-            yaw = -yaw_allowed if yaw < -yaw_allowed else yaw_allowed if yaw > yaw_allowed else yaw
-            lim_yaw = True
-        v = (rp[0] + yaw * y1, rp[1] + yaw * y2, rp[2] + yaw * y3, rp[3] + yaw * y4)
-        scale, collective, lims = _desaturate(v, throttle, avg_max)
-        if lims is not None:
-            lim_rp, lim_yaw, lim_lo, lim_hi = (
-                a or b for a, b in zip((lim_rp, lim_yaw, lim_lo, lim_hi), lims, strict=True)
+        if self._consts_for is not p:
+            self._consts_for, self._consts = p, _mix_constants(p)
+        return new_mixer_output(
+            *_mix_core(
+                demands.roll, demands.pitch, demands.yaw, demands.throttle, spool, avg_max, lift_max, v_filt,
+                compensated, self._consts,
             )
-        # Float round-off only: by construction every value already lies in 0..1.
-        f1 = collective + scale * v[0]
-        f2 = collective + scale * v[1]
-        f3 = collective + scale * v[2]
-        f4 = collective + scale * v[3]
-        fractions = (
-            0.0 if f1 < 0.0 else 1.0 if f1 > 1.0 else f1,
-            0.0 if f2 < 0.0 else 1.0 if f2 > 1.0 else f2,
-            0.0 if f3 < 0.0 else 1.0 if f3 > 1.0 else f3,
-            0.0 if f4 < 0.0 else 1.0 if f4 > 1.0 else f4,
-        )
-        if spool < 1.0:
-            lim_rp = lim_yaw = lim_lo = lim_hi = True
-        if compensated:
-            return self._compensated_output(fractions, lift_max, v_filt, (lim_rp, lim_yaw, lim_lo, lim_hi))
-        return new_mixer_output(self._pwm(fractions), fractions, lim_rp, lim_yaw, lim_lo, lim_hi)
+        )  # fmt: skip
 
-    def _pwm(self, fractions: tuple[float, float, float, float]) -> tuple[float, float, float, float]:
-        """thrust_to_pwm (inverse_thrust_curve -> actuator_to_pwm) on each motor, written out."""
-        p = self.params
-        expo = p.thst_expo
-        spin_min = p.spin_min
-        spin_span = p.spin_max - spin_min
-        pwm_min = p.pwm_min
-        pwm_span = p.pwm_max - pwm_min
-        t1, t2, t3, t4 = fractions
+
+def _mix_constants(p: MixerParams) -> tuple[float, float, float, float, float, float]:
+    """What `_mix_core` reads of the parameters: (yaw headroom as a fraction, MOT_THST_EXPO, MOT_SPIN_MIN, the spin
+    span MOT_SPIN_MAX - MOT_SPIN_MIN, MOT_PWM_MIN, the PWM span MOT_PWM_MAX - MOT_PWM_MIN)."""
+    return (p.yaw_headroom * 0.001, p.thst_expo, p.spin_min, p.spin_max - p.spin_min, p.pwm_min, p.pwm_max - p.pwm_min)
+
+
+def _mix_core(
+    roll: float,
+    pitch: float,
+    yaw: float,
+    throttle: float,
+    spool: float,
+    avg_max: float,
+    lift_max: float,
+    v_filt: float,
+    compensated: bool,
+    consts: tuple[float, ...],
+) -> tuple[tuple[float, ...], tuple[float, ...], bool, bool, bool, bool]:
+    """QuadXMixer.mix once armed and spooling (spool > 0), the inputs checked: (PWMs, thrust fractions, limit_rp,
+    limit_yaw, limit_lower, limit_upper). `avg_max`: throttle_avg_max (1 for None), already scaled by 1 / lift_max
+    when `compensated` (lift_max or v_filt not 1); `consts`: `_mix_constants`."""
+    # _clamp(v, -1, 1) on each axis; every max/min below is written as the comparison it makes.
+    roll = -1.0 if roll < -1.0 else 1.0 if roll > 1.0 else roll
+    pitch = -1.0 if pitch < -1.0 else 1.0 if pitch > 1.0 else pitch
+    yaw = -1.0 if yaw < -1.0 else 1.0 if yaw > 1.0 else yaw
+    throttle_max = spool  # ArduPilot's _throttle_thrust_max, ramped while spooling up
+    if compensated:
+        gain = 1.0 / lift_max
+        roll, pitch, yaw = roll * gain, pitch * gain, yaw * gain
+        throttle, throttle_max = throttle * gain, spool * gain
+    lim_rp = lim_yaw = lim_lo = lim_hi = False
+    if throttle <= 0.0:
+        throttle, lim_lo = 0.0, True
+    if throttle >= throttle_max:
+        throttle, lim_hi = throttle_max, True
+    avg_max = throttle if avg_max < throttle else throttle_max if avg_max > throttle_max else avg_max
+    best_rpy = avg_max if avg_max < 0.5 else 0.5
+
+    # Roll and pitch first; the yaw each motor can still take around the best collective.
+    (r1, p1, y1), (r2, p2, y2), (r3, p3, y3), (r4, p4, y4) = QUAD_X_FACTORS
+    rp = (roll * r1 + pitch * p1, roll * r2 + pitch * p2, roll * r3 + pitch * p3, roll * r4 + pitch * p4)
+    yaw_allowed = _yaw_allowed(yaw, best_rpy, rp, consts[0])
+    if abs(yaw) > yaw_allowed:
+        yaw = -yaw_allowed if yaw < -yaw_allowed else yaw_allowed if yaw > yaw_allowed else yaw
+        lim_yaw = True
+    v = (rp[0] + yaw * y1, rp[1] + yaw * y2, rp[2] + yaw * y3, rp[3] + yaw * y4)
+    scale, collective, lims = _desaturate(v, throttle, avg_max)
+    if lims is not None:
+        lim_rp, lim_yaw, lim_lo, lim_hi = lim_rp or lims[0], lim_yaw or lims[1], lim_lo or lims[2], lim_hi or lims[3]
+    # Float round-off only: by construction every value already lies in 0..1.
+    f1 = collective + scale * v[0]
+    f2 = collective + scale * v[1]
+    f3 = collective + scale * v[2]
+    f4 = collective + scale * v[3]
+    fractions = (
+        0.0 if f1 < 0.0 else 1.0 if f1 > 1.0 else f1,
+        0.0 if f2 < 0.0 else 1.0 if f2 > 1.0 else f2,
+        0.0 if f3 < 0.0 else 1.0 if f3 > 1.0 else f3,
+        0.0 if f4 < 0.0 else 1.0 if f4 > 1.0 else f4,
+    )
+    if spool < 1.0:
+        lim_rp = lim_yaw = lim_lo = lim_hi = True
+    if compensated:
+        pwm, thrust = _compensated_pwm(fractions, lift_max, v_filt, consts)
+        return pwm, thrust, lim_rp, lim_yaw, lim_lo, lim_hi
+    return _pwm(fractions, consts), fractions, lim_rp, lim_yaw, lim_lo, lim_hi
+
+
+def _pwm(fractions: tuple[float, float, float, float], consts: tuple[float, ...]) -> tuple[float, float, float, float]:
+    """thrust_to_pwm (inverse_thrust_curve -> actuator_to_pwm) on each motor, written out (`consts`:
+    `_mix_constants`)."""
+    _, expo, spin_min, spin_span, pwm_min, pwm_span = consts
+    t1, t2, t3, t4 = fractions
+    if expo != 0.0:
+        a = 1.0 - expo
+        aa, e4, e2 = a * a, 4.0 * expo, 2.0 * expo
+        sqrt = math.sqrt
+        t1 = (-a + sqrt(aa + e4 * t1)) / e2
+        t2 = (-a + sqrt(aa + e4 * t2)) / e2
+        t3 = (-a + sqrt(aa + e4 * t3)) / e2
+        t4 = (-a + sqrt(aa + e4 * t4)) / e2
+    return (
+        pwm_min + pwm_span * (spin_min + spin_span * t1),
+        pwm_min + pwm_span * (spin_min + spin_span * t2),
+        pwm_min + pwm_span * (spin_min + spin_span * t3),
+        pwm_min + pwm_span * (spin_min + spin_span * t4),
+    )
+
+
+def _compensated_pwm(
+    mixed: tuple[float, float, float, float], lift_max: float, v_filt: float, consts: tuple[float, ...]
+) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    """(PWMs, thrusts): thrust_to_actuator with the voltage scaling, thrust = lift_max * mixed,
+    x = curve^-1(thrust) / v_filt (inverse_thrust_curve and actuator_to_pwm written out, the same arithmetic)."""
+    _, expo, spin_min, span, pwm_min, pwm_span = consts
+    a = 1.0 - expo
+    aa, e4, e2 = a * a, 4.0 * expo, 2.0 * expo
+    thrust = (lift_max * mixed[0], lift_max * mixed[1], lift_max * mixed[2], lift_max * mixed[3])
+    pwm = []
+    for t in thrust:
+        t = 0.0 if t < 0.0 else 1.0 if t > 1.0 else t
         if expo != 0.0:
-            a = 1.0 - expo
-            aa, e4, e2 = a * a, 4.0 * expo, 2.0 * expo
-            sqrt = math.sqrt
-            t1 = (-a + sqrt(aa + e4 * t1)) / e2
-            t2 = (-a + sqrt(aa + e4 * t2)) / e2
-            t3 = (-a + sqrt(aa + e4 * t3)) / e2
-            t4 = (-a + sqrt(aa + e4 * t4)) / e2
-        return (
-            pwm_min + pwm_span * (spin_min + spin_span * t1),
-            pwm_min + pwm_span * (spin_min + spin_span * t2),
-            pwm_min + pwm_span * (spin_min + spin_span * t3),
-            pwm_min + pwm_span * (spin_min + spin_span * t4),
-        )
+            t = (-a + math.sqrt(aa + e4 * t)) / e2
+        x = t / v_filt
+        pwm.append(pwm_min + pwm_span * (spin_min + span * (1.0 if 1.0 < x else x)))  # min(x, 1.0)
+    return (pwm[0], pwm[1], pwm[2], pwm[3]), thrust
 
 
 def _check_inputs(demands: AxisDemands, spool: float) -> None:

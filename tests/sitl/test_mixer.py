@@ -9,6 +9,7 @@ import random
 import numpy as np
 import pytest
 
+from sitl.autopilot import mixer as mixer_module
 from sitl.autopilot.mixer import (
     QUAD_X_FACTORS,
     MixerParams,
@@ -207,7 +208,7 @@ def test_ardupilot_names():
 
 
 def test_the_voltage_compensated_output_is_the_thrust_curve_composition_bit_for_bit() -> None:
-    """`_compensated_output` (written out for speed) is actuator_to_pwm(spin_min + span * min(inverse_thrust_curve(
+    """`_compensated_pwm` (written out for speed) is actuator_to_pwm(spin_min + span * min(inverse_thrust_curve(
     lift_max * f) / v_filt, 1)) per motor, exactly, the thrust clamped into 0..1 first; expo 0 too."""
     rng = random.Random(11)
     for expo in (0.65, 0.0, 1.0):
@@ -216,13 +217,10 @@ def test_the_voltage_compensated_output_is_the_thrust_curve_composition_bit_for_
         for _ in range(2000):
             mixed = tuple(rng.uniform(-0.1, 1.1) for _ in range(4))
             lift_max, v_filt = rng.uniform(0.5, 1.2), rng.uniform(0.5, 1.2)
-            out = mixer._compensated_output(mixed, lift_max, v_filt, (False, True, False, True))
-            thrust = tuple(lift_max * f for f in mixed)
+            pwm, thrust = mixer_module._compensated_pwm(mixed, lift_max, v_filt, mixer_module._mix_constants(p))
+            assert thrust == tuple(lift_max * f for f in mixed)
             span = p.spin_max - p.spin_min
-            expected = tuple(
+            assert pwm == tuple(
                 mixer.actuator_to_pwm(p.spin_min + span * min(inverse_thrust_curve(t, p.thst_expo) / v_filt, 1.0))
                 for t in thrust
             )
-            assert out.pwm_us == expected
-            assert out.thrust_fraction == thrust
-            assert (out.limit_roll_pitch, out.limit_yaw, out.limit_throttle_lower) == (False, True, False)
