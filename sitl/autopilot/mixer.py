@@ -38,6 +38,11 @@ import math
 from companion.control.params import param, validate
 from sitl.autopilot.types import AxisDemands, MixerOutput, new_mixer_output
 
+try:  # the compiled mixer (`_kernel.c`), built with the physics kernel where a C compiler is there
+    from sitl.physics import _kernel as _compiled
+except ImportError:  # not built: the Python `_mix_core`, same results
+    _compiled = None
+
 # (roll, pitch, yaw) factor per motor, ArduPilot order.
 QUAD_X_FACTORS: tuple[tuple[float, float, float], ...] = (
     (-0.5, 0.5, 0.5),
@@ -273,6 +278,13 @@ def _compensated_pwm(
         x = t / v_filt
         pwm.append(pwm_min + pwm_span * (spin_min + span * (1.0 if 1.0 < x else x)))  # min(x, 1.0)
     return (pwm[0], pwm[1], pwm[2], pwm[3]), thrust
+
+
+# The compiled `_mix_core` where the package built the kernel (sitl/physics/_kernel.c: the same arithmetic, bit for
+# bit for finite inputs, tests/sitl/test_kernel.py); the Python one stays as the fallback and as _python_mix_core.
+_python_mix_core = _mix_core
+if _compiled is not None:
+    _mix_core = _compiled.mix_core
 
 
 def _check_inputs(demands: AxisDemands, spool: float) -> None:

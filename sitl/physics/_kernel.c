@@ -506,11 +506,129 @@ static PyObject *rate_targets(PyObject *self, PyObject *const *args, Py_ssize_t 
     return pair_of(floats_of(err, 3, 1), floats_of(t, 3, 1));
 }
 
+/* ---- the emulated autopilot's motor mixer (sitl/autopilot/mixer.py): mix_core(roll, pitch, yaw, throttle, spool,
+ * avg_max, lift_max, v_filt, compensated, consts), `_mix_core` bit for bit for finite inputs
+ * (tests/sitl/test_kernel.py) */
+
+/* mixer.QUAD_X_FACTORS: (roll, pitch, yaw) per motor */
+static const double QUAD_X[4][3] = {{-0.5, 0.5, 0.5}, {0.5, -0.5, 0.5}, {0.5, 0.5, -0.5}, {-0.5, -0.5, -0.5}};
+
+/* _yaw_allowed in mixer.py */
+static double yaw_allowed(double yaw, double best_rpy, const double rp[4], double headroom) {
+    double allowed = 1.0;
+    for (int i = 0; i < 4; i++) {
+        const double yi = QUAD_X[i][2];
+        double room = yaw * yi > 0.0 ? 1.0 - (best_rpy + rp[i]) : best_rpy + rp[i];
+        room = (0.0 > room ? 0.0 : room) / fabs(yi);
+        allowed = room < allowed ? room : allowed;
+    }
+    return headroom > allowed ? headroom : allowed;
+}
+
+/* _desaturate in mixer.py: the collective returned, the scale into *scale, the limits it sets or-ed into lims */
+static double desaturate(const double v[4], double throttle, double avg_max, double *scale_out, int lims[4]) {
+    double low = v[0], high = v[0];
+    for (int i = 1; i < 4; i++) {
+        if (v[i] < low) low = v[i];
+        if (v[i] > high) high = v[i];
+    }
+    double scale = 1.0;
+    if (high - low > 1.0) scale = 1.0 / (high - low);
+    if (avg_max + low < 0.0) {
+        const double s = -avg_max / low;
+        scale = s < scale ? s : scale;
+    }
+    low *= scale;
+    high *= scale;
+    const double best_rpy = -low;
+    double thr_adj = throttle - best_rpy;
+    if (scale < 1.0) {
+        lims[0] = lims[1] = 1;
+        lims[3] |= thr_adj > 0.0;
+        thr_adj = 0.0;
+    } else if (thr_adj < 0.0) {
+        thr_adj = 0.0;
+        lims[2] = 1;
+    } else if (thr_adj > 1.0 - (best_rpy + high)) {
+        thr_adj = 1.0 - (best_rpy + high);
+        lims[3] = 1;
+    }
+    *scale_out = scale;
+    return best_rpy + thr_adj;
+}
+
+static double clamp(double v, double lo, double hi) { return v < lo ? lo : v > hi ? hi : v; }
+
+/* _pwm and _compensated_pwm in mixer.py: the PWMs of the fractions f (thrust = lift_max f when compensated) */
+static void mixer_pwm(const double f[4], int compensated, double lift_max, double v_filt, const double k[6],
+                      double pwm[4], double thrust[4]) {
+    const double expo = k[1], spin_min = k[2], span = k[3], pwm_min = k[4], pwm_span = k[5];
+    const double a = 1.0 - expo, aa = a * a, e4 = 4.0 * expo, e2 = 2.0 * expo;
+    for (int i = 0; i < 4; i++) {
+        double t = compensated ? clamp(lift_max * f[i], 0.0, 1.0) : f[i];
+        thrust[i] = compensated ? lift_max * f[i] : f[i];
+        if (expo != 0.0) t = (-a + sqrt(aa + e4 * t)) / e2;
+        if (compensated) {
+            const double x = t / v_filt;
+            t = 1.0 < x ? 1.0 : x;
+        }
+        pwm[i] = pwm_min + pwm_span * (spin_min + span * t);
+    }
+}
+
+/* _mix_core in mixer.py: (PWMs, thrust fractions, limit_rp, limit_yaw, limit_lower, limit_upper) */
+static PyObject *mix_core(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    (void)self;
+    double in[8], k[6];
+    if (!nargs_is(nargs, 10, "mix_core")) return NULL;
+    for (int i = 0; i < 8; i++) {
+        in[i] = PyFloat_AsDouble(args[i]);
+        if (in[i] == -1.0 && PyErr_Occurred()) return NULL;
+    }
+    const int compensated = PyObject_IsTrue(args[8]);
+    if (compensated < 0 || get_doubles(args[9], k, 6, "consts") < 0) return NULL;
+    double roll = clamp(in[0], -1.0, 1.0), pitch = clamp(in[1], -1.0, 1.0), yaw = clamp(in[2], -1.0, 1.0);
+    double throttle = in[3], avg_max = in[5];
+    const double spool = in[4], lift_max = in[6], v_filt = in[7];
+    double throttle_max = spool;
+    if (compensated) {
+        const double gain = 1.0 / lift_max;
+        roll = roll * gain, pitch = pitch * gain, yaw = yaw * gain;
+        throttle = throttle * gain, throttle_max = spool * gain;
+    }
+    int lims[4] = {0, 0, 0, 0}; /* roll-pitch, yaw, lower, upper */
+    if (throttle <= 0.0) throttle = 0.0, lims[2] = 1;
+    if (throttle >= throttle_max) throttle = throttle_max, lims[3] = 1;
+    avg_max = avg_max < throttle ? throttle : avg_max > throttle_max ? throttle_max : avg_max;
+    const double best_rpy = avg_max < 0.5 ? avg_max : 0.5;
+    double rp[4], v[4], f[4], pwm[4], thrust[4], scale;
+    for (int i = 0; i < 4; i++) rp[i] = roll * QUAD_X[i][0] + pitch * QUAD_X[i][1];
+    const double allowed = yaw_allowed(yaw, best_rpy, rp, k[0]);
+    if (fabs(yaw) > allowed) {
+        yaw = yaw < -allowed ? -allowed : yaw > allowed ? allowed : yaw;
+        lims[1] = 1;
+    }
+    for (int i = 0; i < 4; i++) v[i] = rp[i] + yaw * QUAD_X[i][2];
+    const double collective = desaturate(v, throttle, avg_max, &scale, lims);
+    for (int i = 0; i < 4; i++) f[i] = clamp(collective + scale * v[i], 0.0, 1.0);
+    if (spool < 1.0) lims[0] = lims[1] = lims[2] = lims[3] = 1;
+    mixer_pwm(f, compensated, lift_max, v_filt, k, pwm, thrust);
+    PyObject *p = floats_of(pwm, 4, 1), *t = floats_of(thrust, 4, 1);
+    if (p == NULL || t == NULL) {
+        Py_XDECREF(p);
+        Py_XDECREF(t);
+        return NULL;
+    }
+    return Py_BuildValue("(NNOOOO)", p, t, lims[0] ? Py_True : Py_False, lims[1] ? Py_True : Py_False,
+                         lims[2] ? Py_True : Py_False, lims[3] ? Py_True : Py_False);
+}
+
 static PyMethodDef methods[] = {
     {"rk4", (PyCFunction)(void (*)(void))rk4, METH_FASTCALL, "World._rk4 in C (see the module's source)."},
     {"thrust_heading_rotation_angles", (PyCFunction)(void (*)(void))thrust_heading_rotation_angles, METH_FASTCALL,
      "attitude.thrust_heading_rotation_angles in C."},
     {"shaped_rates", (PyCFunction)(void (*)(void))shaped_rates, METH_FASTCALL, "attitude._shaped_rates in C."},
+    {"mix_core", (PyCFunction)(void (*)(void))mix_core, METH_FASTCALL, "mixer._mix_core in C."},
     {"rate_targets", (PyCFunction)(void (*)(void))rate_targets, METH_FASTCALL, "attitude._rate_targets in C."},
     {"advanced_attitude", (PyCFunction)(void (*)(void))advanced_attitude, METH_FASTCALL,
      "attitude._advanced_attitude in C."},
@@ -520,7 +638,7 @@ static PyMethodDef methods[] = {
 static struct PyModuleDef module = {
     PyModuleDef_HEAD_INIT,
     .m_name = "_kernel",
-    .m_doc = "World._rk4 and the autopilot's attitude-loop geometry in C.",
+    .m_doc = "World._rk4 and the autopilot's attitude-loop geometry and mixer in C.",
     .m_size = -1,
     .m_methods = methods,
 };

@@ -14,6 +14,8 @@ import pytest
 
 from companion.control.frames import euler_from_quat, mission_attitude_to_frd_quat, mission_to_ned, rotation_from_quat
 from sitl.autopilot import attitude as attitude_module
+from sitl.autopilot import mixer as mixer_module
+from sitl.autopilot.mixer import MixerParams
 from sitl.physics import world as world_module
 from sitl.physics.arm import tip_position_frd
 from sitl.physics.contact import TargetParams
@@ -204,6 +206,15 @@ def test_without_the_compiled_kernel_the_world_steps_the_python_kernel(monkeypat
         assert fallback._s == states[k], f"step {k}"
 
 
+def _bits(value: object) -> object:
+    """`value` with every float as its exact bits (float.hex: -0.0 and 0.0 differ), for bit-for-bit comparisons."""
+    if isinstance(value, float):
+        return value.hex()
+    if isinstance(value, tuple):
+        return tuple(_bits(v) for v in value)
+    return value
+
+
 def _random_quat(rng: random.Random, near: tuple[float, ...] | None = None, spread: float = 1.0) -> tuple[float, ...]:
     """A unit quaternion: uniform, or `near` moved by up to `spread` per component (then normalised)."""
     base = near or (0.0, 0.0, 0.0, 0.0)
@@ -232,7 +243,7 @@ def test_the_compiled_attitude_geometry_is_the_python_one_bit_for_bit() -> None:
     too), limited and unlimited rates."""
     rng = random.Random(5)
     for target, body in _attitude_cases(4):
-        assert attitude_module.thrust_heading_rotation_angles(target, body) == (
+        assert _bits(attitude_module.thrust_heading_rotation_angles(target, body)) == _bits(
             attitude_module._python_thrust_heading_rotation_angles(target, body)
         )
         rates = tuple(rng.uniform(-3.0, 3.0) for _ in range(3))
@@ -241,11 +252,31 @@ def test_the_compiled_attitude_geometry_is_the_python_one_bit_for_bit() -> None:
         accel = (rng.choice((0.0, 19.2)), rng.choice((0.0, 19.2, 1.0)), rng.choice((0.0, 4.7)))
         p, dt = rng.choice((0.0, 1.0 / 0.15, 100.0)), rng.choice((0.0025, 0.003, 1e-4))
         args = (body, target, rates, rate_max, any(m > 0.0 for m in rate_max), cur, accel, p, dt)
-        assert attitude_module._shaped_rates(*args) == attitude_module._python_shaped_rates(*args)
+        assert _bits(attitude_module._shaped_rates(*args)) == _bits(attitude_module._python_shaped_rates(*args))
         angle_p, angle_accel = (4.5, 4.5, rng.choice((0.0, 4.5))), (rng.choice((0.0, 9.6)), 9.6, 2.4)
         targets = (target, body, rates, angle_p, angle_accel, rate_max, rng.uniform(-1.0, 1.0), dt)
-        assert attitude_module._rate_targets(*targets) == attitude_module._python_rate_targets(*targets)
+        assert _bits(attitude_module._rate_targets(*targets)) == _bits(attitude_module._python_rate_targets(*targets))
         for r in (rates, (0.0, 0.0, 0.0), (1e-10, 0.0, -1e-10)):
-            assert attitude_module._advanced_attitude(body, r, dt) == (
+            assert _bits(attitude_module._advanced_attitude(body, r, dt)) == _bits(
                 attitude_module._python_advanced_attitude(body, r, dt)
             )
+
+
+@pytest.mark.skipif(mixer_module._compiled is None, reason="the C kernel was not built (no C compiler at install)")
+def test_the_compiled_mixer_is_the_python_one_bit_for_bit() -> None:
+    """_mix_core in C (`_kernel.c`) gives the Python function's PWMs, thrusts and limit flags exactly: demands in and
+    out of range, spooling and spooled, with and without the voltage compensation and a collective ceiling, three
+    thrust curves and yaw headrooms."""
+    rng = random.Random(8)
+    for expo, headroom in ((0.65, 200.0), (0.0, 0.0), (1.0, 500.0)):
+        consts = mixer_module._mix_constants(MixerParams(thst_expo=expo, yaw_headroom=headroom))
+        for k in range(4000):
+            spread = (0.05, 0.4, 1.5)[k % 3]
+            roll, pitch, yaw = (rng.uniform(-spread, spread) for _ in range(3))
+            throttle = rng.uniform(-0.2, 1.2)
+            spool = rng.choice((1.0, 1.0, rng.uniform(0.01, 1.0)))
+            avg_max = rng.choice((1.0, rng.uniform(0.0, 1.0)))
+            compensated = k % 2 == 1
+            lift_max, v_filt = (rng.uniform(0.7, 1.0), rng.uniform(0.8, 1.0)) if compensated else (1.0, 1.0)
+            args = (roll, pitch, yaw, throttle, spool, avg_max, lift_max, v_filt, compensated, consts)
+            assert _bits(mixer_module._mix_core(*args)) == _bits(mixer_module._python_mix_core(*args)), args
