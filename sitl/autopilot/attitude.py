@@ -37,6 +37,11 @@ from companion.control.sliding_mode import SlidingModeChannel
 from sitl.autopilot.types import AttitudeDemand, AxisDemands, MixerOutput, new_axis_demands
 from sitl.physics.types import AttitudeSample, Quat, Vec3
 
+try:  # the compiled attitude-loop geometry (`_kernel.c`), built with the physics kernel where a C compiler is there
+    from sitl.physics import _kernel as _compiled
+except ImportError:  # not built: the Python functions below, same results
+    _compiled = None
+
 DT_MIN_S = 1e-4
 DT_MAX_S = 0.05  # a longer gap is clamped: the integrators and the shaper must not jump
 UNIT_QUAT_TOLERANCE = 1e-3  # |q| may differ from 1 by this much (then it is normalised)
@@ -385,6 +390,46 @@ class ArduAttitudeParams:
 # --- shared pieces -------------------------------------------------------------------------------------
 
 
+def _shaped_rates(
+    q: Quat,
+    desired_q: Quat,
+    rates_in: Vec3,
+    rate_max: Vec3,
+    rate_limited: bool,
+    cur: Vec3,
+    accel: Vec3,
+    p: float,
+    dt_s: float,
+) -> Vec3:
+    """InputShaper.shape's new target rates: the shaped target at `q` turning at `cur` moved towards `desired_q` and
+    `rates_in` (its own body frame; `rate_max` per axis, applied when `rate_limited`; `accel` the acceleration
+    limits, `p` the sqrt controller's gain)."""
+    err_q = quat_mul(quat_conj(q), desired_q)
+    err = quat_to_rotation_vector(err_q)
+    vx, vy, vz = rates_in
+    if rate_limited:
+        vx, vy, vz = _ang_vel_limit(vx, rate_max[0]), _ang_vel_limit(vy, rate_max[1]), _ang_vel_limit(vz, rate_max[2])
+    ff = quat_rotate(err_q, (vx, vy, vz))  # desired frame -> target frame
+    return (
+        _shaped_rate(err[0], p, accel[0], cur[0], ff[0], rate_max[0], dt_s),
+        _shaped_rate(err[1], p, accel[1], cur[1], ff[1], rate_max[1], dt_s),
+        _shaped_rate(err[2], p, accel[2], cur[2], ff[2], rate_max[2], dt_s),
+    )
+
+
+def _ang_vel_limit(v: float, m: float) -> float:
+    """ang_vel_limit on one axis: max(-m, min(m, v)) as comparisons where m > 0, else v."""
+    if m > 0.0:
+        v = v if v < m else m
+        v = v if v > -m else -m
+    return v
+
+
+def _advanced_attitude(q: Quat, rates: Vec3, dt_s: float) -> Quat:
+    """InputShaper.advance's new target: `q` turned by the body `rates` over `dt_s`, normalised."""
+    return quat_normalize(quat_mul(q, quat_from_rotation_vector((rates[0] * dt_s, rates[1] * dt_s, rates[2] * dt_s))))
+
+
 class InputShaper:
     """ArduPilot's shaped attitude target (what ATTITUDE_TARGET reports), body FRD -> NED."""
 
@@ -411,68 +456,22 @@ class InputShaper:
             self.q_wxyz = desired_q
             self.rates_frd_rad_s = rates_in
             return
-        # err_q = quat_conj(q) * desired_q, then its rotation vector (quat_to_rotation_vector), inlined.
-        aw, ax, ay, az = self.q_wxyz
-        ax, ay, az = -ax, -ay, -az
-        bw, bx, by, bz = desired_q
-        ew = aw * bw - ax * bx - ay * by - az * bz
-        ex = aw * bx + ax * bw + ay * bz - az * by
-        ey = aw * by - ax * bz + ay * bw + az * bx
-        ez = aw * bz + ax * by - ay * bx + az * bw
-        w, x, y, z = (-ew, -ex, -ey, -ez) if ew < 0.0 else (ew, ex, ey, ez)
-        sin_half = math.sqrt(x * x + y * y + z * z)
-        if sin_half < 1e-12:
-            err0, err1, err2 = 2.0 * x, 2.0 * y, 2.0 * z
-        else:
-            k = 2.0 * math.atan2(sin_half, w) / sin_half
-            err0, err1, err2 = x * k, y * k, z * k
-        rmax = self._rate_max
-        vx, vy, vz = rates_in
-        if self._rate_limited:  # ang_vel_limit: max(-m, min(m, r)) where m > 0
-            m = rmax[0]
-            if m > 0.0:
-                vx = vx if vx < m else m
-                vx = vx if vx > -m else -m
-            m = rmax[1]
-            if m > 0.0:
-                vy = vy if vy < m else m
-                vy = vy if vy > -m else -m
-            m = rmax[2]
-            if m > 0.0:
-                vz = vz if vz < m else m
-                vz = vz if vz > -m else -m
-        # ff = quat_rotate(err_q, rates_in): desired frame -> target frame
-        tx = 2.0 * (ey * vz - ez * vy)
-        ty = 2.0 * (ez * vx - ex * vz)
-        tz = 2.0 * (ex * vy - ey * vx)
-        cur = self.rates_frd_rad_s
-        accel = self._accel
-        p = self._p
-        self.rates_frd_rad_s = (
-            _shaped_rate(err0, p, accel[0], cur[0], vx + ew * tx + (ey * tz - ez * ty), rmax[0], dt_s),
-            _shaped_rate(err1, p, accel[1], cur[1], vy + ew * ty + (ez * tx - ex * tz), rmax[1], dt_s),
-            _shaped_rate(err2, p, accel[2], cur[2], vz + ew * tz + (ex * ty - ey * tx), rmax[2], dt_s),
+        self.rates_frd_rad_s = _shaped_rates(
+            self.q_wxyz,
+            desired_q,
+            rates_in,
+            self._rate_max,
+            self._rate_limited,
+            self.rates_frd_rad_s,
+            self._accel,
+            self._p,
+            dt_s,
         )
 
     def advance(self, dt_s: float) -> None:
         if not self._enabled:
             return
-        r = self.rates_frd_rad_s
-        # quat_normalize(q * quat_from_rotation_vector(rates * dt)), inlined
-        v0, v1, v2 = r[0] * dt_s, r[1] * dt_s, r[2] * dt_s
-        angle = math.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
-        if angle < 1e-12:
-            bw, bx, by, bz = 1.0, 0.5 * v0, 0.5 * v1, 0.5 * v2
-        else:
-            s = math.sin(0.5 * angle) / angle
-            bw, bx, by, bz = math.cos(0.5 * angle), v0 * s, v1 * s, v2 * s
-        aw, ax, ay, az = self.q_wxyz
-        w = aw * bw - ax * bx - ay * by - az * bz
-        x = aw * bx + ax * bw + ay * bz - az * by
-        y = aw * by - ax * bz + ay * bw + az * bx
-        z = aw * bz + ax * by - ay * bx + az * bw
-        n = math.sqrt(w * w + x * x + y * y + z * z)
-        self.q_wxyz = (w / n, x / n, y / n, z / n)
+        self.q_wxyz = _advanced_attitude(self.q_wxyz, self.rates_frd_rad_s, dt_s)
 
 
 class RatePid:
@@ -600,6 +599,49 @@ class _Base:
         raise NotImplementedError
 
 
+def _rate_targets(
+    target_q: Quat,
+    body: Quat,
+    target_rates: Vec3,
+    angle_p: Vec3,
+    angle_accel: Vec3,
+    rate_max: Vec3,
+    gyro_z: float,
+    dt: float,
+) -> tuple[Vec3, Vec3]:
+    """ArduAttitudeController's (attitude error, body rate targets): the angle P loop on the error from the body to
+    the shaped target (sqrt controllers at `angle_accel`, limited to `rate_max` where > 0), plus the target's own
+    `target_rates` in the body frame; yaw handed back to the gyro's `gyro_z` on large tilt errors."""
+    err, thrust_err = thrust_heading_rotation_angles(target_q, body)
+    # update_ang_vel_target_from_att_error
+    t0 = sqrt_controller(err[0], angle_p[0], angle_accel[0], dt)
+    t1 = sqrt_controller(err[1], angle_p[1], angle_accel[1], dt)
+    t2 = sqrt_controller(err[2], angle_p[2], angle_accel[2], dt)
+    t0, t1, t2 = _ang_vel_limit(t0, rate_max[0]), _ang_vel_limit(t1, rate_max[1]), _ang_vel_limit(t2, rate_max[2])
+    ff = quat_rotate(quat_mul(quat_conj(body), target_q), target_rates)  # the target's rates in the body frame
+    t0, t1, t2 = t0 + ff[0], t1 + ff[1], t2 + ff[2]
+    # Large tilt errors: hand yaw back to the gyro so the thrust vector is corrected first.
+    if thrust_err > 2.0 * THRUST_ERROR_ANGLE_RAD:
+        t2 = gyro_z
+    elif thrust_err > THRUST_ERROR_ANGLE_RAD:
+        k = 1.0 - (thrust_err - THRUST_ERROR_ANGLE_RAD) / THRUST_ERROR_ANGLE_RAD
+        t2 = gyro_z * (1.0 - k) + t2 * k
+    return err, (t0, t1, t2)
+
+
+# The compiled versions where the package built the kernel (sitl/physics/_kernel.c: the same arithmetic, bit for bit
+# for finite inputs, tests/sitl/test_kernel.py); the Python ones stay as the fallback and under _python_*.
+_python_thrust_heading_rotation_angles = thrust_heading_rotation_angles
+_python_shaped_rates = _shaped_rates
+_python_advanced_attitude = _advanced_attitude
+_python_rate_targets = _rate_targets
+if _compiled is not None:
+    thrust_heading_rotation_angles = _compiled.thrust_heading_rotation_angles
+    _shaped_rates = _compiled.shaped_rates
+    _advanced_attitude = _compiled.advanced_attitude
+    _rate_targets = _compiled.rate_targets
+
+
 class ArduAttitudeController(_Base):
     """ArduPilot's quaternion attitude controller with shaped input and rate PIDs."""
 
@@ -645,50 +687,13 @@ class ArduAttitudeController(_Base):
         shaper = self._shaper
         shaper.shape(q_des, rates, dt)
         target_q = shaper.q_wxyz
-        err, thrust_err = thrust_heading_rotation_angles(target_q, body)
-        angle_p = self._angle_p
-        angle_accel = self._angle_accel
-        # update_ang_vel_target_from_att_error
-        t0 = sqrt_controller(err[0], angle_p[0], angle_accel[0], dt)
-        t1 = sqrt_controller(err[1], angle_p[1], angle_accel[1], dt)
-        t2 = sqrt_controller(err[2], angle_p[2], angle_accel[2], dt)
-        rate_max = self._rate_max
-        m = rate_max[0]
-        if m > 0.0:  # max(-m, min(m, t)) as comparisons
-            t0 = t0 if t0 < m else m
-            t0 = t0 if t0 > -m else -m
-        m = rate_max[1]
-        if m > 0.0:
-            t1 = t1 if t1 < m else m
-            t1 = t1 if t1 > -m else -m
-        m = rate_max[2]
-        if m > 0.0:
-            t2 = t2 if t2 < m else m
-            t2 = t2 if t2 > -m else -m
-        # ff = quat_rotate(quat_conj(body) * target_q, target rates), inlined
-        aw, ax, ay, az = body
-        ax, ay, az = -ax, -ay, -az
-        bw, bx, by, bz = target_q
-        w = aw * bw - ax * bx - ay * by - az * bz
-        x = aw * bx + ax * bw + ay * bz - az * by
-        y = aw * by - ax * bz + ay * bw + az * bx
-        z = aw * bz + ax * by - ay * bx + az * bw
-        vx, vy, vz = shaper.rates_frd_rad_s
-        ux = 2.0 * (y * vz - z * vy)
-        uy = 2.0 * (z * vx - x * vz)
-        uz = 2.0 * (x * vy - y * vx)
-        t0 = t0 + (vx + w * ux + (y * uz - z * uy))
-        t1 = t1 + (vy + w * uy + (z * ux - x * uz))
-        t2 = t2 + (vz + w * uz + (x * uy - y * ux))
-        # Large tilt errors: hand yaw back to the gyro so the thrust vector is corrected first.
-        if thrust_err > 2.0 * THRUST_ERROR_ANGLE_RAD:
-            t2 = gyro[2]
-        elif thrust_err > THRUST_ERROR_ANGLE_RAD:
-            k = 1.0 - (thrust_err - THRUST_ERROR_ANGLE_RAD) / THRUST_ERROR_ANGLE_RAD
-            t2 = gyro[2] * (1.0 - k) + t2 * k
+        err, targets = _rate_targets(
+            target_q, body, shaper.rates_frd_rad_s, self._angle_p, self._angle_accel, self._rate_max, gyro[2], dt
+        )
+        t0, t1, t2 = targets
         shaper.advance(dt)
         self.attitude_error_rad = err
-        self.rate_targets_frd_rad_s = (t0, t1, t2)
+        self.rate_targets_frd_rad_s = targets
         pids = self._pids
         roll = pids[0].update(t0, gyro[0], dt, self._limit_rp)
         pitch = pids[1].update(t1, gyro[1], dt, self._limit_rp)
