@@ -10,6 +10,8 @@ Which checks apply when:
 - contact phases only (`in_contact_phase`): force limit on the estimate. The estimate balances thrust,
   weight and contact force in quasi-static contact (SPEC section 3); in free flight (a climb, a gust) it
   reads the vehicle's acceleration as force and would abort for nothing;
+- ramp and hold: the thrust command cut by the tilt or the thrust limit for `command_cut_max_s` without a break
+  (`command_cut_s`): the force is out of the vehicle's reach;
 - airborne only: telemetry stale (before take-off the companion waits for the link instead), telemetry frozen,
   telemetry late (each ATTITUDE later than the on-time ones by `telemetry_late_max_s` for `telemetry_late_for_s`:
   a link whose latency jumped, flown on a state that old), a position jump, setpoint gap, loop delay (the
@@ -56,6 +58,7 @@ class AbortCause(enum.Enum):
     NON_FINITE_TELEMETRY = "non_finite_telemetry"
     CONTACT_LOST = "contact_lost"
     SETPOINT_GAP = "setpoint_gap"  # the setpoint stream paused long enough to near the autopilot's timeout
+    FORCE_OUT_OF_REACH = "force_out_of_reach"  # the ramp's or the hold's command cut by the tilt or thrust limit
     LOOP_DELAY = "loop_delay"  # the setpoints' round trip is too long for the force loop (or unmeasured near contact)
     OPERATOR = "operator"
     LINK_LOST = "link_lost"
@@ -129,6 +132,15 @@ class SafetyLimits:
     tip_slip_window_s: float = param(
         0.1, unit="s", min=0.02, max=2.0, doc="the window the tip's slide along the surface is measured over"
     )
+    command_cut_max_s: float = param(
+        1.0,
+        unit="s",
+        min=0.05,
+        max=60.0,
+        doc="the ramp's or the hold's thrust command cut by the tilt or the thrust limit this long without a break: "
+        "the force is out of the vehicle's reach (lighter, or the target steeper, than configured), an abort that "
+        "releases it (rehearsals: the runs that held never had a cut over 50 ms; out of reach, 5 s of it)",
+    )
     setpoint_gap_max_s: float = param(
         0.25,
         unit="s",
@@ -191,6 +203,7 @@ class SafetyInputs:
     setpoint_gap_s: float = 0.0  # wall time since the previous setpoint was sent (0 = none sent yet)
     normal_travel_m: float | None = None  # in contact: how far the centre went past its reference along -n
     tip_slip_m: float | None = None  # ramp and hold: how far the tip moved along the surface in the slip window, m
+    command_cut_s: float = 0.0  # ramp and hold: how long the thrust command has been cut by a limit without a break
     link_lost: bool = False  # the transport failed (serial port gone, socket error): added beyond the brief
     telemetry_frozen_s: float = 0.0  # how long (vehicle time) attitude or position values have repeated, s
     position_jump_m: float = 0.0  # the largest position step off its velocity since the last cycle, m
@@ -223,6 +236,7 @@ _PRIORITY: tuple[AbortCause, ...] = (
     AbortCause.TILT_LIMIT,
     AbortCause.POSITION_ERROR,
     AbortCause.CONTACT_LOST,
+    AbortCause.FORCE_OUT_OF_REACH,
 )
 
 _AGE_FIELDS = ("attitude_age_vehicle_s", "attitude_age_wall_s", "position_age_vehicle_s", "position_age_wall_s")
@@ -232,7 +246,7 @@ def _nan_fields(inputs: SafetyInputs) -> list[str]:
     names = []
     names_checked = (
         "t_s", "force_estimate_n", "load_cell_force_n", "tilt_rad", "position_error_m", "setpoint_gap_s",
-        "telemetry_late_s", "loop_delay_s", "tip_slip_m",
+        "telemetry_late_s", "loop_delay_s", "tip_slip_m", "command_cut_s",
     )  # fmt: skip
     for name in (*names_checked, *_AGE_FIELDS):
         v = getattr(inputs, name)
@@ -309,6 +323,12 @@ class SafetySupervisor:
         tilt_deg = math.degrees(abs(i.tilt_rad))
         if tilt_deg >= lim.tilt_max_deg:
             found[AbortCause.TILT_LIMIT] = f"tilt {tilt_deg:.1f} deg reached the limit {lim.tilt_max_deg:g} deg"
+        if i.command_cut_s >= lim.command_cut_max_s - _TIME_EPS_S:
+            found[AbortCause.FORCE_OUT_OF_REACH] = (
+                f"force out of reach: the thrust command cut by the tilt or the thrust limit for "
+                f"{i.command_cut_s:.3f} s in contact (limit {lim.command_cut_max_s:g} s): the vehicle cannot press "
+                "that hard here (lighter, or the target steeper, than configured?)"
+            )
         if i.position_error_m is not None and i.position_error_m >= lim.position_error_max_m:
             found[AbortCause.POSITION_ERROR] = (
                 f"position error {i.position_error_m:.3f} m reached the limit {lim.position_error_max_m:g} m"

@@ -283,3 +283,33 @@ def test_a_frictionless_surface_ends_in_the_contact_lost_abort_never_a_crash(
     )
     assert_abort_sequence(code, s, "contact_lost", in_phase="ramp")
     assert_log_complete(tmp_path / "run", s, ["friction_drop"])
+
+
+def test_a_force_out_of_the_vehicles_reach_ends_in_the_abort_never_a_crash(
+    tmp_path: Path, rehearse_helpers: Any
+) -> None:
+    """Outside the operating range: 13.1 N on an 80.5 deg slope with the vehicle 18 % lighter than configured (the
+    validator plans on the configured mass; the real one needs more tilt than the 40 deg limit gives). The ramp's
+    command is cut by the tilt limit; before, the force trim wound up to its bound on the shortfall, kept the command
+    there through the release, the vehicle pivoted about the tip past 45 deg and a rotor struck the target (a
+    campaign run). Now the trim does not integrate a shortfall the limit cuts, and a command cut for 1 s without a
+    break is the force_out_of_reach abort (written outcome): released, backed off, handed back; no crash."""
+    code, s = rehearse_helpers.rehearse(
+        tmp_path,
+        "--in-process",
+        "--start",
+        "hover",
+        "--slope-deg",
+        "80.5",
+        "--force-n",
+        "13.1",
+        "--mass-error",
+        "-0.18",
+        "--load-cell",
+    )
+    assert s["aborts"] and s["aborts"][0]["cause"] == "force_out_of_reach", s["aborts"]
+    assert "cut by the tilt or the thrust limit for 1.000 s" in s["aborts"][0]["message"]
+    phases = [p["phase"] for p in s["phase_log"]]
+    assert phases[phases.index("ramp") + 1] == "abort" and phases[-1] == "pilot", phases
+    assert s["crash"] is None and s["log_truncated"] is False and s["max_tilt_deg"] < 45.0
+    assert code == 1 and s["exit_code"] == 3

@@ -1,5 +1,6 @@
 """The flying contact-force controller (companion/control/flight.py): force balance, signs, limits, trim, stability."""
 
+import dataclasses
 import math
 
 import pytest
@@ -182,7 +183,9 @@ def test_arm_and_pitch_feedforward_follow_the_planned_equilibrium():
 
 def test_force_trim_integrates_the_error_and_is_clamped():
     n = slope_normal(30.0)
-    c = FlightController(P)
+    # the tilt limit out of the way: the trim's own bound is shown (against the tilt limit it does not wind up:
+    # test_the_force_trim_does_not_wind_up_against_the_tilt_limit)
+    c = FlightController(dataclasses.replace(P, tilt_max_deg=70.0))
     ref = contact_ref(10.0, n)
     out = c.step(state(), ref, DT, measured_force_n=8.0)
     # the gain is raised by W / |T_plan| (capped at 2) where the equilibrium needs little collective thrust
@@ -396,3 +399,26 @@ def test_stability_margin_sweep_over_the_control_period():
     assert largest["rbfnn"] >= 0.2
     assert largest["ngftsmc"] >= 0.3
     assert largest["rbfnn"] < 0.5 and largest["ngftsmc"] < 0.5  # the sweep does find the edge
+
+
+def test_the_force_trim_does_not_wind_up_against_the_tilt_limit():
+    """On a wall a force beyond the tilt limit's reach: the command is cut, and a shortfall is not integrated while it
+    is (the trim wound up to its bound kept the command there through the release, the vehicle pivoted about the
+    tip and a rotor struck the target); a surplus still is, and once uncut the shortfall integrates again."""
+    wall = (-1.0, 0.0, 0.0)
+    c = FlightController(P)
+    out = c.step(state(), contact_ref(25.0, wall), DT, measured_force_n=12.0)
+    assert out.tilt_limited  # atan(25 / W) = 54.8 deg, beyond the 40 deg limit
+    first = out.force_trim_n
+    assert first > 0.0  # the first cycle had no cut before it
+    for _ in range(100):
+        out = c.step(state(), contact_ref(25.0, wall), DT, measured_force_n=12.0)
+        assert out.tilt_limited and out.force_trim_n == first
+    out = c.step(state(), contact_ref(25.0, wall), DT, measured_force_n=26.0)  # a surplus: integrated
+    assert out.force_trim_n < first
+    c = FlightController(P)
+    for _ in range(10):  # within reach: the shortfall integrates every cycle
+        out = c.step(state(), contact_ref(8.0, wall), DT, measured_force_n=7.0)
+    step = out.force_trim_n / 10
+    assert not out.tilt_limited and step > 0.0
+    assert c.step(state(), contact_ref(8.0, wall), DT, measured_force_n=7.0).force_trim_n == pytest.approx(11 * step)

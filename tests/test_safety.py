@@ -304,3 +304,15 @@ def test_contact_loss_by_the_tip_sliding_along_the_surface():
     assert step(in_contact_phase=False, in_hold=False, tip_slip_m=0.5) is None
     v = step(tip_slip_m=math.nan)
     assert v is not None and v.cause == AbortCause.NON_FINITE_TELEMETRY
+
+
+def test_a_command_cut_by_a_limit_in_the_ramp_or_the_hold_is_a_force_out_of_reach():
+    """The ramp's or the hold's thrust command cut by the tilt or the thrust limit for command_cut_max_s without a
+    break (the cycle counts it): the force is out of the vehicle's reach, an abort that releases it."""
+    assert LIMITS.command_cut_max_s == 1.0
+    assert step(command_cut_s=0.99) is None
+    v = step(command_cut_s=1.0)
+    assert v is not None and v.cause == AbortCause.FORCE_OUT_OF_REACH
+    assert "cut by the tilt or the thrust limit for 1.000 s" in v.message
+    v = step(command_cut_s=math.nan)
+    assert v is not None and v.cause == AbortCause.NON_FINITE_TELEMETRY

@@ -211,6 +211,7 @@ class ControlCycle:
         self.last_phase: Phase | None = None
         self._last_cycle_t: float | None = None
         self._last_output: FlightOutput | None = None
+        self._cut_since_s: float | None = None  # the ramp's or the hold's command cut by a limit since (vehicle s)
         self._last_reference: FlightReference | None = None
         self._tip_track: collections.deque[tuple[float, frames.Vec3]] = collections.deque()  # (t_s, tip on the plane)
         self._rejected_seen = 0
@@ -621,6 +622,12 @@ class ControlCycle:
         out_prev = self._last_output
         if out_prev is not None and phase in TRACKED_PHASES:
             pos_err = math.sqrt(sum(e * e for e in out_prev.position_error_m))
+        # the ramp's and the hold's commands cut by the tilt or the thrust limit: since when, without a break
+        cut = out_prev is not None and (out_prev.tilt_limited or out_prev.thrust_limited)
+        if not (cut and phase in (Phase.RAMP, Phase.HOLD)):
+            self._cut_since_s = None
+        elif self._cut_since_s is None:
+            self._cut_since_s = t_s
         verdict = self.supervisor.step(
             SafetyInputs(
                 t_s=t_s,
@@ -643,6 +650,7 @@ class ControlCycle:
                 setpoint_gap_s=snap.setpoint_gap_s,
                 normal_travel_m=self._normal_travel(state, phase),
                 tip_slip_m=self._tip_slip(state, phase, t_s),
+                command_cut_s=0.0 if self._cut_since_s is None else t_s - self._cut_since_s,
                 telemetry_frozen_s=snap.telemetry_frozen_s,
                 position_jump_m=snap.position_step_m,
                 telemetry_late_s=snap.telemetry_late_s,

@@ -156,7 +156,7 @@ def _tangent(v: Vec3, n: Vec3, in_contact: bool) -> Vec3:
 class FlightController:
     """Thrust-vector outer loop with force control along the normal in contact (see the module docstring)."""
 
-    __slots__ = ("_thrust_prev_n", "_trim_n", "_u_filt", "channels", "method", "params")
+    __slots__ = ("_limited_prev", "_thrust_prev_n", "_trim_n", "_u_filt", "channels", "method", "params")
 
     def __init__(
         self,
@@ -173,6 +173,7 @@ class FlightController:
         self._trim_n = 0.0
         self._u_filt: Vec3 | None = None  # the contact low-pass's state (None = out of contact)
         self._thrust_prev_n = params.weight_n
+        self._limited_prev = False  # the last command was cut by the tilt or the thrust limit
 
     @property
     def force_trim_n(self) -> float:
@@ -213,6 +214,7 @@ class FlightController:
         thrust = min(max(mag, p.thrust_min_n), p.thrust_max_n)
         thrust_limited = thrust != mag
         self._thrust_prev_n = thrust
+        self._limited_prev = tilt_limited or thrust_limited
         bx, by, bz = tx / mag, ty / mag, tz / mag
         # R e3 = (c phi s theta, -s phi, c phi c theta) at yaw 0 (mission frame, ZYX)
         roll = math.asin(max(-1.0, min(1.0, -by)))
@@ -325,8 +327,14 @@ class FlightController:
                 # The loop's gain from commanded to measured force is force_scale: divided out, it stays the one
                 # the trim was tuned for.
                 gain = p.force_trim_gain_1_s * min(2.0, p.weight_n / max(t_plan, 1e-6)) / force_scale
-                trim = self._trim_n + gain * (ref.force_n - measured_force_n) * dt_s
-                self._trim_n = max(-p.force_trim_max_n, min(p.force_trim_max_n, trim))
+                error = ref.force_n - measured_force_n
+                # Anti-windup: while the command is cut by the tilt or the thrust limit, more trim cannot press
+                # harder, so a shortfall is not integrated (a surplus still is). Wound up to its bound on the tilt
+                # limit (a vehicle 18 % lighter than configured, 13 N on a wall), the trim kept the command there
+                # through the release, the vehicle pivoted about the tip past 45 deg and a rotor struck the target.
+                if not (self._limited_prev and error > 0.0):
+                    trim = self._trim_n + gain * error * dt_s
+                    self._trim_n = max(-p.force_trim_max_n, min(p.force_trim_max_n, trim))
             # A measured scale (the load cell's: a mass error) is a feed-forward: the profile divided by it is the
             # force to command, so the trim is left with what the scale does not explain, and a release ramps the
             # whole command down with the profile instead of leaving a fixed trim to cross zero before it ends.
