@@ -570,6 +570,8 @@ def bench_campaign(runs: int, bar: Progress) -> dict[str, Any]:
         s = run_campaign(p.parse_args(["--scenario", str(scenario), "--out", str(Path(tmp) / "campaign")]))
     flight_s = float(alone["flight_time_s"] or 0.0)
     rpm = s["runs_per_minute"] or 0.0
+    # the host right after the campaign, as in uam bench sitl and control: a step of plain Python arithmetic
+    reference_us = statistics.median(_reference_us() for _ in range(2000))
     return {
         "runs": runs,
         "workers": os.cpu_count(),
@@ -580,6 +582,8 @@ def bench_campaign(runs: int, bar: Progress) -> dict[str, Any]:
         "alone_runs_per_minute": round(60.0 / alone_s, 2),
         "flight_time_s": flight_s,
         "alone_real_time_factor": round(flight_s / alone_s, 2) if alone_s > 0 else None,
+        "reference_median_us": round(reference_us, 2),
+        "reference_multiply_adds": REFERENCE_MULTIPLY_ADDS,
         "goal_runs_per_minute": CAMPAIGN_GOAL_RUNS_PER_MINUTE,
         "goal_met": rpm >= CAMPAIGN_GOAL_RUNS_PER_MINUTE,
         "goal_note": "ten-second missions (5 s ramp, 5 s hold) starting in hover at the standoff point: the pilot's "
@@ -603,7 +607,9 @@ def bench_campaign_main(args: argparse.Namespace) -> int:
     )
     print(
         f"  one run alone in this process, same run: {res['alone_wall_time_s']:.1f} s "
-        f"({res['alone_runs_per_minute']:.1f} runs per minute, {res['alone_real_time_factor']:.1f}x real time)"
+        f"({res['alone_runs_per_minute']:.1f} runs per minute, {res['alone_real_time_factor']:.1f}x real time); "
+        f"the host: {res['reference_multiply_adds']} multiply-adds of plain Python in "
+        f"{res['reference_median_us']:.1f} us"
     )
     print(
         f"  goal >= {res['goal_runs_per_minute']:.0f} runs per minute: {'met' if res['goal_met'] else 'MISSED'} "
