@@ -23,3 +23,4 @@ limits:
   link_rejected_frames: {max: 0}
   # timing: generous, the machines that fly rehearsals are shared; the vehicle's own figures are far lower
   latency_p99_ms: {max: 50.0, if_present: true}
+  loop_delay_p99_ms: {max: 40.0, if_present: true, why: "setpoint to its echo: the abort is at 55 ms; the real ArduPilot's p90 is 22 ms"}
