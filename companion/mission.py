@@ -58,6 +58,7 @@ DROP_FORCE_CAUSES = (
     TELEMETRY_LATE_CAUSE, LOOP_DELAY_CAUSE,
 )  # fmt: skip
 
+ABORT_STOW_CLEAR_FRACTION = 0.5  # an abort stows the arm once the tip is this share of abort_backoff_m off the surface
 # a wait's wall-time bound is this many times its vehicle-time bound (a lockstep simulation may run slower than
 # real time; the wall bound exists for when vehicle time stops, not to race it)
 WALL_TIMEOUT_FACTOR = 2.0
@@ -610,7 +611,12 @@ class Mission:
         if self._force_ref_n > 0.0 and self._tip_m is not None:
             return self._out(self._contact(self._force_ref_n), self._pose, None, msg)
         self._force_ref_n = 0.0
-        return self._out(self._follow(inp.t_s), self._stow, None, msg)
+        # The arm is stowed once the tip is clear of the surface, not before: posed, it holds the body off the
+        # target. Stowed at once after a dropped force, it let the body down onto a 30 deg target: the autopilot had
+        # taken the vehicle to land (a ground station's LAND mid-hold), its levelling slid the tip, and the slide's
+        # abort came before the mode change's HEARTBEAT; the body struck the target as the vehicle landed on it.
+        clear = self.tip_gap_m(inp.pos_m) >= ABORT_STOW_CLEAR_FRACTION * p.abort_backoff_m
+        return self._out(self._follow(inp.t_s), self._stow if clear else self._pose, None, msg)
 
     # ---- the transition function ---------------------------------------------------------------------
 

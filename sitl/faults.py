@@ -20,6 +20,9 @@ Each kind, what it does from `start_s` for `duration_s`, and [its own keys]:
 - target_tilt: the target plane turns about its horizontal line through its point by `tilt_deg` at
   `tilt_rate_deg_s` (positive: steeper), and stays turned. [tilt_deg, tilt_rate_deg_s]
 - friction_drop: the tip's friction coefficient against the target is `friction` (a wet patch). [friction]
+- autopilot_land: at `start_s` a ground station commands LAND (MAV_CMD_NAV_LAND, as from system 255 on a link of
+  its own): the autopilot takes the vehicle and lands it where it is; the companion hears of the mode change from
+  the next HEARTBEAT (up to 1 s on). `duration_s` plays no part.
 
 When a fault starts and when it ends, the truth rig (the ground-truth component, not part of the vehicle) sends a
 STATUSTEXT "SIM fault <kind> on" / "... off", so the companion's log holds the fault beside its reaction; the SITL
@@ -52,6 +55,7 @@ FAULT_KINDS: Mapping[str, tuple[str, ...]] = {
     "servo_slow": ("rate_scale",),
     "target_tilt": ("tilt_deg", "tilt_rate_deg_s"),
     "friction_drop": ("friction",),
+    "autopilot_land": (),
 }
 _COMMON = ("kind", "start_s", "duration_s")
 _TELEMETRY_KINDS = ("telemetry_freeze", "telemetry_nan", "position_jump")
@@ -149,6 +153,7 @@ class FaultInjector:
         self.telemetry_active = False
         self.servo_active = False
         self._continuous = False  # a fault that changes the world every step while on
+        self.land_commands = 0  # autopilot_land faults started and not yet handed to the flight controller
 
     # ---- the schedule ------------------------------------------------------------------------------------------
 
@@ -200,6 +205,8 @@ class FaultInjector:
         elif f.kind == "friction_drop":
             self._base_mu = w.target_friction
             w.target_friction = f.friction
+        elif f.kind == "autopilot_land":
+            self.land_commands += 1  # the server hands it to the flavour (sitl/server.py `_step_faults`)
 
     def _stop(self, f: Fault, t_s: float) -> None:
         self._announce(f, "off", t_s)

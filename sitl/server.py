@@ -160,6 +160,15 @@ class RunSummary:
         return self.sim_time_s / self.wall_time_s if self.wall_time_s > 0.0 else math.inf
 
 
+GROUND_STATION_FAULT_LINK = 99  # the link the autopilot_land fault's ground station speaks on (none of the endpoints)
+
+
+def _ground_station_land() -> Any:
+    """The autopilot_land fault's command: MAV_CMD_NAV_LAND from a ground station (system 255), here and now."""
+    mav = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
+    return mav.command_long_encode(1, 1, mavlink.MAV_CMD_NAV_LAND, 0, 0, 0, 0, math.nan, math.nan, math.nan, math.nan)
+
+
 class SitlServer:
     """Runs one World and one flight-controller flavour behind a set of MAVLink endpoints."""
 
@@ -273,6 +282,9 @@ class SitlServer:
     # -- faults ----------------------------------------------------------------------------------
     def _step_faults(self, inj: FaultInjector, now: float) -> None:
         inj.world_step(now)
+        while inj.land_commands:
+            inj.land_commands -= 1
+            self._send(self.flavour.handle_message(now, _ground_station_land(), GROUND_STATION_FAULT_LINK))
         if inj.announcements:
             for line in inj.log_lines:
                 log.warning("%s", line)

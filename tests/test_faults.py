@@ -17,6 +17,8 @@ Written outcomes:
 |                                              | dropped at once: return, land; never the body striking the target   |
 |                                              | (it did before: the force was released over 1.5 s into nothing)      |
 | the target retreats 0.3 m in the hold        | abort (contact_lost): test_rehearse.py                               |
+| a ground station's LAND in the hold          | the autopilot lands the vehicle propped on its arm, the companion    |
+| (autopilot_land), both flavours              | hands over (PX4: after the tip's slide abort), never a crash         |
 | garbage, mutated, duplicated, reordered      | keep holding: test_link_faults.py                                    |
 | frames on the link; 5 % lost both ways       |                                                                      |
 | a 2 s link outage in the hold                | abort when the link is back: test_link_faults.py                     |
@@ -189,10 +191,11 @@ def test_telemetry_measures_how_long_values_have_repeated_and_the_largest_positi
 
 
 def _cycle_times(run: Path) -> list[float]:
-    """The vehicle times of the control cycles from the take-off on (before it the link is coming up)."""
+    """The vehicle times of the control cycles from the take-off on, or from a hover start's calibration (before it
+    the link is coming up, or the pilot still has the vehicle)."""
     times, flying = [], False
     for r in read_log(run / "flight.mcap", [CONTROL_CYCLE]):
-        flying = flying or r.payload["phase"] == "takeoff"
+        flying = flying or r.payload["phase"] in ("takeoff", "calibrate")
         if flying:
             times.append(float(r.payload["t_vehicle_s"]))
     return times
@@ -313,3 +316,27 @@ def test_a_force_out_of_the_vehicles_reach_ends_in_the_abort_never_a_crash(
     assert phases[phases.index("ramp") + 1] == "abort" and phases[-1] == "pilot", phases
     assert s["crash"] is None and s["log_truncated"] is False and s["max_tilt_deg"] < 45.0
     assert code == 1 and s["exit_code"] == 3
+
+
+@pytest.mark.parametrize(("flavor", "land_s"), [("ardupilot", 17.5), ("px4", 18.5)])
+def test_a_ground_stations_land_mid_hold_lands_the_vehicle_propped_on_its_arm(
+    tmp_path: Path, rehearse_helpers: Any, flavor: str, land_s: float
+) -> None:
+    """A ground station commands LAND half a second into the hold (`autopilot_land`): the autopilot takes the vehicle
+    and lands it where it is, on the 30 deg target. PX4's mode change reaches the companion with its next 1 Hz
+    HEARTBEAT, and its levelling slides the tip first: the tip's slide is an abort (its setpoints no longer taken).
+    That abort stowed the arm at once, and the body came down onto the target (a suite run: "body hit the target",
+    the vehicle never landed). Now the arm stays posed until the tip is clear of the surface (written outcome): the
+    autopilot lands the vehicle propped on it and disarms; the companion hands over, never cuts thrust, ends."""
+    faults = f"{{faults: [{{kind: autopilot_land, start_s: {land_s}}}]}}"
+    code, s = rehearse_helpers.rehearse(
+        tmp_path, "--in-process", "--start", "hover", "--flavor", flavor, "--sitl-extra", faults
+    )
+    assert code == 1  # handed over before the task's end: not a pass, a safe end
+    phases = s["phase_log"]
+    names = [p["phase"] for p in phases]
+    after = names[names.index("hold") :]
+    assert after in (["hold", "pilot", "done"], ["hold", "abort", "pilot", "done"]), names
+    assert phases[-1]["why"] == "landed and disarmed by the autopilot / pilot", phases[-1]
+    assert s["crash"] is None and s["log_truncated"] is False and s["exit_code"] == 3
+    assert_log_complete(tmp_path / "run", s, ["autopilot_land"])

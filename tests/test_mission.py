@@ -8,6 +8,7 @@ from typing import Any
 import pytest
 
 from companion.mission import (
+    ABORT_STOW_CLEAR_FRACTION,
     BLIND_PHASES,
     CONTACT_LOST_CAUSE,
     CONTACT_PHASES,
@@ -494,9 +495,14 @@ def test_abort_in_hold_releases_the_force_backs_off_along_n_then_returns_and_lan
     assert by_k[half].reference.in_contact
     forces = [o.force_ref_n for _, _, o in abort_rows]
     assert all(a >= b for a, b in itertools.pairwise(forces))
-    released = [(t, o) for t, _, o in abort_rows if t - t_abort >= p.abort_release_s - 1e-9]
-    assert released and all(o.force_ref_n == 0.0 and not o.reference.in_contact for _, o in released)
-    assert all(o.arm_joint_rad == p.stow_joint_rad for _, o in released)
+    released = [(t, i, o) for t, i, o in abort_rows if t - t_abort >= p.abort_release_s - 1e-9]
+    assert released and all(o.force_ref_n == 0.0 and not o.reference.in_contact for _, _, o in released)
+    # the arm posed while the tip is near the surface (it holds the body off the target), stowed once clear of it
+    gaps = [v.mission.tip_gap_m(i.pos_m) for _, i, _ in released]
+    clear = ABORT_STOW_CLEAR_FRACTION * p.abort_backoff_m
+    assert min(gaps) < clear < max(gaps)  # both shown
+    for gap, (_, _, o) in zip(gaps, released, strict=True):
+        assert o.arm_joint_rad == (p.stow_joint_rad if gap >= clear else geo.arm_joint_rad(p.force_n)), gap
     # backing off along +n by abort_backoff_m from where the abort found the vehicle
     last = abort_rows[-1][2].reference.pos_m
     assert sub(last, start) == pytest.approx(tuple(p.abort_backoff_m * c for c in n), abs=1e-6)
