@@ -5,6 +5,7 @@ is fuzzed (garbage and mutated frames, duplicates, reordering) keeps its loop on
 from __future__ import annotations
 
 import itertools
+import json
 import math
 from pathlib import Path
 from typing import Any
@@ -420,3 +421,30 @@ def test_a_tip_sliding_off_the_target_is_an_abort_at_once(tmp_path: Path, rehear
         tmp_path, "--in-process", "--start", "hover", "--sitl-extra", late, "--companion-extra", lifted
     )
     _assert_handed_back_after_abort(code, s, "contact_lost", "the tip slid", "hold")
+
+
+def test_an_autopilot_that_does_not_echo_the_setpoints_is_never_pressed_on(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """An autopilot whose ATTITUDE_TARGET does not echo the setpoints' thrust (another firmware, a stream that
+    reports something else): the loop's round trip is never measured, so it cannot be checked. From the approach
+    on that lasts 1.5 s and is the loop_delay abort (written outcome): backed off and handed back before any
+    contact, no crash. Flown in this process (the SITL's ATTITUDE_TARGET patched to a constant thrust)."""
+    from pymavlink.dialects.v20 import ardupilotmega as mav
+
+    from companion.cli import main
+    from sitl.autopilot.builders import MessageBuilders
+
+    def no_echo(self: Any) -> Any:
+        q = self.attitude.target_q_wxyz
+        return mav.MAVLink_attitude_target_message(self._time_boot_ms, 0, list(q), 0.0, 0.0, 0.0, 0.4321)
+
+    monkeypatch.setattr(MessageBuilders, "_msg_attitude_target", no_echo)
+    code = main(["rehearse", "--in-process", "--start", "hover", "--json", "--out", str(tmp_path / "run")])
+    s = json.loads(capsys.readouterr().out)
+    assert code == 1 and s["exit_code"] == 3
+    assert s["aborts"] and s["aborts"][0]["cause"] == "loop_delay", s["aborts"]
+    assert "loop delay unmeasured for 1.5" in s["aborts"][0]["message"], s["aborts"]
+    names = [p["phase"] for p in s["phase_log"]]
+    assert names[names.index("approach") + 1] == "abort" and "contact" not in names and names[-1] == "pilot", names
+    assert s["crash"] is None and s["log_truncated"] is False
